@@ -1,0 +1,1 @@
+"""Sub-commands of the `station` CLI, one module each (see station/cli.py)."""

@@ -1,0 +1,152 @@
+"""The small interfaces the station's logic talks to, one per kind of hardware.
+
+Each has a real driver and a simulated twin (in `firmware_sim/`, or the same driver
+over a simulated transport). The daemon, the settle logic and the calibration
+routines know only these protocols.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+
+# --- errors ---------------------------------------------------------------------------
+
+class HardwareError(Exception):
+    """A device failed; the message says which device, what and what to check."""
+
+
+class TurntableError(HardwareError):
+    """The turntable (or its Modbus link) failed."""
+
+
+class TurntableCommError(TurntableError):
+    """No valid Modbus reply after the configured retries (silence, CRC, timeouts)."""
+
+
+class TurntableFault(TurntableError):
+    """The controller reports a fault, or motion failed verification (stall, lost steps)."""
+
+
+class HomingError(TurntableFault):
+    """Homing did not complete."""
+
+
+class CameraError(HardwareError):
+    """A camera failed."""
+
+
+class CameraTimeout(CameraError):
+    """No frame arrived within the grab timeout."""
+
+
+class CameraLost(CameraError):
+    """The device disappeared (unplugged, power loss) and could not be reopened."""
+
+
+# --- turntable ------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class TurntableStatus:
+    position_deg: float
+    target_deg: float
+    moving: bool
+    homed: bool
+    fault: bool
+    stalled: bool
+    fault_code: int = 0
+
+
+@runtime_checkable
+class Turntable(Protocol):
+    def home(self) -> None:
+        """Find the index mark; afterwards position_deg is 0."""
+
+    def start_move_by(self, delta_deg: float) -> float:
+        """Start a relative move without waiting; returns the commanded target angle."""
+
+    def wait_arrived(self, target_deg: float) -> float:
+        """Wait for the move to end and verify the encoder against the target (retrying
+        a short correction on missed steps); returns the encoder angle."""
+
+    def move_by(self, delta_deg: float) -> float:
+        """start_move_by + wait_arrived."""
+
+    def status(self) -> TurntableStatus:
+        ...
+
+    def stop(self) -> None:
+        """Decelerate to rest."""
+
+    def estop(self) -> None:
+        """Cut motion at once; the controller latches a fault until homed again."""
+
+
+@runtime_checkable
+class Lights(Protocol):
+    def set_lights(self, channels: dict[int, bool]) -> None:
+        """Switch strip-light channels (index -> on)."""
+
+
+# --- cameras --------------------------------------------------------------------------
+
+@dataclass
+class CameraSettings:
+    width: int | None = None
+    height: int | None = None
+    pixel_format: str | None = None
+    exposure_us: float | None = None
+    gain_db: float | None = None
+    trigger: bool | None = None  # software trigger per grab where the device has one
+
+
+@dataclass
+class ConfigureReport:
+    applied: dict[str, object] = field(default_factory=dict)
+    unsupported: dict[str, str] = field(default_factory=dict)  # name -> why not set
+
+
+@dataclass
+class Frame:
+    image: np.ndarray  # H x W x 3 uint8 RGB
+    timestamp: float  # on the station's clock
+    camera: str
+    meta: dict = field(default_factory=dict)
+
+
+@runtime_checkable
+class Camera(Protocol):
+    name: str
+
+    def open(self) -> None: ...
+
+    def configure(self, settings: CameraSettings) -> ConfigureReport: ...
+
+    def grab(self, timeout_s: float) -> Frame:
+        """One frame (triggered if the device supports it); CameraTimeout, CameraLost."""
+
+    def close(self) -> None: ...
+
+
+# --- front panel ----------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class KeyEvent:
+    key: str  # "start", "stop", "up", "down", "ok", "back", "estop", "0".."9"
+
+
+@runtime_checkable
+class FrontPanel(Protocol):
+    def poll_keys(self) -> list[KeyEvent]:
+        """Keys pressed since the last poll (never blocks, never raises on bad frames)."""
+
+    def show(self, lines: list[str]) -> None:
+        """Write the LCD (lines are cut to the display width)."""
+
+    def set_led(self, state: str) -> None:
+        """"off", "green", "amber", "red", or "blink-red"."""
+
+    def beep(self, ms: int = 100) -> None: ...
