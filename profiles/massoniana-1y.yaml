@@ -1,0 +1,27 @@
+# One-year-old Pinus massoniana seedlings (the seed paper's plants): 72 views at 5 deg,
+# adaptive settle after every step, plant height / ground diameter / stem length / H:D.
+profile:
+  name: massoniana-1y
+  species: massoniana
+  description: One-year Pinus massoniana container seedling
+  scan:
+    step_deg: 5.0
+    views: 72
+    speed_dps: 45.0
+    accel_dps2: 180.0
+  settle:
+    mode: adaptive
+    threshold_px: 0.3
+    consecutive_frames: 3
+    frame_interval_s: 0.05
+    max_wait_s: 8.0
+    fixed_delay_s: 3.0
+  capture:
+    exposure_us: 20000
+    gain_db: 0.0
+    lights: [left, right]
+    image_format: png
+  traits:
+    leaf_area: false
+    ground_slice_mm: 5.0
+  calibration_max_age_days: 90

@@ -1,0 +1,26 @@
+# Foxtail millet (grass-like, strap leaves; shared/seeds/004): 72 views at 5 deg, plant
+# height to the pot rim and leaf area.
+profile:
+  name: millet
+  species: millet
+  description: Foxtail millet seedling, grass-like with strap leaves
+  scan:
+    step_deg: 5.0
+    views: 72
+    speed_dps: 45.0
+    accel_dps2: 120.0
+  settle:
+    mode: adaptive
+    threshold_px: 0.3
+    consecutive_frames: 3
+    frame_interval_s: 0.05
+    max_wait_s: 10.0
+    fixed_delay_s: 4.0
+  capture:
+    exposure_us: 20000
+    gain_db: 0.0
+    lights: [left, right, top]
+  traits:
+    leaf_area: true
+    ground_slice_mm: 5.0
+  calibration_max_age_days: 90

@@ -1,0 +1,58 @@
+# The embedded default: the seed station's geometry (front + oblique camera, 16 mm
+# lenses) with the sensors binned 3 x 3 (1280 x 916), talking to the firmware
+# simulator. `station sim` serves the turntable and the panel on these ports;
+# `station scan --sim` starts its own simulator and overrides the URLs.
+station:
+  name: seed-station-sim
+  data_dir: station-data
+  turntable:
+    url: socket://127.0.0.1:5020
+    unit_id: 1
+    timeout_s: 0.3
+    retries: 3
+    poll_interval_s: 0.02
+    arrival_tolerance_deg: 0.05
+    move_timeout_s: 10.0
+    max_speed_dps: 60.0
+    max_accel_dps2: 240.0
+    axis_position_mm: [0.0, 0.0]
+    axis_tolerance_mm: 15.0
+  panel:
+    url: socket://127.0.0.1:5021
+    width: 20
+    lines: 4
+  lights:
+    channels: {left: 0, right: 1, top: 2}
+  cameras:
+    - name: front
+      driver: sim
+      width: 1280
+      height: 916
+      focal_mm: 16.0
+      pixel_um: 5.01          # 1.67 um pixels binned 3 x 3
+      position_mm: [0.0, 170.0, -1150.0]
+      look_at_mm: [0.0, 170.0, 0.0]
+      focal_tolerance_rel: 0.05
+      sim_distortion: [-0.28, 0.12, 0.0004, -0.0003, 0.0]
+      sim_principal_offset_px: [4.0, -3.0]
+    - name: oblique
+      driver: sim
+      width: 1280
+      height: 916
+      focal_mm: 16.0
+      pixel_um: 5.01
+      position_mm: [0.0, 760.0, -880.0]
+      look_at_mm: [0.0, 110.0, 0.0]
+      focal_tolerance_rel: 0.05
+      sim_distortion: [-0.22, 0.08, -0.0002, 0.0005, 0.0]
+      sim_principal_offset_px: [-5.0, 2.0]
+  calibration_block:
+    size_mm: [40.0, 60.0, 30.0]
+    position_mm: [95.0, 0.0]
+    rotation_deg: 0.0
+  calibration:
+    board_squares: [5, 4]
+    board_square_mm: 20.0
+    min_images: 15
+    max_rms_px: 0.5
+    max_age_days: 180

@@ -1,0 +1,205 @@
+"""The station file and the species profiles, validated on load.
+
+A station file says what hardware this box has and where it is (serial URLs, Modbus
+unit, cameras with their lens, sensor and nominal pose, lights, calibration block, data
+directory). A profile says how to scan and measure one kind of plant (step angle, views,
+settle thresholds, exposure, calibration age). Both are YAML; see docs/config.md.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from station.camera_model import Intrinsics, Pose
+from station.schema import ConfigError, load_yaml, to_plain
+
+__all__ = ["ConfigError", "StationConfig", "Profile", "load_station", "load_profile",
+           "load_any", "to_plain"]
+
+
+def _pos(x: float = 0.0) -> dict:
+    return {"min": x}
+
+
+@dataclass(frozen=True)
+class TurntableConfig:
+    url: str = field(metadata={"url": True})
+    unit_id: int = field(default=1, metadata={"min": 1, "max": 247})
+    baudrate: int = field(default=115200, metadata=_pos(1200))
+    timeout_s: float = field(default=0.3, metadata=_pos(0.01))
+    retries: int = field(default=3, metadata=_pos(0))
+    poll_interval_s: float = field(default=0.02, metadata=_pos(0.001))
+    arrival_tolerance_deg: float = field(default=0.05, metadata=_pos(0.0))
+    move_timeout_s: float = field(default=10.0, metadata=_pos(0.1))
+    max_correction_attempts: int = field(default=2, metadata=_pos(0))
+    max_speed_dps: float = field(default=60.0, metadata=_pos(0.1))
+    max_accel_dps2: float = field(default=240.0, metadata=_pos(0.1))
+    axis_position_mm: tuple[float, float] = (0.0, 0.0)  # expected axis (x, z) in the station frame
+    axis_tolerance_mm: float = field(default=15.0, metadata=_pos(0.0))
+
+
+@dataclass(frozen=True)
+class PanelConfig:
+    url: str = field(metadata={"url": True})
+    width: int = field(default=20, metadata={"min": 8, "max": 40})
+    lines: int = field(default=4, metadata={"min": 1, "max": 4})
+
+
+@dataclass(frozen=True)
+class LightsConfig:
+    channels: dict[str, int] = field(default_factory=lambda: {"left": 0, "right": 1})
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    name: str
+    driver: Literal["genicam", "sim"]
+    width: int = field(metadata={"min": 16, "max": 16384})
+    height: int = field(metadata={"min": 16, "max": 16384})
+    focal_mm: float = field(metadata=_pos(0.5))
+    pixel_um: float = field(metadata=_pos(0.1))
+    position_mm: tuple[float, float, float]
+    look_at_mm: tuple[float, float, float]
+    cti: Path | None = None
+    device: str | None = None
+    pixel_format: str | None = None
+    exposure_us: float | None = None
+    focal_tolerance_rel: float = field(default=0.05, metadata={"min": 0.0, "max": 1.0})
+    # The simulator's true lens (the station does not know these; calibration finds them).
+    sim_distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    sim_principal_offset_px: tuple[float, float] = (0.0, 0.0)
+
+    def __post_init__(self) -> None:
+        if self.driver == "genicam" and self.cti is None:
+            raise ValueError(f"camera {self.name!r}: driver 'genicam' needs 'cti' (path of a GenTL producer)")
+
+    def nominal_intrinsics(self) -> Intrinsics:
+        """What the lens and sensor datasheets predict: no distortion, centred."""
+        return Intrinsics.from_lens(self.width, self.height, self.focal_mm, self.pixel_um)
+
+    def sim_true_intrinsics(self) -> Intrinsics:
+        """The simulator's true camera (sim only)."""
+        return Intrinsics.from_lens(self.width, self.height, self.focal_mm, self.pixel_um,
+                                    self.sim_distortion, self.sim_principal_offset_px)
+
+    def nominal_pose(self) -> Pose:
+        return Pose.look_at(self.position_mm, self.look_at_mm)
+
+
+@dataclass(frozen=True)
+class BlockConfig:
+    """The calibration block of known size that stands on the platter (metric scale)."""
+
+    size_mm: tuple[float, float, float] = (40.0, 60.0, 30.0)  # width (x), height (y), depth (z)
+    position_mm: tuple[float, float] = (95.0, 0.0)  # centre (x, z) on the platter at angle 0
+    rotation_deg: float = 0.0
+
+
+@dataclass(frozen=True)
+class CalibrationConfig:
+    board_squares: tuple[int, int] = (5, 4)
+    board_square_mm: float = field(default=20.0, metadata=_pos(1.0))
+    min_images: int = field(default=15, metadata=_pos(4))
+    max_rms_px: float = field(default=0.5, metadata=_pos(0.01))
+    max_age_days: float = field(default=180.0, metadata=_pos(0.0))
+
+
+@dataclass(frozen=True)
+class StationConfig:
+    name: str
+    turntable: TurntableConfig
+    cameras: tuple[CameraConfig, ...]
+    data_dir: Path = Path("station-data")
+    panel: PanelConfig | None = None
+    lights: LightsConfig = field(default_factory=LightsConfig)
+    calibration_block: BlockConfig = field(default_factory=BlockConfig)
+    calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
+
+    def __post_init__(self) -> None:
+        if not self.cameras:
+            raise ValueError("cameras: expected at least one camera")
+        names = [c.name for c in self.cameras]
+        dupes = sorted({n for n in names if names.count(n) > 1})
+        if dupes:
+            raise ValueError(f"cameras: names must be unique, repeated: {', '.join(dupes)}")
+
+    def camera(self, name: str) -> CameraConfig:
+        for c in self.cameras:
+            if c.name == name:
+                return c
+        raise KeyError(f"no camera {name!r} in station {self.name!r} "
+                       f"(cameras: {', '.join(c.name for c in self.cameras)})")
+
+
+@dataclass(frozen=True)
+class ScanConfig:
+    step_deg: float = field(default=5.0, metadata={"min": 0.1, "max": 360.0})
+    views: int = field(default=72, metadata={"min": 1, "max": 3600})
+    speed_dps: float = field(default=45.0, metadata=_pos(0.1))
+    accel_dps2: float = field(default=180.0, metadata=_pos(0.1))
+
+
+@dataclass(frozen=True)
+class SettleConfig:
+    mode: Literal["adaptive", "fixed"] = "adaptive"
+    threshold_px: float = field(default=0.3, metadata=_pos(0.0))
+    consecutive_frames: int = field(default=3, metadata=_pos(1))
+    frame_interval_s: float = field(default=0.05, metadata=_pos(0.001))
+    max_wait_s: float = field(default=8.0, metadata=_pos(0.0))
+    fixed_delay_s: float = field(default=3.0, metadata=_pos(0.0))
+
+
+@dataclass(frozen=True)
+class CaptureConfig:
+    exposure_us: float = field(default=20000.0, metadata=_pos(1.0))
+    gain_db: float = field(default=0.0, metadata=_pos(0.0))
+    lights: tuple[str, ...] = ("left", "right")
+    image_format: Literal["png"] = "png"
+
+
+@dataclass(frozen=True)
+class TraitsConfig:
+    leaf_area: bool = False
+    ground_slice_mm: float = field(default=5.0, metadata=_pos(0.1))
+
+
+@dataclass(frozen=True)
+class Profile:
+    name: str
+    species: Literal["massoniana", "millet"]
+    scan: ScanConfig = field(default_factory=ScanConfig)
+    settle: SettleConfig = field(default_factory=SettleConfig)
+    capture: CaptureConfig = field(default_factory=CaptureConfig)
+    traits: TraitsConfig = field(default_factory=TraitsConfig)
+    calibration_max_age_days: float = field(default=90.0, metadata=_pos(0.0))
+    description: str | None = None
+
+
+def load_station(path: str | Path) -> StationConfig:
+    return load_yaml(path, StationConfig, root_key="station")
+
+
+def load_profile(path: str | Path) -> Profile:
+    return load_yaml(path, Profile, root_key="profile")
+
+
+def load_any(path: str | Path) -> StationConfig | Profile:
+    """Load a station file or a profile, told apart by its top-level key."""
+    import yaml
+
+    try:
+        with open(path, encoding="utf-8") as f:
+            head = yaml.safe_load(f)
+    except OSError as e:
+        raise ConfigError([f"{path}: cannot read: {e.strerror}"]) from None
+    except yaml.YAMLError:
+        head = None  # let load_yaml report the exact position
+    if isinstance(head, dict) and "profile" in head:
+        return load_profile(path)
+    if isinstance(head, dict) and "station" in head:
+        return load_station(path)
+    if head is None:
+        return load_station(path)
+    raise ConfigError([f"{path}:1: expected a top-level key 'station' or 'profile', got {sorted(head) if isinstance(head, dict) else type(head).__name__}"])

@@ -1,0 +1,229 @@
+"""Typed YAML loading: dataclasses in, precise errors out.
+
+A config section is a dataclass. Field types (int, float, str, bool, Path, Literal,
+fixed-length tuples, lists and nested dataclasses, `X | None`) and metadata
+(`min`, `max`, `url`) are checked against the YAML nodes themselves, so every error
+names the file, the line, the key path and what was expected. Unknown keys are
+errors, not silently ignored: a typo in a threshold must not pass for the default.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from pathlib import Path
+from typing import Any, Literal, get_args, get_origin
+
+import yaml
+
+
+class ConfigError(ValueError):
+    """One or more problems in a config file; `problems` lists them one per line."""
+
+    def __init__(self, problems: list[str]):
+        self.problems = problems
+        super().__init__("\n".join(problems))
+
+
+def _describe(tp: Any) -> str:
+    origin = get_origin(tp)
+    if tp is float:
+        return "a number"
+    if tp is int:
+        return "an integer"
+    if tp is bool:
+        return "true or false"
+    if tp is str:
+        return "a string"
+    if tp is Path:
+        return "a path"
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in get_args(tp))
+    if origin is tuple:
+        args = get_args(tp)
+        if len(args) == 2 and args[1] is Ellipsis:
+            return f"a list of {_describe(args[0])}s"
+        return f"a list of {len(args)} {_describe(args[0])}s"
+    if origin is list:
+        return f"a list of {_describe(get_args(tp)[0])}"
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_describe(a) if a is not type(None) else "null" for a in get_args(tp))
+    if dataclasses.is_dataclass(tp):
+        return f"a mapping ({tp.__name__})"
+    return getattr(tp, "__name__", str(tp))
+
+
+class _Loader:
+    def __init__(self, source: str):
+        self.source = source
+        self.problems: list[str] = []
+
+    def err(self, node: yaml.Node | None, path: str, msg: str) -> None:
+        line = f":{node.start_mark.line + 1}" if node is not None else ""
+        self.problems.append(f"{self.source}{line}: {path or '<top>'}: {msg}")
+
+    def convert(self, node: yaml.Node, tp: Any, path: str, meta: dict) -> Any:
+        origin = get_origin(tp)
+        if origin in (typing.Union, types.UnionType):
+            args = [a for a in get_args(tp) if a is not type(None)]
+            if isinstance(node, yaml.ScalarNode) and node.tag.endswith(":null"):
+                return None
+            return self.convert(node, args[0], path, meta)
+        if dataclasses.is_dataclass(tp):
+            return self.dataclass(node, tp, path)
+        if origin in (tuple, list):
+            if not isinstance(node, yaml.SequenceNode):
+                self.err(node, path, f"expected {_describe(tp)}, got {_got(node)}")
+                return None
+            args = get_args(tp)
+            if origin is tuple and not (len(args) == 2 and args[1] is Ellipsis):
+                if len(node.value) != len(args):
+                    self.err(node, path, f"expected {_describe(tp)}, got {len(node.value)} items")
+                    return None
+                items = [self.convert(n, a, f"{path}[{i}]", meta) for i, (n, a) in enumerate(zip(node.value, args))]
+                return tuple(items)
+            inner = args[0]
+            items = [self.convert(n, inner, f"{path}[{i}]", meta) for i, n in enumerate(node.value)]
+            return tuple(items) if origin is tuple else items
+        if origin is dict:
+            if not isinstance(node, yaml.MappingNode):
+                self.err(node, path, f"expected a mapping, got {_got(node)}")
+                return None
+            kt, vt = get_args(tp)
+            out = {}
+            for kn, vn in node.value:
+                out[self.convert(kn, kt, path, {})] = self.convert(vn, vt, f"{path}.{kn.value}", meta)
+            return out
+        return self.scalar(node, tp, path, meta)
+
+    def scalar(self, node: yaml.Node, tp: Any, path: str, meta: dict) -> Any:
+        if not isinstance(node, yaml.ScalarNode):
+            self.err(node, path, f"expected {_describe(tp)}, got {_got(node)}")
+            return None
+        value = yaml.safe_load(yaml.serialize(node)) if node.tag != "tag:yaml.org,2002:str" else node.value
+        ok = True
+        if get_origin(tp) is Literal:
+            ok = value in get_args(tp)
+        elif tp is bool:
+            ok = isinstance(value, bool)
+        elif tp is int:
+            ok = isinstance(value, int) and not isinstance(value, bool)
+        elif tp is float:
+            ok = isinstance(value, (int, float)) and not isinstance(value, bool)
+            value = float(value) if ok else value
+        elif tp in (str, Path):
+            ok = isinstance(value, str) and value != ""
+            value = Path(value) if ok and tp is Path else value
+        if not ok:
+            self.err(node, path, f"expected {_describe(tp)}, got {value!r}")
+            return None
+        if "min" in meta and value < meta["min"]:
+            self.err(node, path, f"expected at least {meta['min']}, got {value!r}")
+        if "max" in meta and value > meta["max"]:
+            self.err(node, path, f"expected at most {meta['max']}, got {value!r}")
+        if meta.get("url"):
+            problem = url_problem(value)
+            if problem:
+                self.err(node, path, f"expected a serial URL ({problem}), got {value!r}")
+        return value
+
+    def dataclass(self, node: yaml.Node, cls: type, path: str) -> Any:
+        if not isinstance(node, yaml.MappingNode):
+            self.err(node, path, f"expected {_describe(cls)}, got {_got(node)}")
+            return None
+        hints = typing.get_type_hints(cls)
+        fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+        given: dict[str, Any] = {}
+        for kn, vn in node.value:
+            key = kn.value
+            sub = f"{path}.{key}" if path else key
+            if key not in fields:
+                self.err(kn, sub, "unknown key (expected one of: " + ", ".join(fields) + ")")
+                continue
+            given[key] = self.convert(vn, hints[key], sub, dict(fields[key].metadata))
+        missing = False
+        for name, f in fields.items():
+            if name not in given and f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                self.err(node, f"{path}.{name}" if path else name, f"missing key: expected {_describe(hints[name])}")
+                missing = True
+        if missing or any(v is None and not _optional(hints[k]) for k, v in given.items()):
+            return None
+        try:
+            return cls(**given)
+        except (TypeError, ValueError) as e:
+            self.err(node, path, str(e))
+            return None
+
+
+def _optional(tp: Any) -> bool:
+    return get_origin(tp) in (typing.Union, types.UnionType) and type(None) in get_args(tp)
+
+
+def _got(node: yaml.Node) -> str:
+    if isinstance(node, yaml.MappingNode):
+        return "a mapping"
+    if isinstance(node, yaml.SequenceNode):
+        return "a list"
+    return repr(node.value)
+
+
+def url_problem(url: str) -> str | None:
+    """Why `url` is not a serial endpoint the station can open, or None."""
+    if url.startswith("socket://"):
+        hostport = url[len("socket://"):]
+        host, _, port = hostport.rpartition(":")
+        if not host or not port.isdigit() or not 0 < int(port) < 65536:
+            return "socket://HOST:PORT with a port 1-65535"
+        return None
+    if url.startswith(("loop://", "rfc2217://", "spy://")):
+        return None
+    if url.startswith("/"):
+        return None
+    if "://" in url:
+        return "scheme must be socket://, rfc2217://, loop:// or a device path"
+    return "a device path such as /dev/ttyUSB0, or socket://HOST:PORT"
+
+
+def load_yaml(path: str | Path, cls: type, root_key: str | None = None):
+    """Load `path` as dataclass `cls` (under top-level `root_key` if given)."""
+    path = Path(path)
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as e:
+        raise ConfigError([f"{path}: cannot read: {e.strerror}"]) from None
+    try:
+        node = yaml.compose(text)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f":{mark.line + 1}:{mark.column + 1}" if mark else ""
+        raise ConfigError([f"{path}{where}: not valid YAML: {getattr(e, 'problem', e)}"]) from None
+    loader = _Loader(str(path))
+    if node is None:
+        raise ConfigError([f"{path}: empty file"])
+    if root_key is not None:
+        if not isinstance(node, yaml.MappingNode):
+            raise ConfigError([f"{path}:1: expected a mapping with top-level key {root_key!r}"])
+        keys = {k.value: v for k, v in node.value}
+        if set(keys) != {root_key}:
+            raise ConfigError([f"{path}:1: expected exactly one top-level key {root_key!r}, got {sorted(keys)}"])
+        node = keys[root_key]
+        result = loader.dataclass(node, cls, root_key)
+    else:
+        result = loader.dataclass(node, cls, "")
+    if loader.problems:
+        raise ConfigError(loader.problems)
+    return result
+
+
+def to_plain(obj: Any) -> Any:
+    """A dataclass tree as plain YAML/JSON-able data (for copies next to scans)."""
+    if dataclasses.is_dataclass(obj):
+        return {f.name: to_plain(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
+    if isinstance(obj, (list, tuple)):
+        return [to_plain(v) for v in obj]
+    if isinstance(obj, dict):
+        return {k: to_plain(v) for k, v in obj.items()}
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
