@@ -82,9 +82,11 @@ class _Loader:
                     self.err(node, path, f"expected {_describe(tp)}, got {len(node.value)} items")
                     return None
                 items = [self.convert(n, a, f"{path}[{i}]", meta) for i, (n, a) in enumerate(zip(node.value, args))]
-                return tuple(items)
+                return None if None in items else tuple(items)
             inner = args[0]
             items = [self.convert(n, inner, f"{path}[{i}]", meta) for i, n in enumerate(node.value)]
+            if any(item is None for item in items):
+                return None  # the item's problem is already recorded
             return tuple(items) if origin is tuple else items
         if origin is dict:
             if not isinstance(node, yaml.MappingNode):

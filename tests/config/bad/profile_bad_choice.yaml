@@ -1,0 +1,3 @@
+profile:
+  name: x
+  species: oak

@@ -1,0 +1,5 @@
+profile:
+  name: x
+  species: massoniana
+  settle:
+    treshold_px: 0.3

@@ -1,0 +1,5 @@
+profile:
+  name: x
+  species: millet
+  capture:
+    lights: left

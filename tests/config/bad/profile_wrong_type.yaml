@@ -1,0 +1,5 @@
+profile:
+  name: x
+  species: massoniana
+  scan:
+    step_deg: five
