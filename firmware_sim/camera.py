@@ -1,0 +1,192 @@
+"""A simulated GenICam-like camera that photographs the synthetic station world.
+
+Why it behaves like a real one: the daemon and the calibration code talk to it only
+through `station.hardware.protocols.Camera`. It has a native sensor (the intrinsics it
+is built with) that binning/ROI-like `width`/`height` rescale, an exposure that sets the
+brightness and integrates motion (a frame grabbed while the table turns or the
+seedling sways shows blur/ghosts: the world is rendered at a few instants across the
+exposure and averaged), gain in dB, seeded sensor noise (same seed, same frames), and
+a frame period that advances the shared clock. Settings it cannot honour come back in
+`ConfigureReport.unsupported`, as a real GenICam node would refuse them.
+
+Test-only hooks carry a `sim_` prefix: `sim_fail_next` (timeouts), `sim_unplug` /
+`sim_replug` (a lost device), `sim_last_result` (the ground-truth maps of the last frame).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from firmware_sim.render import RenderResult, sensor_image
+from firmware_sim.world.scene import StationWorld
+from station.camera_model import CameraModel, Intrinsics, Pose
+from station.clock import Clock
+from station.hardware.protocols import (CameraError, CameraLost, CameraSettings, CameraTimeout,
+                                        ConfigureReport, Frame)
+
+PIXEL_FORMATS = ("RGB8", "RGB8Packed")
+EXPOSURE_RANGE_US = (20.0, 1_000_000.0)
+GAIN_RANGE_DB = (0.0, 24.0)
+MIN_SIZE = 16
+
+
+class SimCamera:
+    """`Camera` protocol over `StationWorld`; `pose` is world -> camera (OpenCV frame)."""
+
+    def __init__(self, name: str, world: StationWorld, intrinsics: Intrinsics, pose: Pose,
+                 clock: Clock, exposure_us: float = 20_000.0, frame_interval_s: float = 0.1,
+                 noise_sigma: float = 1.0, seed: int = 0, gain_db: float = 0.0,
+                 ref_exposure_us: float = 20_000.0, sub_instants: int = 3) -> None:
+        if sub_instants < 1:
+            raise ValueError(f"camera {name}: sub_instants must be >= 1, got {sub_instants}")
+        if frame_interval_s <= 0:
+            raise ValueError(f"camera {name}: frame_interval_s must be > 0, got {frame_interval_s}")
+        self.name = name
+        self.world = world
+        self.native = intrinsics
+        self.intrinsics = intrinsics
+        self.pose = pose
+        self.clock = clock
+        self.exposure_us = float(exposure_us)
+        self.gain_db = float(gain_db)
+        self.frame_interval_s = float(frame_interval_s)
+        self.noise_sigma = float(noise_sigma)
+        self.seed = int(seed)
+        self.ref_exposure_us = float(ref_exposure_us)
+        self.sub_instants = int(sub_instants)
+        self.trigger = True
+        self.pixel_format = "RGB8"
+        self._open = False
+        self._present = True
+        self._fail_next = 0
+        self._index = 0
+        self.sim_last_result: RenderResult | None = None
+
+    @property
+    def camera_model(self) -> CameraModel:
+        """The true camera (intrinsics at the current resolution, pose): ground truth."""
+        return CameraModel(self.intrinsics, self.pose)
+
+    # --- protocol ---------------------------------------------------------------------
+
+    def open(self) -> None:
+        if not self._present:
+            raise CameraLost(f"camera {self.name}: device not found (unplugged?)")
+        self._open = True
+
+    def close(self) -> None:
+        self._open = False
+
+    def configure(self, settings: CameraSettings) -> ConfigureReport:
+        self._require_open()
+        rep = ConfigureReport()
+        if settings.width is not None or settings.height is not None:
+            w = int(settings.width if settings.width is not None else self.intrinsics.width)
+            h = int(settings.height if settings.height is not None else self.intrinsics.height)
+            nw, nh = self.native.width, self.native.height
+            if not (MIN_SIZE <= w <= nw and MIN_SIZE <= h <= nh):
+                why = f"{w}x{h} outside the sensor's {MIN_SIZE}x{MIN_SIZE}..{nw}x{nh}"
+                if settings.width is not None:
+                    rep.unsupported["width"] = why
+                if settings.height is not None:
+                    rep.unsupported["height"] = why
+            else:
+                self.intrinsics = self.native.scaled(w, h)
+                if settings.width is not None:
+                    rep.applied["width"] = w
+                if settings.height is not None:
+                    rep.applied["height"] = h
+        if settings.pixel_format is not None:
+            if settings.pixel_format in PIXEL_FORMATS:
+                self.pixel_format = settings.pixel_format
+                rep.applied["pixel_format"] = settings.pixel_format
+            else:
+                rep.unsupported["pixel_format"] = (f"{settings.pixel_format!r} not offered "
+                                                   f"(PixelFormat: {', '.join(PIXEL_FORMATS)})")
+        if settings.exposure_us is not None:
+            e = float(settings.exposure_us)
+            lo, hi = EXPOSURE_RANGE_US
+            if math.isfinite(e) and lo <= e <= hi:
+                self.exposure_us = e
+                rep.applied["exposure_us"] = e
+            else:
+                rep.unsupported["exposure_us"] = f"{settings.exposure_us} outside ExposureTime {lo}..{hi} us"
+        if settings.gain_db is not None:
+            g = float(settings.gain_db)
+            lo, hi = GAIN_RANGE_DB
+            if math.isfinite(g) and lo <= g <= hi:
+                self.gain_db = g
+                rep.applied["gain_db"] = g
+            else:
+                rep.unsupported["gain_db"] = f"{settings.gain_db} outside Gain {lo}..{hi} dB"
+        if settings.trigger is not None:
+            self.trigger = bool(settings.trigger)
+            rep.applied["trigger"] = self.trigger
+        return rep
+
+    def grab(self, timeout_s: float) -> Frame:
+        self._require_open()
+        exposure_s = self.exposure_us * 1e-6
+        if self._fail_next > 0:
+            self._fail_next -= 1
+            self.clock.sleep(timeout_s)
+            raise CameraTimeout(f"camera {self.name}: no frame within {timeout_s} s")
+        if exposure_s > timeout_s:
+            self.clock.sleep(timeout_s)
+            raise CameraTimeout(f"camera {self.name}: exposure {exposure_s:.3f} s exceeds the "
+                                f"grab timeout {timeout_s} s")
+        t0 = self.clock.now()
+        radiance, result, instants = self._integrate(t0, exposure_s)
+        gain = self.exposure_us / self.ref_exposure_us * 10.0 ** (self.gain_db / 20.0)
+        rng = np.random.default_rng([self.seed, self._index]) if self.noise_sigma > 0 else None
+        image = sensor_image(radiance, gain, self.noise_sigma, rng)
+        angle, sway = self.world.state_at(t0 + exposure_s / 2)
+        meta = {"index": self._index, "exposure_us": self.exposure_us, "gain_db": self.gain_db,
+                "width": self.intrinsics.width, "height": self.intrinsics.height,
+                "turntable_deg": angle, "sway_mm": [float(x) for x in sway],
+                "sub_instants": instants, "simulated": True}
+        self._index += 1
+        self.sim_last_result = result
+        self.clock.sleep(max(self.frame_interval_s, exposure_s))
+        return Frame(image=image, timestamp=t0, camera=self.name, meta=meta)
+
+    # --- simulation -------------------------------------------------------------------
+
+    def _integrate(self, t0: float, exposure_s: float) -> tuple[np.ndarray, RenderResult, int]:
+        """Average the world's radiance over the exposure; one render if nothing moves."""
+        n = self.sub_instants
+        times = [t0 + (k + 0.5) / n * exposure_s for k in range(n)]
+        states = [self.world.state_at(t) for t in times]
+        a0, s0 = states[0]
+        still = all(abs(a - a0) < 1e-9 and np.allclose(s, s0, atol=1e-6) for a, s in states[1:])
+        cam = self.camera_model
+        if still:
+            res = self.world.render_result(cam, times[n // 2])
+            return res.radiance, res, 1
+        acc = None
+        mid = None
+        for k, t in enumerate(times):
+            res = self.world.render_result(cam, t)
+            acc = res.radiance.copy() if acc is None else acc + res.radiance
+            if k == n // 2:
+                mid = res
+        return acc / np.float32(n), mid, n
+
+    def _require_open(self) -> None:
+        if not self._present:
+            raise CameraLost(f"camera {self.name}: device disappeared (unplugged?)")
+        if not self._open:
+            raise CameraError(f"camera {self.name}: not open")
+
+    def sim_fail_next(self, n: int = 1) -> None:
+        """The next n grabs time out (a dropped trigger / lost packets)."""
+        self._fail_next = int(n)
+
+    def sim_unplug(self) -> None:
+        self._present = False
+        self._open = False
+
+    def sim_replug(self) -> None:
+        self._present = True

@@ -1,0 +1,380 @@
+"""CPU ray casting of the synthetic station: what a camera of the real station would see.
+
+Why ray casting (open3d's Embree `RaycastingScene`) and not a rasteriser: one ray per
+pixel goes through the exact OpenCV distortion model (rays come from
+`CameraModel.rays`, i.e. the inverse of `Intrinsics.project`), so the calibration and
+reconstruction code downstream meet precisely the lens model they estimate.
+
+One frame:
+1. primary rays through pixel centres (per-pixel directions cached per camera and
+   resolution; they never change), cast in row tiles to bound memory;
+2. Lambert shading of every hit from the strip lights (each a few point samples,
+   inverse-square falloff) plus a small ambient term, albedo from the part's procedural
+   texture at the REST-frame hit point (barycentric interpolation with primitive_uvs),
+   smooth normals from the posed vertices (face normals across sharp creases);
+3. adaptive anti-aliasing: pixels whose 4-neighbours differ (another part, a depth jump
+   or a colour jump: chessboard squares, pot labels) are re-rendered with S x S
+   jittered-stratified samples (deterministic jitter) and box-filtered, so thin stems
+   keep their sub-pixel width and board corners their sub-pixel position;
+4. `sensor_image` turns linear radiance into 8-bit RGB with gain and seeded Gaussian
+   read noise (same seed, same bytes).
+
+No shadows or inter-reflections: the station's diffuse strips in a black box make both
+weak, and the segmentation downstream keys on the black background, not on shading.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from typing import Sequence
+
+import numpy as np
+import open3d as o3d
+
+from firmware_sim.world.mesh import LABEL_BACKGROUND, MeshPart
+from station.camera_model import CameraModel, Intrinsics
+
+MAX_WIDTH, MAX_HEIGHT = 3840, 2748
+
+
+class RenderError(ValueError):
+    """The scene or the camera cannot be rendered as asked (says what and why)."""
+
+
+@dataclass(frozen=True)
+class Light:
+    """A strip light: a segment of `samples` point emitters, switched by `channel`.
+
+    `power` is the irradiance (in albedo units: a white Lambert patch facing the strip
+    at `ref_distance_mm` reflects about `power`) that the whole strip delivers.
+    """
+
+    start: tuple[float, float, float]
+    end: tuple[float, float, float]
+    channel: int
+    power: float = 0.5
+    samples: int = 4
+    ref_distance_mm: float = 400.0
+
+    def points(self) -> np.ndarray:
+        s = np.linspace(0.0, 1.0, self.samples + 2)[1:-1] if self.samples > 1 else np.array([0.5])
+        a, b = np.asarray(self.start, float), np.asarray(self.end, float)
+        return a[None, :] + s[:, None] * (b - a)[None, :]
+
+
+@dataclass
+class RenderSettings:
+    supersample: int = 3  # S: S x S samples on edge pixels (1 = no anti-aliasing)
+    ambient: float = 0.05  # fraction of the full light power reaching every surface
+    background: tuple[float, float, float] = (0.012, 0.013, 0.016)  # the black box, lit
+    depth_jump_rel: float = 0.03  # neighbouring depths differing by more -> edge
+    colour_jump: float = 0.04  # neighbouring radiance differing by more -> edge
+    tile_rays: int = 1 << 20  # rays cast per batch (memory bound)
+    seed: int = 0  # jitter pattern of the anti-aliasing samples
+
+
+@dataclass
+class Posed:
+    """One part at one instant: world-frame vertices next to its rest pose."""
+
+    part: MeshPart
+    vertices_world: np.ndarray  # (N,3)
+
+
+@dataclass
+class RenderResult:
+    radiance: np.ndarray  # (H,W,3) float32 linear, ~0..1 for a white patch under full light
+    labels: np.ndarray  # (H,W) int8 organ/scene label, LABEL_BACKGROUND where nothing was hit
+    depth: np.ndarray  # (H,W) float32 camera-frame z in mm, inf where nothing was hit
+    part: np.ndarray  # (H,W) int16 index into the posed part list, -1 = background
+    edge_fraction: float = 0.0  # share of pixels that were supersampled
+    timings: dict = field(default_factory=dict)
+
+
+class _FrameGeometry:
+    """The posed parts merged into one Embree scene, plus what shading needs per triangle."""
+
+    def __init__(self, posed: Sequence[Posed]) -> None:
+        self.parts = [p.part for p in posed]
+        verts, rest, tris, tri_part, tri_local = [], [], [], [], []
+        offset = 0
+        for i, p in enumerate(posed):
+            vw = np.asarray(p.vertices_world, dtype=np.float64)
+            if vw.shape != p.part.vertices.shape:
+                raise RenderError(f"part {p.part.name!r}: posed vertices {vw.shape} do not match the "
+                                  f"rest vertices {p.part.vertices.shape}")
+            if not np.all(np.isfinite(vw)):
+                raise RenderError(f"part {p.part.name!r}: posed vertices contain NaN/inf")
+            verts.append(vw)
+            rest.append(p.part.vertices)
+            tris.append(p.part.triangles.astype(np.int64) + offset)
+            tri_part.append(np.full(len(p.part.triangles), i, np.int32))
+            tri_local.append(np.arange(len(p.part.triangles), dtype=np.int32))
+            offset += len(vw)
+        self.scene = o3d.t.geometry.RaycastingScene()
+        if offset == 0:
+            self.empty = True
+            return
+        self.empty = False
+        self.vertices = np.concatenate(verts)
+        self.rest = np.concatenate(rest)
+        self.triangles = np.concatenate(tris)
+        self.tri_part = np.concatenate(tri_part)
+        self.tri_local = np.concatenate(tri_local)
+        if len(self.triangles):
+            self.scene.add_triangles(self.vertices.astype(np.float32), self.triangles.astype(np.uint32))
+        else:
+            self.empty = True
+            return
+        self.two_sided = np.array([p.two_sided for p in self.parts], bool)
+        self.labels = np.array([p.label for p in self.parts], np.int8)
+        v = self.vertices[self.triangles]
+        fn = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])  # area-weighted face normals
+        vn = np.zeros_like(self.vertices)
+        for k in range(3):
+            for c in range(3):
+                vn[:, c] += np.bincount(self.triangles[:, k], weights=fn[:, c], minlength=len(vn))
+        self.face_normals = _unit(fn).astype(np.float32)
+        self.vertex_normals = _unit(vn).astype(np.float32)
+
+    def cast(self, origin: np.ndarray, dirs: np.ndarray) -> dict[str, np.ndarray]:
+        n = len(dirs)
+        if self.empty or n == 0:
+            return {"hit": np.zeros(n, bool)}
+        rays = np.empty((n, 6), np.float32)
+        rays[:, :3] = origin
+        rays[:, 3:] = dirs
+        r = self.scene.cast_rays(o3d.core.Tensor(rays))
+        t = r["t_hit"].numpy()
+        hit = np.isfinite(t)
+        return {"hit": hit, "t": t[hit], "prim": r["primitive_ids"].numpy()[hit].astype(np.int64),
+                "uv": r["primitive_uvs"].numpy()[hit]}
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = np.linalg.norm(v, axis=-1, keepdims=True)
+    return v / np.where(n > 0, n, 1.0)
+
+
+class _RayCache:
+    """Normalised undistorted ray coordinates (x/z, y/z) on the pixel grid, padded by one
+    pixel so sub-pixel samples can be interpolated; keyed by intrinsics."""
+
+    def __init__(self, size: int = 4) -> None:
+        self._cache: OrderedDict[tuple, np.ndarray] = OrderedDict()
+        self._size = size
+
+    def grid(self, intr: Intrinsics) -> np.ndarray:
+        key = (intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy, tuple(intr.dist))
+        g = self._cache.get(key)
+        if g is not None:
+            self._cache.move_to_end(key)
+            return g
+        W, H = intr.width, intr.height
+        g = np.empty((H + 2, W + 2, 2), np.float32)
+        us = np.arange(-1, W + 1, dtype=np.float64)
+        rows = max(1, (1 << 20) // (W + 2))
+        for v0 in range(-1, H + 1, rows):
+            vs = np.arange(v0, min(v0 + rows, H + 1), dtype=np.float64)
+            uu, vv = np.meshgrid(us, vs)
+            xy = intr.undistort_pixels(np.stack([uu.ravel(), vv.ravel()], axis=1))
+            g[v0 + 1:v0 + 1 + len(vs)] = xy.reshape(len(vs), W + 2, 2)
+        self._cache[key] = g
+        while len(self._cache) > self._size:
+            self._cache.popitem(last=False)
+        return g
+
+
+_RAYS = _RayCache()
+
+
+def _sample_xy(grid: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Bilinear interpolation of the padded ray grid at pixel coordinates (u, v)."""
+    gu, gv = u + 1.0, v + 1.0
+    H2, W2 = grid.shape[:2]
+    u0 = np.clip(np.floor(gu).astype(np.int64), 0, W2 - 2)
+    v0 = np.clip(np.floor(gv).astype(np.int64), 0, H2 - 2)
+    fu = (gu - u0).astype(np.float32)[:, None]
+    fv = (gv - v0).astype(np.float32)[:, None]
+    a, b = grid[v0, u0], grid[v0, u0 + 1]
+    c, d = grid[v0 + 1, u0], grid[v0 + 1, u0 + 1]
+    return (a * (1 - fu) + b * fu) * (1 - fv) + (c * (1 - fu) + d * fu) * fv
+
+
+def _world_dirs(xy: np.ndarray, R: np.ndarray) -> np.ndarray:
+    d = np.empty((len(xy), 3), np.float32)
+    d[:, :2] = xy
+    d[:, 2] = 1.0
+    d = d @ R.astype(np.float32)  # camera -> world for row vectors (R^T d)
+    return _unit(d).astype(np.float32)
+
+
+class Renderer:
+    """Renders posed parts through a camera; stateless apart from the ray cache."""
+
+    def __init__(self, settings: RenderSettings | None = None) -> None:
+        self.settings = settings or RenderSettings()
+
+    def render(self, posed: Sequence[Posed], camera: CameraModel, lights: Sequence[Light],
+               light_on: dict[int, bool] | None = None) -> RenderResult:
+        st = self.settings
+        intr = camera.intrinsics
+        W, H = int(intr.width), int(intr.height)
+        if not (1 <= W <= MAX_WIDTH and 1 <= H <= MAX_HEIGHT):
+            raise RenderError(f"resolution {W}x{H} outside 1x1..{MAX_WIDTH}x{MAX_HEIGHT}")
+        if st.supersample < 1:
+            raise RenderError(f"supersample must be >= 1, got {st.supersample}")
+        t_start = time.perf_counter()
+        geom = _FrameGeometry(posed)
+        on = light_on or {}
+        active = [lt for lt in lights if on.get(lt.channel, True)]
+        shade = _Shader(geom, active, st, total_power=sum(lt.power for lt in lights))
+        grid = _RAYS.grid(intr)
+        origin = camera.pose.center.astype(np.float32)
+        R = camera.pose.R
+        z_axis = R[2].astype(np.float32)  # camera z in world: depth = t * (d . z_axis)
+        t_setup = time.perf_counter()
+
+        radiance = np.empty((H, W, 3), np.float32)
+        part = np.empty((H, W), np.int16)
+        depth = np.empty((H, W), np.float32)
+        rows = max(1, st.tile_rays // W)
+        for v0 in range(0, H, rows):
+            v1 = min(H, v0 + rows)
+            xy = grid[v0 + 1:v1 + 1, 1:W + 1].reshape(-1, 2)
+            dirs = _world_dirs(xy, R)
+            col, pid, t = shade(origin, dirs)
+            radiance[v0:v1] = col.reshape(v1 - v0, W, 3)
+            part[v0:v1] = pid.reshape(v1 - v0, W)
+            depth[v0:v1] = (t * (dirs @ z_axis)).reshape(v1 - v0, W)
+        t_primary = time.perf_counter()
+
+        n_edge = 0
+        S = st.supersample
+        if S > 1 and not geom.empty:
+            edge = _edge_mask(part, depth, radiance, st)
+            vs, us = np.nonzero(edge)
+            n_edge = len(vs)
+            rng = np.random.default_rng(st.seed)
+            per_batch = max(1, st.tile_rays // (S * S))
+            cells = (np.arange(S * S) % S, np.arange(S * S) // S)
+            for k0 in range(0, n_edge, per_batch):
+                ku, kv = us[k0:k0 + per_batch], vs[k0:k0 + per_batch]
+                n = len(ku)
+                jit = rng.random((n, S * S, 2))
+                ou = (cells[0][None, :] + jit[:, :, 0]) / S - 0.5
+                ov = (cells[1][None, :] + jit[:, :, 1]) / S - 0.5
+                su = (ku[:, None] + ou).ravel()
+                sv = (kv[:, None] + ov).ravel()
+                dirs = _world_dirs(_sample_xy(grid, su, sv), R)
+                col, _, _ = shade(origin, dirs)
+                radiance[kv, ku] = col.reshape(n, S * S, 3).mean(axis=1)
+        t_aa = time.perf_counter()
+
+        labels = np.full((H, W), LABEL_BACKGROUND, np.int8)
+        hitmask = part >= 0
+        if not geom.empty:
+            labels[hitmask] = geom.labels[part[hitmask]]
+        depth[~hitmask] = np.inf
+        return RenderResult(radiance, labels, depth, part, n_edge / float(W * H), {
+            "setup_s": t_setup - t_start, "primary_s": t_primary - t_setup,
+            "antialias_s": t_aa - t_primary, "total_s": t_aa - t_start})
+
+
+class _Shader:
+    """Cast a batch of rays and shade the hits: (colour (n,3), part index (n,), t (n,))."""
+
+    def __init__(self, geom: _FrameGeometry, lights: Sequence[Light], st: RenderSettings,
+                 total_power: float) -> None:
+        self.geom = geom
+        self.st = st
+        pts, w = [], []
+        for lt in lights:
+            p = lt.points()
+            pts.append(p)
+            w.append(np.full(len(p), lt.power * lt.ref_distance_mm ** 2 / len(p)))
+        self.light_pts = np.concatenate(pts).astype(np.float32) if pts else np.zeros((0, 3), np.float32)
+        self.light_w = np.concatenate(w).astype(np.float32) if w else np.zeros(0, np.float32)
+        lit = sum(lt.power for lt in lights)
+        frac = lit / total_power if total_power > 0 else 0.0
+        self.ambient = np.float32(st.ambient * lit)
+        self.background = np.asarray(st.background, np.float32) * np.float32(frac)
+
+    def __call__(self, origin: np.ndarray, dirs: np.ndarray):
+        n = len(dirs)
+        col = np.empty((n, 3), np.float32)
+        col[:] = self.background
+        pid = np.full(n, -1, np.int16)
+        t_out = np.full(n, np.inf, np.float32)
+        r = self.geom.cast(origin, dirs)
+        hit = r["hit"]
+        if not hit.any():
+            return col, pid, t_out
+        g = self.geom
+        t, prim, uv = r["t"], r["prim"], r["uv"]
+        d = dirs[hit]
+        t_out[hit] = t
+        pos = origin[None, :] + t[:, None] * d
+        tri = g.triangles[prim]
+        w0 = (1.0 - uv[:, 0] - uv[:, 1])[:, None]
+        w1, w2 = uv[:, 0:1], uv[:, 1:2]
+        fn = g.face_normals[prim]
+        nrm = (g.vertex_normals[tri[:, 0]] * w0 + g.vertex_normals[tri[:, 1]] * w1
+               + g.vertex_normals[tri[:, 2]] * w2)
+        nrm = _unit(nrm)
+        crease = np.einsum("ij,ij->i", nrm, fn) < 0.7  # sharp edge: keep the facet normal
+        nrm[crease] = fn[crease]
+        tpart = g.tri_part[prim]
+        facing = np.einsum("ij,ij->i", nrm, d) > 0
+        flip = facing & g.two_sided[tpart]
+        nrm[flip] = -nrm[flip]
+        rest = (g.rest[tri[:, 0]] * w0 + g.rest[tri[:, 1]] * w1 + g.rest[tri[:, 2]] * w2)
+        albedo = np.empty((len(t), 3), np.float32)
+        for pi in np.unique(tpart):
+            m = tpart == pi
+            a = np.asarray(g.parts[pi].albedo(rest[m], g.tri_local[prim[m]]), dtype=np.float32)
+            if a.shape != (int(m.sum()), 3):
+                raise RenderError(f"part {g.parts[pi].name!r}: albedo returned shape {a.shape}, "
+                                  f"expected ({int(m.sum())}, 3)")
+            albedo[m] = a
+        irr = np.full(len(t), self.ambient, np.float32)
+        for lp, lw in zip(self.light_pts, self.light_w):
+            L = lp[None, :] - pos
+            r2 = np.einsum("ij,ij->i", L, L)
+            cos = np.einsum("ij,ij->i", L, nrm) / np.sqrt(r2)
+            irr += lw * np.maximum(cos, 0.0) / r2
+        col[hit] = np.clip(albedo, 0.0, 1.0) * irr[:, None]
+        pid[hit] = tpart
+        return col, pid, t_out
+
+
+def _edge_mask(part: np.ndarray, depth: np.ndarray, radiance: np.ndarray,
+               st: RenderSettings) -> np.ndarray:
+    """Pixels that differ from a right/down neighbour in part, depth or colour (both sides marked)."""
+    edge = np.zeros(part.shape, bool)
+    dz = np.where(np.isfinite(depth), depth, 1e9)
+    for axis in (0, 1):
+        a = [slice(None), slice(None)]
+        b = [slice(None), slice(None)]
+        a[axis], b[axis] = slice(0, -1), slice(1, None)
+        a, b = tuple(a), tuple(b)
+        diff = part[a] != part[b]
+        diff |= np.abs(dz[a] - dz[b]) > st.depth_jump_rel * np.minimum(dz[a], dz[b])
+        diff |= np.abs(radiance[a] - radiance[b]).max(axis=-1) > st.colour_jump
+        edge[a] |= diff
+        edge[b] |= diff
+    return edge
+
+
+def sensor_image(radiance: np.ndarray, gain: float = 1.0, noise_sigma_dn: float = 0.0,
+                 rng: np.random.Generator | None = None) -> np.ndarray:
+    """Linear radiance -> 8-bit RGB: scale by gain (exposure x analogue gain), add Gaussian
+    read noise of `noise_sigma_dn` digital numbers from `rng` (seeded: same bytes), clip."""
+    dn = radiance * np.float32(255.0 * gain)
+    if noise_sigma_dn > 0:
+        if rng is None:
+            raise RenderError("sensor noise needs a seeded numpy Generator (rng)")
+        dn += rng.standard_normal(dn.shape, dtype=np.float32) * np.float32(noise_sigma_dn)
+    return np.clip(np.rint(dn), 0, 255).astype(np.uint8)
