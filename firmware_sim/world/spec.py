@@ -55,7 +55,8 @@ class PotSpec:
     bottom_diameter_mm: float = _f(65.0, 20, 400, "outer diameter at the bottom", "mm")
     height_mm: float = _f(85.0, 20, 400, "pot height (bottom at y=0 to rim)", "mm")
     wall_mm: float = _f(2.0, 0.3, 20, "wall thickness at the rim", "mm")
-    colour: RGB = _f((0.10, 0.10, 0.11), 0, 1, "pot RGB", "0..1")
+    colour: RGB = _f((0.62, 0.36, 0.24), 0, 1,
+                     "pot RGB (not near-black: the paper removes RGB <= (40,45,50) as background)", "0..1")
     soil_depth_mm: float = _f(8.0, 0.5, 100, "soil surface below the rim", "mm")
     soil_colour: RGB = _f((0.25, 0.18, 0.12), 0, 1, "mean soil RGB", "0..1")
     grain_mm: float = _f(1.0, 0.1, 10, "soil grain size (texture scale)", "mm")
@@ -90,7 +91,7 @@ class StemSpec:
 class NeedleSpec:
     """Pine needles in fascicles, clustered towards the top of the stem."""
 
-    fascicles: int = _f(110, 0, 5000, "fascicles on the main stem")
+    fascicles: int = _f(160, 0, 5000, "fascicles on the main stem")
     per_fascicle: int = _f(2, 1, 6, "needles per fascicle")
     length_mm: float = _f(35.0, 1, 400, "mean needle length", "mm")
     length_sd_mm: float = _f(6.0, 0, 200, "needle length standard deviation", "mm")
@@ -102,7 +103,7 @@ class NeedleSpec:
     droop: float = _f(0.15, 0, 1, "tip sag as a fraction of the needle length")
     colour: RGB = _f((0.17, 0.38, 0.12), 0, 1, "mean needle RGB", "0..1")
     colour_jitter: float = _f(0.06, 0, 0.5, "per-needle RGB jitter (standard deviation)")
-    segments: int = _f(4, 1, 16, "segments along each needle")
+    segments: int = _f(5, 1, 16, "segments along each needle")
 
 
 @dataclass
