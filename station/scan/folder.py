@@ -67,10 +67,11 @@ def _calibration_summary(calibration: dict) -> dict:
     return summary
 
 
-def _plain_yaml(obj: Any) -> bytes:
+def _plain_yaml(root_key: str, obj: Any) -> bytes:
+    """The config as loaded, under its root key, so `station config check` reads the copy back."""
     from station.schema import to_plain
 
-    return yaml.safe_dump(to_plain(obj), sort_keys=False, allow_unicode=True).encode("utf-8")
+    return yaml.safe_dump({root_key: to_plain(obj)}, sort_keys=False, allow_unicode=True).encode("utf-8")
 
 
 def _reserve(path: Path) -> None:
@@ -116,8 +117,8 @@ class ScanFolder:
                    "calibration": _calibration_summary(calibration),
                    "started_at": float(started_at), "ended_at": None, "views": int(views),
                    "cameras": cameras, "step_deg": step, "resumes": 0}
-            write_bytes_atomic(staging / "profile.yaml", _plain_yaml(profile))
-            write_bytes_atomic(staging / "station.yaml", _plain_yaml(station))
+            write_bytes_atomic(staging / "profile.yaml", _plain_yaml("profile", profile))
+            write_bytes_atomic(staging / "station.yaml", _plain_yaml("station", station))
             write_json_atomic(staging / "calibration.json", calibration)
             write_bytes_atomic(staging / "manifest.jsonl", b"")
             for cam in cameras:

@@ -1,0 +1,163 @@
+"""ScanFolder: layout, lossless images, manifest records, scan.json, typed errors."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import cv2
+import numpy as np
+import pytest
+
+from station.config import load_profile, load_station
+from station.scan.folder import ScanFolder, ScanFolderError, find_interrupted, sanitize_plant_id
+from station.scan.manifest import ManifestError, sha256_file
+
+
+def test_create_writes_every_file_and_copies_the_configs(make_scan, station_cfg, profile_cfg):
+    f = make_scan(views=4, plant="  PM 2026 017 ")
+    assert re.fullmatch(r"\d{8}_PM-2026-017_1", f.path.name)
+    assert {p.name for p in f.path.iterdir()} >= {"scan.json", "profile.yaml", "station.yaml",
+                                                 "calibration.json", "manifest.jsonl", "images"}
+    doc = f.status()
+    assert doc["status"] == "scanning" and doc["plant_id"] == "PM-2026-017"
+    assert doc["scan_id"] == f.path.name and doc["views"] == 4 and doc["cameras"] == ["front", "oblique"]
+    assert doc["profile"] == profile_cfg.name and doc["station"] == station_cfg.name
+    assert doc["step_deg"] == profile_cfg.scan.step_deg and doc["ended_at"] is None
+    assert doc["calibration"]["ids"] == {"front": "front-cal-1", "oblique": "oblique-cal-1"}
+    assert doc["calibration"]["warnings"] == ["front: calibration is 100 days old"]
+    # the copies are the exact configs: they load back equal
+    assert load_profile(f.path / "profile.yaml") == profile_cfg
+    assert load_station(f.path / "station.yaml") == station_cfg
+    assert json.loads((f.path / "calibration.json").read_text())["cameras"]["front"]["id"] == "front-cal-1"
+    assert f.manifest() == [] and f.first_missing_view() == 0
+    assert not list(f.path.parent.glob(".creating-*"))
+
+
+def test_same_plant_same_day_gets_the_next_number(make_scan):
+    a, b, c = make_scan(plant="X1"), make_scan(plant="X1"), make_scan(plant="X2")
+    assert [a.path.name[-4:], b.path.name[-4:], c.path.name[-4:]] == ["X1_1", "X1_2", "X2_1"]
+
+
+@pytest.mark.parametrize("bad", ["", "   ", "../etc", "a/b", ".hidden", "x" * 65, "p\x00", "é"])
+def test_unsafe_plant_ids_are_refused(bad, make_scan):
+    with pytest.raises(ValueError, match="plant id"):
+        make_scan(plant=bad)
+
+
+def test_sanitize_keeps_safe_ids():
+    assert sanitize_plant_id("A-12_b.3") == "A-12_b.3"
+
+
+def test_write_view_is_lossless_and_listed_with_its_hash(make_scan, view_image):
+    f = make_scan(views=3)
+    img = view_image("front", 1)
+    path = f.write_view("front", 1, 5.0, img, {"settle_time_s": 0.8, "residual_motion_px": 0.12,
+                                                "settle_warning": False, "encoder_deg": 5.01})
+    assert path == f.path / "images/front/view_001.png"
+    back = cv2.imread(str(path), cv2.IMREAD_COLOR)[:, :, ::-1]
+    np.testing.assert_array_equal(back, img)  # lossless and RGB order kept
+    (rec,) = f.manifest()
+    assert rec["camera"] == "front" and rec["view"] == 1 and rec["angle_deg"] == 5.0
+    assert rec["image"] == "images/front/view_001.png" and rec["sha256"] == sha256_file(path)
+    assert (rec["width"], rec["height"]) == (32, 24) and rec["settle_time_s"] == 0.8
+    assert rec["encoder_deg"] == 5.01 and isinstance(rec["time"], float)
+    assert f.captured() == {("front", 1)}
+    assert f.first_missing_view() == 0
+
+
+def test_captured_and_first_missing_view_track_every_camera(make_scan, view_image):
+    f = make_scan(views=4)
+    for v in range(4):
+        f.write_view("front", v, v * 5.0, view_image("front", v), {})
+    for v in range(2):
+        f.write_view("oblique", v, v * 5.0, view_image("oblique", v), {})
+    assert f.first_missing_view() == 2
+    f.write_view("oblique", 3, 15.0, view_image("oblique", 3), {})
+    assert f.first_missing_view() == 2 and f.missing() == [("oblique", 2)]
+    f.write_view("oblique", 2, 10.0, view_image("oblique", 2), {})
+    assert f.first_missing_view() is None
+    # an image whose bytes no longer match its hash is not counted as captured
+    (f.path / "images/front/view_000.png").write_bytes(b"not a png")
+    assert ("front", 0) not in f.captured() and f.first_missing_view() == 0
+    assert ("front", 0) in f.captured(verify_hash=False)
+
+
+def test_write_view_refuses_bad_arguments(make_scan, view_image):
+    f = make_scan(views=2)
+    img = view_image("front", 0)
+    with pytest.raises(ValueError, match="override image"):
+        f.write_view("front", 0, 0.0, img, {"image": "x.png"})
+    with pytest.raises(ValueError, match="not one of this scan's cameras"):
+        f.write_view("side", 0, 0.0, img, {})
+    with pytest.raises(ValueError, match="out of range"):
+        f.write_view("front", 2, 0.0, img, {})
+    with pytest.raises(ValueError, match="HxWx3 uint8"):
+        f.write_view("front", 0, 0.0, img.astype(np.float32), {})
+    assert f.manifest() == []
+
+
+def test_set_status_keeps_identity_and_sets_end_time(make_scan, view_image):
+    f = make_scan(views=1)
+    before = f.status()
+    f.write_view("front", 0, 0.0, view_image("front", 0), {})
+    f.set_status("incomplete", message="stopped by operator", reason="stop")
+    doc = f.status()
+    for k in ("plant_id", "profile", "calibration", "started_at", "scan_id", "cameras", "views"):
+        assert doc[k] == before[k]
+    assert doc["status"] == "incomplete" and doc["ended_at"] >= doc["started_at"]
+    assert doc["message"] == "stopped by operator" and doc["captured"] == 1
+    with pytest.raises(ValueError, match="plant_id"):
+        f.set_status("failed", plant_id="other")
+    with pytest.raises(ValueError, match="one of"):
+        f.set_status("done")
+    f.set_status("scanning")
+    assert f.status()["ended_at"] is None
+
+
+def test_events_journal(make_scan):
+    f = make_scan()
+    f.append_event({"event": "fault", "message": "turntable stall"})
+    f.append_event({"event": "resume", "from_view": 3})
+    assert [e["event"] for e in f.events()] == ["fault", "resume"]
+
+
+def test_open_names_the_bad_file(tmp_path, make_scan):
+    with pytest.raises(ScanFolderError, match=r"scan\.json: missing"):
+        ScanFolder.open(tmp_path)
+    f = make_scan()
+    (f.path / "scan.json").write_text('{"format": 1,\n "status": ')
+    with pytest.raises(ScanFolderError, match=r"scan\.json: line 2 column"):
+        ScanFolder.open(f.path)
+    (f.path / "scan.json").write_text('{"format": 1}')
+    with pytest.raises(ScanFolderError, match="missing field"):
+        ScanFolder.open(f.path)
+    (f.path / "scan.json").write_text("[1, 2]")
+    with pytest.raises(ScanFolderError, match="JSON object"):
+        ScanFolder.open(f.path)
+
+
+def test_manifest_garbage_in_the_middle_is_a_typed_error(make_scan, view_image):
+    f = make_scan(views=3)
+    f.write_view("front", 0, 0.0, view_image("front", 0), {})
+    with open(f.path / "manifest.jsonl", "ab") as fh:
+        fh.write(b"\xff\xfe garbage\n")
+    f.write_view("front", 1, 5.0, view_image("front", 1), {})
+    with pytest.raises(ManifestError, match=r"manifest\.jsonl: line 2 is not JSON"):
+        f.manifest()
+    (f.path / "manifest.jsonl").write_text('{"camera": "front"}\n')
+    with pytest.raises(ManifestError, match="line 1: missing field"):
+        f.manifest()
+    (f.path / "manifest.jsonl").write_text(
+        '{"camera": "front", "view": 0, "image": "../../etc/passwd", "sha256": "x"}\n')
+    with pytest.raises(ManifestError, match="inside the scan folder"):
+        f.manifest()
+
+
+def test_find_interrupted_lists_only_scanning_and_skips_junk(tmp_path, make_scan):
+    a, b, c = make_scan(plant="A"), make_scan(plant="B"), make_scan(plant="C")
+    b.set_status("complete")
+    (tmp_path / "scans" / "not-a-scan").mkdir()
+    (tmp_path / "scans" / ".creating-x-1-2").mkdir()
+    assert [s.path for s in find_interrupted(tmp_path)] == [a.path, c.path]
+    assert find_interrupted(tmp_path / "nowhere") == []
