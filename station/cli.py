@@ -14,6 +14,8 @@ import sys
 
 COMMAND_MODULES = (
     "station.commands.config_cmd",
+    "station.commands.worker_cmd",
+    "station.commands.process_cmd",
 )
 
 

@@ -1,0 +1,122 @@
+"""The worker's processing stages, in order, as a registry.
+
+Each stage reads the scan folder (and the files of earlier stages) and writes its own
+outputs under `stages/`, plus `stages/<name>.json`: what it did (parameters, counts,
+messages) and how long it took. Later issues add reconstruct / segment / traits /
+report by adding entries to STAGES; the worker and `station process` pick them up.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import resource
+import time
+from dataclasses import dataclass, field
+from typing import Callable, Mapping
+
+from station.atomic import write_json_atomic
+from station.scan.folder import ScanFolder
+
+log = logging.getLogger(__name__)
+
+
+class StageFailed(Exception):
+    """The stage ran and found the scan unusable (retrying will not help).
+
+    `result` is what the stage found (it is still written to its JSON)."""
+
+    def __init__(self, message: str, result: dict | None = None):
+        super().__init__(message)
+        self.result = result or {}
+
+
+@dataclass
+class StageContext:
+    folder: ScanFolder
+    log: logging.Logger = field(default_factory=lambda: log)
+
+    @property
+    def out_dir(self):
+        d = self.folder.path / "stages"
+        d.mkdir(exist_ok=True)
+        return d
+
+    def profile(self):
+        """The profile the scan was made with (its copy in the folder)."""
+        from station.config import load_profile
+
+        return load_profile(self.folder.path / "profile.yaml")
+
+    def station(self):
+        from station.config import load_station
+
+        return load_station(self.folder.path / "station.yaml")
+
+
+@dataclass(frozen=True)
+class Stage:
+    name: str
+    run: Callable[[StageContext], dict]  # returns {"params": ..., "counts": ..., "messages": [...], ...}
+    description: str = ""
+
+
+def _cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def run_stage(folder: ScanFolder, stage: Stage) -> dict:
+    """Run one stage and write stages/<name>.json (also when it fails). Returns the record."""
+    ctx = StageContext(folder)
+    started, t0, c0 = time.time(), time.perf_counter(), _cpu_s()
+    status, error = "ok", None
+    try:
+        result = stage.run(ctx)
+    except StageFailed as e:
+        status, error, result = "failed", str(e), e.result
+        raise_after = e
+    else:
+        raise_after = None
+    record = {"stage": stage.name, "status": status, "started_at": started,
+              "wall_s": round(time.perf_counter() - t0, 6), "cpu_s": round(_cpu_s() - c0, 6),
+              "pid": os.getpid(), **result}
+    if error:
+        record["error"] = error
+    write_json_atomic(ctx.out_dir / f"{stage.name}.json", record)
+    log.info("stage %s on %s: %s in %.2f s", stage.name, folder.path.name, status, record["wall_s"])
+    if raise_after is not None:
+        raise raise_after
+    return record
+
+
+def stage_order(names: list[str] | None = None, stages: Mapping[str, Stage] | None = None) -> list[str]:
+    stages = STAGES if stages is None else stages
+    names = list(stages) if names is None else list(names)
+    unknown = [n for n in names if n not in stages]
+    if unknown:
+        raise KeyError(f"unknown stage(s) {', '.join(unknown)}; stages are: {', '.join(stages)}")
+    return names
+
+
+def run_stages(folder: ScanFolder, from_stage: str | None = None, only: list[str] | None = None,
+               stages: Mapping[str, Stage] | None = None) -> list[dict]:
+    """Run the stages in order (from `from_stage` on, or just `only`); stops at the first failure."""
+    stages = STAGES if stages is None else stages
+    names = stage_order(only, stages)
+    if from_stage is not None:
+        if from_stage not in names:
+            raise KeyError(f"unknown stage {from_stage!r}; stages are: {', '.join(names)}")
+        names = names[names.index(from_stage):]
+    return [run_stage(folder, stages[n]) for n in names]
+
+
+def _registry() -> dict[str, Stage]:
+    from station.stages import contact_sheet, verify
+
+    return {s.name: s for s in (verify.STAGE, contact_sheet.STAGE)}
+
+
+STAGES: dict[str, Stage] = _registry()
+
+__all__ = ["STAGES", "Stage", "StageContext", "StageFailed", "run_stage", "run_stages", "stage_order"]
