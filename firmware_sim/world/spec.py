@@ -351,7 +351,7 @@ def schema_markdown() -> str:
                      (StemSpec, "stem"), (NeedleSpec, "needles"), (BranchSpec, "branches[i]"),
                      (LeafSpec, "leaves"), (SwaySpec, "sway")]:
         out.append(f"### `{key}` — {cls.__doc__.splitlines()[0]}\n")
-        out.append("| key | unit | default (massoniana) | range | meaning |")
+        out.append("| key | unit | default | range | meaning |")
         out.append("|---|---|---|---|---|")
         for f in dataclasses.fields(cls):
             lo, hi = f.metadata.get("range", (None, None))

@@ -83,3 +83,17 @@ def test_garbage_text_only_ever_raises_spec_error(text):
         parse_spec(text, "g.yaml")
     except SpecError as e:
         assert str(e).startswith("g.yaml")
+
+
+def test_docs_reference_is_current():
+    import dataclasses
+    from pathlib import Path
+
+    from firmware_sim.world import spec as spec_mod
+
+    doc = (Path(__file__).parents[3] / "docs" / "seedling-spec.md").read_text()
+    assert spec_mod.schema_markdown() in doc
+    for cls in (spec_mod.SeedlingSpec, spec_mod.PotSpec, spec_mod.PotLabelSpec, spec_mod.StemSpec,
+                spec_mod.NeedleSpec, spec_mod.BranchSpec, spec_mod.LeafSpec, spec_mod.SwaySpec):
+        for f in dataclasses.fields(cls):
+            assert f"`{f.name}`" in doc, f.name
