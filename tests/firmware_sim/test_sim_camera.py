@@ -74,7 +74,7 @@ def test_same_seed_same_frames_other_seed_other_frames():
 
 
 def test_frames_during_a_move_are_blurred_and_at_rest_are_sharp():
-    cam, world, motion, clock = _rig(noise=0.0)
+    cam, world, motion, clock = _rig(noise=0.0, ref_exposure_us=100_000.0)  # gain 1 at 100 ms
     cam.configure(CameraSettings(exposure_us=100_000.0))
     rest = cam.grab(1.0)
     assert rest.meta["sub_instants"] == 1
@@ -83,7 +83,7 @@ def test_frames_during_a_move_are_blurred_and_at_rest_are_sharp():
     moving = cam.grab(1.0)
     assert moving.meta["sub_instants"] == 3
     t = moving.timestamp
-    mid = world.render(cam.camera_model, t + 0.05, gain=5.0)
+    mid = world.render(cam.camera_model, t + 0.05, gain=1.0)
     block_at = [world.render_result(cam.camera_model, t + dt).labels == LABEL_BLOCK
                 for dt in (1 / 60, 0.05, 5 / 60)]
     ghost = (block_at[0] | block_at[2]) & ~block_at[1]  # where only the other instants see it
@@ -94,7 +94,7 @@ def test_frames_during_a_move_are_blurred_and_at_rest_are_sharp():
     clock.sleep(2.0)
     after = cam.grab(1.0)
     assert after.meta["sub_instants"] == 1
-    sharp = world.render(cam.camera_model, after.timestamp, gain=5.0)
+    sharp = world.render(cam.camera_model, after.timestamp, gain=1.0)
     assert np.array_equal(after.image, sharp)
     assert after.meta["turntable_deg"] == pytest.approx(90.0)
 
