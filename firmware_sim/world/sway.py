@@ -152,8 +152,12 @@ def derive_sway(spec) -> SwayModel:
     Frequency: a cantilever of the stem's effective diameter and Young's modulus carrying
     the crown near its top, f = sqrt(3EI / (M L^3)) / 2π (taller and thinner: lower).
     Damping: a structural part plus foliage drag growing with leaf area.
-    Gain: the crown's lever (lean plus half the crown radius) times the angular
-    acceleration is the tangential acceleration; divided by ω² it is the static deflection.
+    Gain: an effective lever times the angular acceleration is a tangential acceleration;
+    divided by ω² it is the static deflection. A centred plant on a smooth table would
+    barely bend, but real tables jerk and vibrate at every step (the seed paper had to
+    wait out the shaking), so the lever is phenomenological: lean + crown radius + a
+    tenth of the stem height, which makes a typical seedling swing about a millimetre
+    at the profiles' 180 deg/s² and a tall floppy one several mm.
     """
     st, sw = spec.stem, spec.sway
     L = st.height_mm
@@ -171,7 +175,7 @@ def derive_sway(spec) -> SwayModel:
     if sw.gain_mm_per_deg_s2 is not None:
         g = sw.gain_mm_per_deg_s2
     else:
-        lever = st.lean_mm + 0.5 * crown_radius_mm(spec)
+        lever = st.lean_mm + crown_radius_mm(spec) + 0.1 * L
         g = lever * math.radians(1.0) / (2 * math.pi * f) ** 2
     direction = sw.direction_deg if sw.direction_deg is not None else st.lean_azimuth_deg - 90.0
     return SwayModel(f, zeta, g, direction)
