@@ -64,17 +64,14 @@ class SwayModel:
     def state(self, t, accel_segments: Segments) -> tuple[np.ndarray, np.ndarray]:
         """(x mm, dx/dt mm/s) along `direction` at time(s) t."""
         t = np.asarray(t, dtype=np.float64)
-        x = np.zeros_like(t)
-        v = np.zeros_like(t)
-        for t0, t1, acc in accel_segments:
-            if t1 <= t0 or acc == 0:
-                continue
-            xa, va = self._step(t - t0)
-            xb, vb = self._step(t - t1)
-            f = -self.gain_mm_per_deg_s2 * acc
-            x = x + f * (xa - xb)
-            v = v + f * (va - vb)
-        return x, v
+        seg = np.array([s for s in accel_segments if s[1] > s[0] and s[2] != 0], dtype=np.float64).reshape(-1, 3)
+        if len(seg) == 0:
+            return np.zeros_like(t), np.zeros_like(t)
+        tt = t[..., None]
+        xa, va = self._step(tt - seg[:, 0])
+        xb, vb = self._step(tt - seg[:, 1])
+        f = -self.gain_mm_per_deg_s2 * seg[:, 2]
+        return ((xa - xb) * f).sum(axis=-1), ((va - vb) * f).sum(axis=-1)
 
     def scalar_mm(self, t, accel_segments: Segments) -> np.ndarray:
         """Signed top displacement along `direction` (mm) at time(s) t."""
