@@ -71,3 +71,19 @@ def test_cli_writes_spec_truth_and_cloud(tmp_path):
     from firmware_sim.world.labelled_cloud import read_cloud_ply
     pts, lab, col = read_cloud_ply(cloud)
     assert pts.shape == (500, 3) and set(np.unique(lab)) <= {0, 1, 2}
+
+
+@pytest.mark.parametrize("species", ["massoniana", "millet"])
+def test_every_drawn_seedling_builds_a_sane_mesh(species):
+    for seed in range(25):
+        s = build_seedling(draw_spec(seed, species))
+        assert s.triangle_count <= 30_000
+        for p in s.parts:
+            assert np.isfinite(p.vertices).all(), (seed, p.name)
+            assert p.triangles.min() >= 0 and p.triangles.max() < len(p.vertices)
+            if p.sway_weight is not None:
+                assert p.sway_weight.min() >= 0.0 and p.sway_weight.max() <= 1.0 + 1e-12
+        r_pot = s.spec.pot.top_diameter_mm / 2
+        plant = np.vstack([p.vertices for p in s.parts if p.name not in ("pot", "soil")])
+        inside = np.hypot(plant[:, 0], plant[:, 2]) < r_pot - s.spec.pot.wall_mm
+        assert (plant[inside, 1] >= s.soil_y_mm - 1.0).all(), seed  # nothing grows into the soil
