@@ -37,7 +37,7 @@ def test_stem_length_matches_integral_of_axis(drawn):
     true_len, err = quad(lambda u: float(np.linalg.norm(axis_derivative(st, u)[0])), 0.0, 1.0, limit=200)
     assert err < 1e-6
     gt = ground_truth(drawn)
-    assert gt["stem_length_mm"] == pytest.approx(true_len, rel=2e-3)
+    assert gt["stem_length_mm"] == pytest.approx(true_len, rel=1e-4)
     assert gt["stem_length_mm"] >= st.height_mm
 
 
@@ -47,7 +47,7 @@ def test_bowed_stem_is_longer_than_tall():
     gt = ground_truth(build_seedling(s))
     true_len = quad(lambda u: float(np.linalg.norm(axis_derivative(s.stem, u)[0])), 0.0, 1.0, limit=200)[0]
     assert gt["stem_length_mm"] > s.stem.height_mm + 5.0
-    assert gt["stem_length_mm"] == pytest.approx(true_len, rel=2e-3)
+    assert gt["stem_length_mm"] == pytest.approx(true_len, rel=1e-4)
 
 
 def test_ground_diameter_matches_a_slice_of_the_stem_mesh(drawn):
@@ -85,7 +85,7 @@ def test_leaf_area_against_open3d_and_width_integral(millet):
     for p in leaves:
         mid = p.vertices[1::3]
         analytic += millet.spec.leaves.width_mm * np.linalg.norm(np.diff(mid, axis=0), axis=1).sum() * prof
-    assert gt["leaf_area_mm2"] == pytest.approx(analytic, rel=0.02)
+    assert gt["leaf_area_mm2"] == pytest.approx(analytic, rel=0.01)
     assert 1000.0 < gt["leaf_area_mm2"] < 50000.0
     assert gt["plant_height_above_rim_mm"] > 0
 
