@@ -14,6 +14,7 @@ import sys
 
 COMMAND_MODULES = (
     "station.commands.config_cmd",
+    "station.commands.sim_cmd",
     "station.commands.worker_cmd",
     "station.commands.process_cmd",
     "station.commands.status_cmd",

@@ -274,3 +274,29 @@ def test_sim_serves_and_closes_cleanly(vclock):
     sim.close()
     with pytest.raises(ValueError, match="transport"):
         sim.serve("carrier-pigeon")
+
+
+def test_station_sim_command_serves_until_interrupted():
+    """The technician's way: `station sim`, read the URL it prints, point a driver at it."""
+    import signal
+    import subprocess
+    import sys
+
+    from station.hardware.turntable import ModbusTurntable
+
+    proc = subprocess.Popen([sys.executable, "-m", "station.cli", "sim", "--socket", "0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        first = proc.stdout.readline().strip()
+        assert first.startswith("turntable: socket://127.0.0.1:"), first
+        url = first.split(": ", 1)[1]
+        tt = ModbusTurntable(url, 1, timeout_s=0.5, retries=1)
+        st = tt.status()
+        assert not st.homed and not st.fault
+        tt.set_lights({1: True})
+        assert tt.get_lights()[1] is True
+        tt.close()
+    finally:
+        proc.send_signal(signal.SIGINT)
+        rc = proc.wait(timeout=10)
+    assert rc == 0

@@ -1,0 +1,92 @@
+"""`station sim`: serve the simulated devices on pty links or TCP ports until Ctrl-C.
+
+It prints the URL of each device, the strings a person puts in a station file (the
+daemon cannot tell a simulator from hardware except by these URLs). Each device is one
+entry of DEVICES: a name and a function that starts it and returns what it serves.
+"""
+
+from __future__ import annotations
+
+import argparse
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from firmware_sim.faults import ALWAYS, Fault, FaultMenu
+from station.clock import Clock, RealClock
+
+
+@dataclass
+class Served:
+    name: str
+    url: str
+    config: str  # the station-file lines for it
+    close: Callable[[], None]
+
+
+def _start_turntable(args, clock: Clock, port: int) -> Served:
+    from firmware_sim.turntable import SimTurntable
+
+    sim = SimTurntable(clock, unit_id=args.unit)
+    for name, value in args.fault or []:
+        sim.faults.arm(name, times=ALWAYS, value=value)
+    url = sim.serve("socket" if args.socket is not None else "pty", port=port, host=args.host)
+    return Served("turntable", url, f"turntable: {{url: {url}, unit_id: {args.unit}}}", sim.close)
+
+
+# (name, start(args, clock, port) -> Served); with --socket PORT the i-th device gets PORT+i
+DEVICES: tuple[tuple[str, Callable[..., Served]], ...] = (
+    ("turntable", _start_turntable),
+)
+
+
+def _fault_arg(text: str) -> tuple[Fault, float]:
+    name, _, value = text.partition("=")
+    try:
+        fault = Fault(name.strip().lower())
+    except ValueError:
+        names = ", ".join(f.value for f in Fault)
+        raise argparse.ArgumentTypeError(f"unknown fault {name!r} (one of: {names})") from None
+    try:
+        number = float(value) if value else 0.0
+        FaultMenu().arm(fault, times=ALWAYS, value=number)  # the menu's own checks
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"fault {text!r}: {e}") from None
+    return fault, number
+
+
+def register(sub) -> None:
+    p = sub.add_parser("sim", help="serve the simulated turntable (and other devices) for a station")
+    p.add_argument("--socket", type=int, metavar="PORT", default=None,
+                   help="listen on socket://HOST:PORT (PORT+1, ... for further devices; "
+                        "0 picks free ports) instead of pseudo-terminals")
+    p.add_argument("--host", default="127.0.0.1", help="address to listen on (with --socket)")
+    p.add_argument("--unit", type=int, default=1, help="the turntable's Modbus unit id")
+    p.add_argument("--fault", type=_fault_arg, action="append", metavar="NAME[=VALUE]",
+                   help="keep a fault armed, e.g. late_reply=0.05, lose_steps=0.5, "
+                        "drop_reply (repeatable)")
+    p.add_argument("--duration", type=float, default=None, metavar="S",
+                   help="stop after S seconds instead of waiting for Ctrl-C")
+    p.set_defaults(func=_run)
+
+
+def _run(args) -> int:
+    clock = RealClock()
+    served: list[Served] = []
+    try:
+        for i, (_name, start) in enumerate(DEVICES):
+            port = args.socket + i if args.socket else 0
+            served.append(start(args, clock, port))
+        for s in served:
+            print(f"{s.name}: {s.url}", flush=True)
+        print("station file:", flush=True)
+        for s in served:
+            print(f"  {s.config}", flush=True)
+        print("serving; Ctrl-C to stop", flush=True)
+        threading.Event().wait(args.duration)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        for s in reversed(served):
+            s.close()
+    return 0
