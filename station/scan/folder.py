@@ -11,6 +11,7 @@ written after the reserve is released.
 from __future__ import annotations
 
 import errno
+import json
 import os
 import shutil
 import time
@@ -22,8 +23,8 @@ import numpy as np
 import yaml
 
 from station.atomic import append_jsonl, read_jsonl, write_bytes_atomic, write_json_atomic
-from station.scan.manifest import (CORE_KEYS, ManifestError, append_record, check_name,
-                                   image_relpath, latest, read_manifest, sha256_bytes,
+from station.scan.manifest import (ManifestError, append_record, check_name,
+                                   image_relpath, json_default, latest, read_manifest, sha256_bytes,
                                    sha256_file)
 
 FORMAT = 1
@@ -167,8 +168,6 @@ class ScanFolder:
 
     # ---- scan.json --------------------------------------------------------------------
     def status(self) -> dict:
-        import json
-
         f = self.path / "scan.json"
         try:
             text = f.read_text(encoding="utf-8")
@@ -225,9 +224,6 @@ class ScanFolder:
     def write_view(self, camera: str, view: int, angle_deg: float, image: np.ndarray,
                    meta: dict | None = None) -> Path:
         meta = dict(meta or {})
-        clash = sorted(set(meta) & (set(CORE_KEYS) - {"time"}))
-        if clash:
-            raise ValueError(f"view metadata cannot override {', '.join(clash)}")
         doc = self.status()
         if camera not in doc["cameras"]:
             raise ValueError(f"camera {camera!r} is not one of this scan's cameras {doc['cameras']}")
@@ -237,16 +233,25 @@ class ScanFolder:
                 and image.shape[2] == 3):
             raise ValueError(f"expected an HxWx3 uint8 RGB image, got "
                              f"{getattr(image, 'dtype', type(image))} {getattr(image, 'shape', '')}")
+        try:
+            json.dumps(meta, default=json_default)
+        except (TypeError, ValueError) as e:
+            raise ValueError(f"view metadata for {camera} view {view} is not JSON-serialisable: {e}") from None
         ok, buf = cv2.imencode(".png", np.ascontiguousarray(image[:, :, ::-1]))
         if not ok:
             raise ValueError(f"PNG encoding failed for {camera} view {view}")
         data = buf.tobytes()
         rel = image_relpath(camera, view)
+        core = {"camera": camera, "view": int(view), "angle_deg": float(angle_deg), "image": rel,
+                "sha256": sha256_bytes(data), "width": int(image.shape[1]), "height": int(image.shape[0])}
+        # metadata may repeat a core field (a camera's frame meta carries width/height) only
+        # with the same value: the manifest must not contradict the image
+        clash = sorted(k for k in set(meta) & set(core) if meta.pop(k) != core[k])
+        if clash:
+            raise ValueError(f"view metadata contradicts the image record: {', '.join(clash)}")
         target = self.path / rel
         self._write(target, lambda p: write_bytes_atomic(p, data))
-        record = {"camera": camera, "view": int(view), "angle_deg": float(angle_deg), "image": rel,
-                  "sha256": sha256_bytes(data), "width": int(image.shape[1]),
-                  "height": int(image.shape[0]), "time": time.time(), **meta}
+        record = {**core, "time": time.time(), **meta}
         try:
             self._write(self.path / "manifest.jsonl", lambda p: append_record(p, record))
         except ScanWriteError:

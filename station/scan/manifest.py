@@ -120,11 +120,20 @@ def repair_tail(path: str | os.PathLike) -> bool:
         os.close(fd)
 
 
+def json_default(obj):
+    """numpy scalars and arrays, paths: what per-view metadata carries besides plain JSON."""
+    if hasattr(obj, "tolist"):  # numpy scalar or array
+        return obj.tolist()
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    raise TypeError(f"{type(obj).__name__} is not JSON serializable")
+
+
 def append_record(path: str | os.PathLike, record: dict) -> None:
     """Append one line and fsync; on failure (ENOSPC...) truncate back, then re-raise."""
     path = Path(path)
     repair_tail(path)
-    line = (json.dumps(record, sort_keys=True) + "\n").encode("utf-8")
+    line = (json.dumps(record, sort_keys=True, default=json_default) + "\n").encode("utf-8")
     fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     try:
         before = os.fstat(fd).st_size

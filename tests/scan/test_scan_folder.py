@@ -86,15 +86,24 @@ def test_captured_and_first_missing_view_track_every_camera(make_scan, view_imag
 def test_write_view_refuses_bad_arguments(make_scan, view_image):
     f = make_scan(views=2)
     img = view_image("front", 0)
-    with pytest.raises(ValueError, match="override image"):
+    with pytest.raises(ValueError, match="contradicts the image record: image"):
         f.write_view("front", 0, 0.0, img, {"image": "x.png"})
+    with pytest.raises(ValueError, match="contradicts the image record: height, width"):
+        f.write_view("front", 0, 0.0, img, {"width": 1280, "height": 916})
     with pytest.raises(ValueError, match="not one of this scan's cameras"):
         f.write_view("side", 0, 0.0, img, {})
     with pytest.raises(ValueError, match="out of range"):
         f.write_view("front", 2, 0.0, img, {})
     with pytest.raises(ValueError, match="HxWx3 uint8"):
         f.write_view("front", 0, 0.0, img.astype(np.float32), {})
-    assert f.manifest() == []
+    with pytest.raises(ValueError, match="not JSON-serialisable"):
+        f.write_view("front", 0, 0.0, img, {"when": object()})
+    assert f.manifest() == [] and not (f.path / "images/front/view_000.png").exists()
+    # repeating a core field with the same value (frame meta carries width/height) is fine
+    f.write_view("front", 0, 0.0, img, {"width": 32, "height": 24, "index": np.int64(7),
+                                        "sway_mm": np.array([0.5, -0.25])})
+    (rec,) = f.manifest()
+    assert (rec["width"], rec["height"], rec["index"], rec["sway_mm"]) == (32, 24, 7, [0.5, -0.25])
 
 
 def test_set_status_keeps_identity_and_sets_end_time(make_scan, view_image):
