@@ -37,6 +37,7 @@ from firmware_sim.world.mesh import LABEL_BACKGROUND, MeshPart
 from station.camera_model import CameraModel, Intrinsics
 
 MAX_WIDTH, MAX_HEIGHT = 3840, 2748
+_MISS = np.float32(1e9)  # ray length of a miss while rendering (finite: cheap edge test)
 
 
 class RenderError(ValueError):
@@ -71,7 +72,7 @@ class RenderSettings:
     background: tuple[float, float, float] = (0.012, 0.013, 0.016)  # the black box, lit
     depth_jump_rel: float = 0.03  # neighbouring depths differing by more -> edge
     colour_jump: float = 0.04  # neighbouring radiance differing by more -> edge
-    tile_rays: int = 1 << 20  # rays cast per batch (memory bound)
+    tile_rays: int = 1 << 18  # rays cast per batch (bounds the shading temporaries)
     seed: int = 0  # jitter pattern of the anti-aliasing samples
 
 
@@ -184,7 +185,7 @@ class _RayCache:
         coarse = intr.undistort_pixels(np.stack([cuu.ravel(), cvv.ravel()], 1)).reshape(len(cv), len(cu), 2)
         us = np.arange(-1, W + 1)
         iu, fu = (us + 1) // step, ((us + 1) % step / step)[None, :, None]
-        rows = max(1, (1 << 20) // (W + 2))
+        rows = max(1, (1 << 18) // (W + 2))
         for v0 in range(-1, H + 1, rows):
             vs = np.arange(v0, min(v0 + rows, H + 1))
             iv, fv = (vs + 1) // step, ((vs + 1) % step / step)[:, None, None]
@@ -299,7 +300,7 @@ class Renderer:
         hitmask = part >= 0
         if not geom.empty:
             labels[hitmask] = geom.labels[part[hitmask]]
-        depth[~hitmask] = np.inf
+        depth[~hitmask] = np.inf  # misses were _MISS (finite) for the edge test
         return RenderResult(radiance, labels, depth, part, n_edge / float(W * H), {
             "setup_s": t_setup - t_start, "primary_s": t_primary - t_setup,
             "antialias_s": t_aa - t_primary, "total_s": t_aa - t_start})
@@ -329,7 +330,7 @@ class _Shader:
         col = np.empty((n, 3), np.float32)
         col[:] = self.background
         pid = np.full(n, -1, np.int16)
-        t_out = np.full(n, np.inf, np.float32)
+        t_out = np.full(n, _MISS, np.float32)
         r = self.geom.cast(origin, dirs)
         hit = r["hit"]
         if not hit.any():
@@ -373,22 +374,30 @@ class _Shader:
 
 
 def _edge_mask(part: np.ndarray, depth: np.ndarray, radiance: np.ndarray,
-               st: RenderSettings) -> np.ndarray:
+               st: RenderSettings, band: int = 256) -> np.ndarray:
     """Pixels that differ from a right/down neighbour in part, depth or brightness (both
-    sides marked)."""
+    sides marked). Works in row bands so a 4K frame needs no full-size temporaries;
+    `depth` holds a large finite value where nothing was hit."""
+    H = part.shape[0]
     edge = np.zeros(part.shape, bool)
-    dz = np.where(np.isfinite(depth), depth, np.float32(1e9))
-    lum = radiance.mean(axis=-1)
-    for axis in (0, 1):
-        a = [slice(None), slice(None)]
-        b = [slice(None), slice(None)]
-        a[axis], b[axis] = slice(0, -1), slice(1, None)
-        a, b = tuple(a), tuple(b)
-        diff = part[a] != part[b]
-        diff |= np.abs(dz[a] - dz[b]) > np.float32(st.depth_jump_rel) * np.minimum(dz[a], dz[b])
-        diff |= np.abs(lum[a] - lum[b]) > np.float32(st.colour_jump)
-        edge[a] |= diff
-        edge[b] |= diff
+    rel, jump = np.float32(st.depth_jump_rel), np.float32(st.colour_jump)
+
+    def differ(pa, pb, za, zb, la, lb):
+        d = pa != pb
+        d |= np.abs(za - zb) > rel * np.minimum(za, zb)
+        d |= np.abs(la - lb) > jump
+        return d
+
+    for r0 in range(0, H, band):
+        r1 = min(H, r0 + band + 1)  # one row of overlap for the vertical pairs
+        p, z, lum = part[r0:r1], depth[r0:r1], radiance[r0:r1].mean(axis=-1)
+        h = differ(p[:, :-1], p[:, 1:], z[:, :-1], z[:, 1:], lum[:, :-1], lum[:, 1:])
+        e = edge[r0:r1]
+        e[:, :-1] |= h
+        e[:, 1:] |= h
+        v = differ(p[:-1], p[1:], z[:-1], z[1:], lum[:-1], lum[1:])
+        e[:-1] |= v
+        e[1:] |= v
     return edge
 
 
@@ -400,5 +409,11 @@ def sensor_image(radiance: np.ndarray, gain: float = 1.0, noise_sigma_dn: float 
     if noise_sigma_dn > 0:
         if rng is None:
             raise RenderError("sensor noise needs a seeded numpy Generator (rng)")
-        dn += rng.standard_normal(dn.shape, dtype=np.float32) * np.float32(noise_sigma_dn)
-    return np.clip(np.rint(dn), 0, 255).astype(np.uint8)
+        flat = dn.reshape(-1)
+        step = 1 << 22  # noise in slices: no second full-frame float array
+        for k in range(0, flat.size, step):
+            part = flat[k:k + step]
+            part += rng.standard_normal(part.size, dtype=np.float32) * np.float32(noise_sigma_dn)
+    np.rint(dn, out=dn)
+    np.clip(dn, 0, 255, out=dn)
+    return dn.astype(np.uint8)
