@@ -152,17 +152,16 @@ class StatusServer:
 
     def _answer(self, conn: socket.socket) -> None:
         conn.settimeout(self.timeout_s)
-        uid = _peer_uid(conn)
-        if uid not in (os.getuid(), 0):
-            self.refused += 1
-            conn.sendall(b'{"error": "permission denied"}\n')
-            return
-        buf = b""
+        buf = b""  # read the request first: closing on unread data would reset the reply
         while b"\n" not in buf and len(buf) < MAX_REQUEST:
             chunk = conn.recv(MAX_REQUEST)
             if not chunk:
                 break
             buf += chunk
+        if _peer_uid(conn) not in (os.getuid(), 0):
+            self.refused += 1
+            conn.sendall(b'{"ok": false, "error": "permission denied"}\n')
+            return
         cmd = buf.split(b"\n", 1)[0].decode("utf-8", "replace").strip()
         self.requests += 1
         if cmd == "status":

@@ -70,9 +70,12 @@ def default_data_dir() -> Path:
 
 
 def db_path(path: str | os.PathLike) -> Path:
-    """The database file: `path` itself, or <path>/station.sqlite3 when `path` is a directory."""
+    """The database file: `path` itself when it is a file or ends in .sqlite3/.sqlite/.db,
+    else <path>/station.sqlite3 (`path` is the data directory, which may not exist yet)."""
     p = Path(path)
-    return p / DB_NAME if p.is_dir() else p
+    if p.is_file() or p.suffix in (".sqlite3", ".sqlite", ".db"):
+        return p
+    return p / DB_NAME
 
 
 def connect(path: str | os.PathLike) -> sqlite3.Connection:

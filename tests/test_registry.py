@@ -40,6 +40,11 @@ def test_schema_is_versioned_and_wal(tmp_path):
         Registry(tmp_path)
 
 
+def test_a_data_dir_that_does_not_exist_yet(tmp_path):
+    reg = Registry(tmp_path / "fresh" / "station-data")
+    assert reg.path == tmp_path / "fresh/station-data/station.sqlite3" and reg.path.is_file()
+
+
 def test_garbage_database_file_is_a_typed_error(tmp_path):
     bad = tmp_path / "station.sqlite3"
     bad.write_bytes(b"this is not a database" * 100)

@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 import yaml
 
-from station.atomic import append_jsonl, read_jsonl, write_bytes_atomic, write_json_atomic
+from station.atomic import read_jsonl, write_bytes_atomic, write_json_atomic
 from station.scan.manifest import (ManifestError, append_record, check_name,
                                    image_relpath, json_default, latest, read_manifest, sha256_bytes,
                                    sha256_file)
@@ -207,7 +207,10 @@ class ScanFolder:
             doc["ended_at"] = None
         else:
             doc["ended_at"] = fields.get("ended_at", time.time())
-            doc["captured"] = len(self.captured(verify_hash=False))
+            try:
+                doc["captured"] = len(self.captured(verify_hash=False))
+            except ManifestError as e:  # the status must still be written; verify reports the rest
+                doc["captured"], doc["manifest_error"] = None, str(e)
             self._release_reserve()
         self._write(self.path / "scan.json", lambda p: write_json_atomic(p, doc))
         if status == "scanning":
@@ -215,7 +218,7 @@ class ScanFolder:
 
     def append_event(self, event: dict) -> None:
         rec = {"time": time.time(), **event}
-        self._write(self.path / "events.jsonl", lambda p: append_jsonl(p, rec))
+        self._write(self.path / "events.jsonl", lambda p: append_record(p, rec))
 
     def events(self) -> list[dict]:
         return read_jsonl(self.path / "events.jsonl")

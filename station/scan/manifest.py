@@ -134,6 +134,7 @@ def append_record(path: str | os.PathLike, record: dict) -> None:
     path = Path(path)
     repair_tail(path)
     line = (json.dumps(record, sort_keys=True, default=json_default) + "\n").encode("utf-8")
+    new = not path.exists()
     fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     try:
         before = os.fstat(fd).st_size
@@ -151,6 +152,12 @@ def append_record(path: str | os.PathLike, record: dict) -> None:
             raise
     finally:
         os.close(fd)
+    if new:  # a journal's first line: make its directory entry durable too
+        dfd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
 
 
 def latest(records: list[dict]) -> dict[tuple[str, int], dict]:
