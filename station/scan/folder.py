@@ -120,7 +120,8 @@ class ScanFolder:
                    "cameras": cameras, "step_deg": step, "resumes": 0}
             write_bytes_atomic(staging / "profile.yaml", _plain_yaml("profile", profile))
             write_bytes_atomic(staging / "station.yaml", _plain_yaml("station", station))
-            write_json_atomic(staging / "calibration.json", calibration)
+            write_bytes_atomic(staging / "calibration.json", (json.dumps(
+                calibration, indent=2, sort_keys=True, default=json_default) + "\n").encode("utf-8"))
             write_bytes_atomic(staging / "manifest.jsonl", b"")
             for cam in cameras:
                 (staging / "images" / cam).mkdir(parents=True)
@@ -179,6 +180,8 @@ class ScanFolder:
             doc = json.loads(text)
         except json.JSONDecodeError as e:
             raise ScanFolderError(f"{f}: line {e.lineno} column {e.colno}: not valid JSON ({e.msg})") from None
+        except RecursionError:
+            raise ScanFolderError(f"{f}: not valid JSON (nested too deeply)") from None
         if not isinstance(doc, dict):
             raise ScanFolderError(f"{f}: expected a JSON object, got {type(doc).__name__}")
         missing = [k for k in _SCAN_KEYS if k not in doc]

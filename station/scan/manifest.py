@@ -80,7 +80,7 @@ def read_manifest(path: str | os.PathLike) -> list[dict]:
         last = i == len(lines) - 1  # no newline after it: the append may have been cut short
         try:
             rec = json.loads(line.decode("utf-8"))
-        except (UnicodeDecodeError, json.JSONDecodeError):
+        except (UnicodeDecodeError, json.JSONDecodeError, RecursionError):
             if last:
                 break
             raise ManifestError(f"{path}: line {i + 1} is not JSON") from None

@@ -170,3 +170,30 @@ def test_find_interrupted_lists_only_scanning_and_skips_junk(tmp_path, make_scan
     (tmp_path / "scans" / ".creating-x-1-2").mkdir()
     assert [s.path for s in find_interrupted(tmp_path)] == [a.path, c.path]
     assert find_interrupted(tmp_path / "nowhere") == []
+
+
+from hypothesis import HealthCheck, given, settings, strategies as st  # noqa: E402
+
+_JSONISH = st.recursive(st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=8),
+                        lambda c: st.lists(c, max_size=3) | st.dictionaries(st.text(max_size=6), c, max_size=4),
+                        max_leaves=8)
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(junk=st.one_of(st.binary(max_size=300),
+                      st.lists(_JSONISH, max_size=4).map(lambda xs: "\n".join(json.dumps(x) for x in xs).encode()),
+                      st.integers(1, 5000).map(lambda n: b"[" * n + b"\n{}")))
+def test_readers_never_crash_on_garbage(junk, make_scan, tmp_path):
+    # one folder for every example (creating one per example is all fsync time)
+    found = list((tmp_path / "scans").glob("*_P-1_1"))
+    f = ScanFolder(found[0]) if found else make_scan(views=2)
+    (f.path / "manifest.jsonl").write_bytes(junk)
+    try:
+        recs = f.manifest()
+        assert all(isinstance(r, dict) for r in recs)
+        f.captured()
+    except ManifestError as e:
+        assert "manifest.jsonl" in str(e)
+    (f.path / "scan.json").write_bytes(junk)
+    with pytest.raises(ScanFolderError, match=r"scan\.json"):
+        f.status()
