@@ -149,3 +149,8 @@ class Watchdog:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def watchdog_interval(environ: Mapping[str, str] | None = None) -> float | None:
+    """Half of WATCHDOG_USEC for this process (None without a watchdog)."""
+    return SystemdNotifier(environ).watchdog_interval()

@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from station.notify import SystemdNotifier, Watchdog
+from station.notify import SystemdNotifier, Watchdog, watchdog_interval
 
 
 @pytest.fixture
@@ -76,6 +76,7 @@ def test_watchdog_interval_is_half_of_watchdog_usec():
     assert SystemdNotifier({"WATCHDOG_USEC": "4000000", "WATCHDOG_PID": pid}).watchdog_interval() == 2.0
     assert SystemdNotifier({"WATCHDOG_USEC": "4000000", "WATCHDOG_PID": "1"}).watchdog_interval() is None
     assert SystemdNotifier({"WATCHDOG_USEC": "soon"}).watchdog_interval() is None
+    assert watchdog_interval({"WATCHDOG_USEC": "3000000"}) == 1.5 and watchdog_interval({}) is None
 
 
 def test_watchdog_pings_while_ticked_and_stops_when_the_loop_stalls(notify_socket):

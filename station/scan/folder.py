@@ -63,6 +63,8 @@ def _calibration_summary(calibration: dict) -> dict:
     summary: dict[str, Any] = {"file": "calibration.json"}
     if isinstance(cams, dict):
         summary["ids"] = {name: (c.get("id") if isinstance(c, dict) else c) for name, c in cams.items()}
+    elif isinstance(calibration, dict) and isinstance(calibration.get("ids"), dict):
+        summary["ids"] = dict(calibration["ids"])
     if isinstance(calibration, dict) and calibration.get("warnings"):
         summary["warnings"] = list(calibration["warnings"])
     return summary

@@ -34,6 +34,17 @@ def test_create_writes_every_file_and_copies_the_configs(make_scan, station_cfg,
     assert not list(f.path.parent.glob(".creating-*"))
 
 
+def test_calibration_ids_given_directly(tmp_path, station_cfg, profile_cfg):
+    import time
+
+    f = ScanFolder.create(tmp_path, "C1", profile_cfg, station_cfg,
+                          {"ids": {"front": "20261201T101500"}, "warnings": ["oblique: no calibration"],
+                           "rms_px": np.float32(0.25)}, time.time(), 2, ["front", "oblique"])
+    assert f.status()["calibration"] == {"file": "calibration.json", "ids": {"front": "20261201T101500"},
+                                         "warnings": ["oblique: no calibration"]}
+    assert json.loads((f.path / "calibration.json").read_text())["rms_px"] == 0.25
+
+
 def test_same_plant_same_day_gets_the_next_number(make_scan):
     a, b, c = make_scan(plant="X1"), make_scan(plant="X1"), make_scan(plant="X2")
     assert [a.path.name[-4:], b.path.name[-4:], c.path.name[-4:]] == ["X1_1", "X1_2", "X2_1"]
