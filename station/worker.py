@@ -13,6 +13,7 @@ from __future__ import annotations
 import logging
 import os
 import socket
+import sqlite3
 import threading
 import time
 import traceback
@@ -123,7 +124,12 @@ def run_worker(data_dir: Path, worker_id: str | None = None, once: bool = False,
     taken = 0
     log.info("worker %s on %s (lease %.0f s)", worker_id, queue.path, lease_s)
     while not stop_event.is_set():
-        job = queue.claim(worker_id, lease_s)
+        try:
+            job = queue.claim(worker_id, lease_s)
+        except sqlite3.OperationalError as e:  # locked past busy_timeout, disk full: wait and retry
+            log.warning("cannot claim a job from %s: %s", queue.path, e)
+            stop_event.wait(poll_s)
+            continue
         if job is None:
             if once:
                 break
