@@ -140,18 +140,31 @@ class _FrameGeometry:
         self.face_normals = _unit(fn).astype(np.float32)
         self.vertex_normals = _unit(vn).astype(np.float32)
 
+    def normalized_box(self, camera: CameraModel, margin: float) -> tuple[float, float, float, float] | None:
+        """(x0, x1, y0, y1) bounding the scene in undistorted normalised image coordinates
+        (a pinhole projection maps each triangle into the hull of its vertices, so no ray
+        outside can hit); the whole plane if something lies behind the camera; None if
+        the scene is empty."""
+        if self.empty:
+            return None
+        pc = camera.pose.to_camera(self.vertices)
+        if pc[:, 2].min() <= 1e-6:
+            return (-np.inf, np.inf, -np.inf, np.inf)
+        x, y = pc[:, 0] / pc[:, 2], pc[:, 1] / pc[:, 2]
+        return (x.min() - margin, x.max() + margin, y.min() - margin, y.max() + margin)
+
     def cast(self, origin: np.ndarray, dirs: np.ndarray) -> dict[str, np.ndarray]:
         n = len(dirs)
         if self.empty or n == 0:
-            return {"hit": np.zeros(n, bool)}
+            return {"idx": np.zeros(0, np.int64)}
         rays = np.empty((n, 6), np.float32)
         rays[:, :3] = origin
         rays[:, 3:] = dirs
         r = self.scene.cast_rays(o3d.core.Tensor(rays))
         t = r["t_hit"].numpy()
-        hit = np.isfinite(t)
-        return {"hit": hit, "t": t[hit], "prim": r["primitive_ids"].numpy()[hit].astype(np.int64),
-                "uv": r["primitive_uvs"].numpy()[hit]}
+        idx = np.flatnonzero(np.isfinite(t))
+        return {"idx": idx, "t": t[idx], "prim": r["primitive_ids"].numpy()[idx].astype(np.int64),
+                "uv": r["primitive_uvs"].numpy()[idx]}
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -176,7 +189,7 @@ class _RayCache:
             return g
         W, H = intr.width, intr.height
         g = np.empty((H + 2, W + 2, 2), np.float32)
-        # exact undistortion on a coarse lattice, bilinear in between, then three fixed-point
+        # exact undistortion on a coarse lattice, bilinear in between, then two Newton
         # steps per pixel (the lens map is smooth: the result matches `project` to ~1e-6 px)
         step = self.coarse_step
         cu = np.arange(-1.0, W + 1 + step, step)
@@ -194,10 +207,7 @@ class _RayCache:
             xy = (a * (1 - fu) + b * fu) * (1 - fv) + (c * (1 - fu) + d * fu) * fv
             xd = ((us - intr.cx) / intr.fx)[None, :]
             yd = ((vs - intr.cy) / intr.fy)[:, None]
-            x, y = xy[..., 0], xy[..., 1]
-            for _ in range(3):
-                xx, yy = intr.distort_normalized(x, y)
-                x, y = x - (xx - xd), y - (yy - yd)
+            x, y = _newton_undistort(intr, xy[..., 0], xy[..., 1], xd, yd)
             g[v0 + 1:v0 + 1 + len(vs), :, 0] = x
             g[v0 + 1:v0 + 1 + len(vs), :, 1] = y
         self._cache[key] = g
@@ -207,6 +217,24 @@ class _RayCache:
 
 
 _RAYS = _RayCache()
+
+
+def _newton_undistort(intr: Intrinsics, x, y, xd, yd, steps: int = 2, h: float = 1e-7):
+    """Refine normalised (x, y) so that distort(x, y) = (xd, yd): Newton with a
+    finite-difference Jacobian (quadratic, where the plain fixed point crawls in the
+    corners of a strong lens)."""
+    for _ in range(steps):
+        fx, fy = intr.distort_normalized(x, y)
+        ax, ay = intr.distort_normalized(x + h, y)
+        bx, by = intr.distort_normalized(x, y + h)
+        a, c = (ax - fx) / h, (ay - fy) / h  # d(xd, yd)/dx
+        b, d = (bx - fx) / h, (by - fy) / h  # d(xd, yd)/dy
+        ex, ey = fx - xd, fy - yd
+        det = a * d - b * c
+        det = np.where(np.abs(det) > 1e-12, det, 1e-12)
+        x = x - (d * ex - b * ey) / det
+        y = y - (a * ey - c * ex) / det
+    return x, y
 
 
 def _sample_xy(grid: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -222,16 +250,17 @@ def _sample_xy(grid: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return (a * (1 - fu) + b * fu) * (1 - fv) + (c * (1 - fu) + d * fu) * fv
 
 
-def _world_dirs(xy: np.ndarray, R: np.ndarray) -> np.ndarray:
-    """Unit world directions of camera rays (x/z, y/z, 1): R^T d, written out per column
-    (a (n,3) @ (3,3) matmul is several times slower in numpy than these nine FMAs)."""
+def _world_dirs(xy: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit world directions of camera rays (x/z, y/z, 1) -- R^T d written out per column
+    (a (n,3) @ (3,3) matmul is several times slower in numpy) -- and 1/|(x, y, 1)|, the
+    camera-z component of the unit ray (depth = t * that)."""
     x, y = xy[:, 0], xy[:, 1]
     inv = np.float32(1.0) / np.sqrt(x * x + y * y + np.float32(1.0))
     Rf = R.astype(np.float32)
     d = np.empty((len(xy), 3), np.float32)
     for c in range(3):
         d[:, c] = (Rf[0, c] * x + Rf[1, c] * y + Rf[2, c]) * inv
-    return d
+    return d, inv
 
 
 class Renderer:
@@ -257,21 +286,29 @@ class Renderer:
         grid = _RAYS.grid(intr)
         origin = camera.pose.center.astype(np.float32)
         R = camera.pose.R
-        z_axis = R[2].astype(np.float32)  # camera z in world: depth = t * (d . z_axis)
         t_setup = time.perf_counter()
 
         radiance = np.empty((H, W, 3), np.float32)
-        part = np.empty((H, W), np.int16)
-        depth = np.empty((H, W), np.float32)
+        radiance[:] = shade.background
+        part = np.full((H, W), -1, np.int16)
+        depth = np.full((H, W), _MISS, np.float32)
+        box = geom.normalized_box(camera, margin=2.0 / min(intr.fx, intr.fy))
         rows = max(1, st.tile_rays // W)
-        for v0 in range(0, H, rows):
+        for v0 in range(0, H, rows) if box is not None else ():
             v1 = min(H, v0 + rows)
             xy = grid[v0 + 1:v1 + 1, 1:W + 1].reshape(-1, 2)
-            dirs = _world_dirs(xy, R)
+            # only rays inside the scene's pinhole bounding box can hit anything
+            sel = np.flatnonzero((xy[:, 0] >= box[0]) & (xy[:, 0] <= box[1])
+                                 & (xy[:, 1] >= box[2]) & (xy[:, 1] <= box[3]))
+            if len(sel) == 0:
+                continue
+            dirs, inv = _world_dirs(xy[sel], R)
             col, pid, t = shade(origin, dirs)
-            radiance[v0:v1] = col.reshape(v1 - v0, W, 3)
-            part[v0:v1] = pid.reshape(v1 - v0, W)
-            depth[v0:v1] = (t * (dirs @ z_axis)).reshape(v1 - v0, W)
+            rr, cc = np.divmod(sel, W)
+            rr += v0
+            radiance[rr, cc] = col
+            part[rr, cc] = pid
+            depth[rr, cc] = t * inv
         t_primary = time.perf_counter()
 
         n_edge = 0
@@ -291,7 +328,7 @@ class Renderer:
                 ov = (cells[1][None, :] + jit[:, :, 1]) / S - 0.5
                 su = (ku[:, None] + ou).ravel()
                 sv = (kv[:, None] + ov).ravel()
-                dirs = _world_dirs(_sample_xy(grid, su, sv), R)
+                dirs, _ = _world_dirs(_sample_xy(grid, su, sv), R)
                 col, _, _ = shade(origin, dirs)
                 radiance[kv, ku] = col.reshape(n, S * S, 3).mean(axis=1)
         t_aa = time.perf_counter()
@@ -332,45 +369,69 @@ class _Shader:
         pid = np.full(n, -1, np.int16)
         t_out = np.full(n, _MISS, np.float32)
         r = self.geom.cast(origin, dirs)
-        hit = r["hit"]
-        if not hit.any():
+        idx = r["idx"]
+        if len(idx) == 0:
             return col, pid, t_out
         g = self.geom
         t, prim, uv = r["t"], r["prim"], r["uv"]
-        d = dirs[hit]
-        t_out[hit] = t
-        pos = origin[None, :] + t[:, None] * d
+        d = dirs[idx]
+        t_out[idx] = t
+        pos = d * t[:, None]
+        pos += origin[None, :]
         tri = g.triangles[prim]
         w0 = (1.0 - uv[:, 0] - uv[:, 1])[:, None]
         w1, w2 = uv[:, 0:1], uv[:, 1:2]
+        vn = g.vertex_normals
+        nrm = vn[tri[:, 0]] * w0
+        nrm += vn[tri[:, 1]] * w1
+        nrm += vn[tri[:, 2]] * w2
+        nrm *= (np.float32(1.0) / np.sqrt(np.maximum((nrm * nrm).sum(axis=1), np.float32(1e-20))))[:, None]
         fn = g.face_normals[prim]
-        nrm = (g.vertex_normals[tri[:, 0]] * w0 + g.vertex_normals[tri[:, 1]] * w1
-               + g.vertex_normals[tri[:, 2]] * w2)
-        nrm = _unit(nrm)
-        crease = np.einsum("ij,ij->i", nrm, fn) < 0.7  # sharp edge: keep the facet normal
+        crease = (nrm * fn).sum(axis=1) < 0.7  # sharp edge: keep the facet normal
         nrm[crease] = fn[crease]
         tpart = g.tri_part[prim]
-        facing = np.einsum("ij,ij->i", nrm, d) > 0
-        flip = facing & g.two_sided[tpart]
-        nrm[flip] = -nrm[flip]
-        rest = (g.rest[tri[:, 0]] * w0 + g.rest[tri[:, 1]] * w1 + g.rest[tri[:, 2]] * w2)
+        flip = ((nrm * d).sum(axis=1) > 0) & g.two_sided[tpart]  # back face of a two-sided part
+        nrm[flip] *= np.float32(-1.0)
+        rv = g.rest
+        rest = rv[tri[:, 0]] * w0
+        rest += rv[tri[:, 1]] * w1
+        rest += rv[tri[:, 2]] * w2
         albedo = np.empty((len(t), 3), np.float32)
-        for pi in np.unique(tpart):
-            m = tpart == pi
-            a = np.asarray(g.parts[pi].albedo(rest[m], g.tri_local[prim[m]]), dtype=np.float32)
-            if a.shape != (int(m.sum()), 3):
+        order = np.argsort(tpart, kind="stable")
+        bounds = np.flatnonzero(np.diff(tpart[order])) + 1
+        for sel in np.split(order, bounds):
+            pi = int(tpart[sel[0]])
+            a = np.asarray(g.parts[pi].albedo(rest[sel], g.tri_local[prim[sel]]), dtype=np.float32)
+            if a.shape != (len(sel), 3):
                 raise RenderError(f"part {g.parts[pi].name!r}: albedo returned shape {a.shape}, "
-                                  f"expected ({int(m.sum())}, 3)")
-            albedo[m] = a
-        irr = np.full(len(t), self.ambient, np.float32)
-        for lp, lw in zip(self.light_pts, self.light_w):
-            L = lp[None, :] - pos
-            r2 = np.einsum("ij,ij->i", L, L)
-            cos = np.einsum("ij,ij->i", L, nrm) / np.sqrt(r2)
-            irr += lw * np.maximum(cos, 0.0) / r2
-        col[hit] = np.clip(albedo, 0.0, 1.0) * irr[:, None]
-        pid[hit] = tpart
+                                  f"expected ({len(sel)}, 3)")
+            albedo[sel] = a
+        np.clip(albedo, 0.0, 1.0, out=albedo)
+        albedo *= self._irradiance(pos, nrm)[:, None]
+        col[idx] = albedo
+        pid[idx] = tpart
         return col, pid, t_out
+
+    def _irradiance(self, pos: np.ndarray, nrm: np.ndarray) -> np.ndarray:
+        """Ambient + sum over light samples of w * max(0, n.L) / |L|^3 (L unnormalised),
+        in column form (several times faster in numpy than row-wise einsums)."""
+        px, py, pz = (np.ascontiguousarray(pos[:, k]) for k in range(3))
+        nx, ny, nz = (np.ascontiguousarray(nrm[:, k]) for k in range(3))
+        irr = np.full(len(pos), self.ambient, np.float32)
+        for (lx, ly, lz), w in zip(self.light_pts, self.light_w):
+            dx, dy, dz = lx - px, ly - py, lz - pz
+            r2 = dx * dx
+            r2 += dy * dy
+            r2 += dz * dz
+            c = dx * nx
+            c += dy * ny
+            c += dz * nz
+            np.maximum(c, 0.0, out=c)
+            r2 *= np.sqrt(r2)
+            c /= r2
+            c *= w
+            irr += c
+        return irr
 
 
 def _edge_mask(part: np.ndarray, depth: np.ndarray, radiance: np.ndarray,

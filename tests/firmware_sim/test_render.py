@@ -178,3 +178,18 @@ def test_tiling_gives_the_same_image():
     w.renderer.settings.tile_rays = 1000  # 6 rows per tile, 111 edge pixels per batch
     tiled = w.render_result(cam).radiance
     assert np.array_equal(whole, tiled)
+
+
+def test_cached_rays_invert_the_projection():
+    """The per-pixel ray cache (coarse exact undistortion + refinement) reprojects onto the
+    pixel centres it stands for, through a strong lens with tangential terms."""
+    from firmware_sim.render import _RayCache
+
+    intr = Intrinsics(203, 157, 150.0, 152.0, 97.3, 81.1, (-0.32, 0.11, 0.002, -0.001, 0.01))
+    grid = _RayCache().grid(intr)
+    assert grid.shape == (159, 205, 2)
+    uu, vv = np.meshgrid(np.arange(-1.0, 204.0), np.arange(-1.0, 158.0))
+    xy = grid.reshape(-1, 2).astype(np.float64)
+    uv = intr.project_camera_points(np.concatenate([xy, np.ones((len(xy), 1))], axis=1))
+    err = np.abs(uv - np.stack([uu.ravel(), vv.ravel()], axis=1))
+    assert err.max() < 2e-3
