@@ -10,7 +10,7 @@ import textwrap
 
 import cv2
 
-from station.scan.folder import ScanFolder, find_interrupted
+from station.scan.folder import find_interrupted
 from station.scan.manifest import sha256_file
 from station.scan.resume import begin_resume, cleanup_staging, close_incomplete, recover, survey
 
