@@ -20,7 +20,7 @@ import math
 import numpy as np
 
 from firmware_sim.render import RenderResult, sensor_image
-from firmware_sim.world.scene import StationWorld
+from firmware_sim.world.scene import PLATTER_RADIUS_MM, StationWorld
 from station.camera_model import CameraModel, Intrinsics, Pose
 from station.clock import Clock
 from station.hardware.protocols import (CameraError, CameraLost, CameraSettings, CameraTimeout,
@@ -160,8 +160,13 @@ class SimCamera:
         times = [t0 + (k + 0.5) / n * exposure_s for k in range(n)]
         states = [self.world.state_at(t) for t in times]
         a0, s0 = states[0]
-        still = all(abs(a - a0) < 1e-9 and np.allclose(s, s0, atol=1e-6) for a, s in states[1:])
         cam = self.camera_model
+        # "still" = nothing moves by more than ~0.05 px across the exposure (a decaying
+        # sway would otherwise cost three renders per frame for half a minute)
+        tol_mm = 0.05 * float(np.linalg.norm(cam.pose.center)) / min(cam.intrinsics.fx, cam.intrinsics.fy)
+        reach = PLATTER_RADIUS_MM
+        still = all(abs(np.deg2rad(a - a0)) * reach < tol_mm and np.allclose(s, s0, rtol=0.0, atol=tol_mm)
+                    for a, s in states[1:])
         if still:
             res = self.world.render_result(cam, times[n // 2])
             return res.radiance, res, 1

@@ -25,6 +25,7 @@ weak, and the segmentation downstream keys on the black background, not on shadi
 
 from __future__ import annotations
 
+import threading
 import time
 from collections import OrderedDict
 from dataclasses import dataclass, field
@@ -179,14 +180,23 @@ class _RayCache:
     def __init__(self, size: int = 4, coarse_step: int = 8) -> None:
         self._cache: OrderedDict[tuple, np.ndarray] = OrderedDict()
         self._size = size
+        self._lock = threading.Lock()
         self.coarse_step = coarse_step
 
     def grid(self, intr: Intrinsics) -> np.ndarray:
         key = (intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy, tuple(intr.dist))
-        g = self._cache.get(key)
-        if g is not None:
-            self._cache.move_to_end(key)
+        with self._lock:  # cameras may render from their own threads
+            g = self._cache.get(key)
+            if g is not None:
+                self._cache.move_to_end(key)
+                return g
+            g = self._build(intr)
+            self._cache[key] = g
+            while len(self._cache) > self._size:
+                self._cache.popitem(last=False)
             return g
+
+    def _build(self, intr: Intrinsics) -> np.ndarray:
         W, H = intr.width, intr.height
         g = np.empty((H + 2, W + 2, 2), np.float32)
         # exact undistortion on a coarse lattice, bilinear in between, then two Newton
@@ -210,9 +220,6 @@ class _RayCache:
             x, y = _newton_undistort(intr, xy[..., 0], xy[..., 1], xd, yd)
             g[v0 + 1:v0 + 1 + len(vs), :, 0] = x
             g[v0 + 1:v0 + 1 + len(vs), :, 1] = y
-        self._cache[key] = g
-        while len(self._cache) > self._size:
-            self._cache.popitem(last=False)
         return g
 
 
