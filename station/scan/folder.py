@@ -193,8 +193,12 @@ class ScanFolder:
             raise ScanFolderError(f"{f}: format {doc['format']!r} is not supported (expected {FORMAT})")
         if doc["status"] not in STATUSES:
             raise ScanFolderError(f"{f}: status {doc['status']!r} is not one of {', '.join(STATUSES)}")
-        if not isinstance(doc["cameras"], list) or not isinstance(doc["views"], int):
-            raise ScanFolderError(f"{f}: 'cameras' must be a list and 'views' an integer")
+        if not (isinstance(doc["cameras"], list) and all(isinstance(c, str) for c in doc["cameras"])):
+            raise ScanFolderError(f"{f}: 'cameras' must be a list of camera names, got {doc['cameras']!r}")
+        for key, types in (("views", int), ("started_at", (int, float)), ("scan_id", str), ("plant_id", str),
+                           ("step_deg", (int, float))):
+            if not isinstance(doc[key], types) or isinstance(doc[key], bool):
+                raise ScanFolderError(f"{f}: '{key}' has the wrong type ({type(doc[key]).__name__})")
         return doc
 
     def set_status(self, status: Status, **fields) -> None:

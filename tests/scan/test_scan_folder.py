@@ -152,6 +152,11 @@ def test_open_names_the_bad_file(tmp_path, make_scan):
     (f.path / "scan.json").write_text('{"format": 1}')
     with pytest.raises(ScanFolderError, match="missing field"):
         ScanFolder.open(f.path)
+    (f.path / "scan.json").write_text(json.dumps({
+        "format": 1, "scan_id": "x", "plant_id": "x", "status": "scanning", "profile": "p", "station": "s",
+        "calibration": {}, "started_at": "yesterday", "views": 2, "cameras": ["front"], "step_deg": 5.0}))
+    with pytest.raises(ScanFolderError, match="'started_at' has the wrong type"):
+        ScanFolder.open(f.path)
     (f.path / "scan.json").write_text("[1, 2]")
     with pytest.raises(ScanFolderError, match="JSON object"):
         ScanFolder.open(f.path)
