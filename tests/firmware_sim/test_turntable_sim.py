@@ -27,9 +27,9 @@ U = R.unit_kwargs(1)
 def client(sim_turntable):
     ep = parse_serial_url(sim_turntable.url)
     if ep.kind == "socket":
-        c = ModbusTcpClient(ep.host, port=ep.port, framer=FramerType.RTU, timeout=0.3, retries=0)
+        c = ModbusTcpClient(ep.host, port=ep.port, framer=FramerType.RTU, timeout=1.0, retries=0)
     else:
-        c = ModbusSerialClient(sim_turntable.url, framer=FramerType.RTU, timeout=0.3, retries=0)
+        c = ModbusSerialClient(sim_turntable.url, framer=FramerType.RTU, timeout=1.0, retries=0)
     assert c.connect()
     yield c
     c.close()

@@ -20,7 +20,7 @@ from station.hardware.protocols import (HomingError, Lights, Turntable, Turntabl
 from station.hardware.serial_url import SerialUrlError
 from station.hardware.turntable import ModbusTurntable
 
-TIMEOUT_S = 0.15
+TIMEOUT_S = 0.3  # generous: a loaded 2-core CI box can stall a thread for 150 ms
 RETRIES = 2
 
 
@@ -196,19 +196,21 @@ def test_estop_jumps_the_bus_queue(sim_turntable, vclock):
     """A slow reply holds the bus; a status poll queues behind it; then e-stop:
     the e-stop must reach the controller before the queued poll."""
     sim = sim_turntable
-    tt = make_driver(sim.url, vclock, timeout_s=0.6)
+    tt = make_driver(sim.url, vclock, timeout_s=1.5)
     tt.status()
     sim.wire_log.clear()
-    sim.faults.arm(Fault.LATE_REPLY, times=1, value=0.25)
+    sim.faults.arm(Fault.LATE_REPLY, times=1, value=0.6)
     slow = threading.Thread(target=tt.status)
     queued = threading.Thread(target=tt.status)
     slow.start()
-    time.sleep(0.06)
+    deadline = time.monotonic() + 2.0
+    while not sim.wire_log and time.monotonic() < deadline:
+        time.sleep(0.005)  # the slow request has reached the controller: it holds the bus
     queued.start()
-    time.sleep(0.06)
+    time.sleep(0.05)
     tt.estop()
-    slow.join(2)
-    queued.join(2)
+    slow.join(3)
+    queued.join(3)
     tt.close()
     order = [(e.function, e.command) for e in sim.wire_log]
     assert order == [(4, None), (6, "ESTOP"), (4, None)], order
