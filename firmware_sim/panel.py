@@ -16,6 +16,7 @@ import logging
 import os
 import select
 import threading
+import time
 import tty
 
 from station.clock import Clock, RealClock
@@ -189,8 +190,8 @@ class SimulatedPanel:
                     data = b""  # no station has the slave open (EIO): nobody to hear
                     self._stop.wait(_POLL_S)
             now = self.clock.now()
-            with self._lock:
-                frames = self.reader.feed(data, now)
+            with self._lock:  # gaps inside a frame are wire time, hence monotonic
+                frames = self.reader.feed(data, time.monotonic())
             for frame in frames:
                 self._handle(frame)
             self._timers(now)

@@ -28,7 +28,7 @@ import logging
 import os
 import threading
 from dataclasses import replace
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator, TypeVar
 
 from genicam import genapi, gentl
 from harvesters.core import Harvester
@@ -40,6 +40,7 @@ from station.hardware.protocols import (
 )
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 _GENICAM_ERRORS = (gentl.GenericException, genapi.GenericException)
 _DRAIN_FETCH_S = 0.001
@@ -286,8 +287,8 @@ class GenICamCamera:
             try:
                 return self._apply(settings)
             except _DeviceGone as exc:
-                raise CameraLost(f"camera {self.name!r}: device lost while configuring"
-                                 f" ({exc.__cause__ or exc})") from exc
+                cause = exc.__cause__ or exc
+            return self._recover(cause, lambda: self._apply(settings))[0]
 
     def _apply(self, settings: CameraSettings) -> ConfigureReport:
         ia = self._live_acquirer()
@@ -393,35 +394,41 @@ class GenICamCamera:
                     return self._grab_once(timeout_s)
                 except _DeviceGone as exc:
                     cause = exc.__cause__ or exc
-            log.warning("camera %s: device lost (%s); reopening", self.name, cause)
-            for attempt in range(1, self.reopen_attempts + 1):
+            frame, attempt = self._recover(cause, lambda: self._reapply_and_grab(timeout_s))
+            frame.meta["reopened_after_attempts"] = attempt
+            return frame
+
+    def _reapply_and_grab(self, timeout_s: float) -> Frame:
+        self._apply(self._settings)
+        return self._grab_once(timeout_s)
+
+    def _recover(self, cause: BaseException, action: Callable[[], T]) -> tuple[T, int]:
+        """Recreate the acquirer (refreshing the device list from the second try on)
+        and run `action` on it; CameraLost after `reopen_attempts` failures."""
+        log.warning("camera %s: device lost (%s); reopening", self.name, cause)
+        for attempt in range(1, self.reopen_attempts + 1):
+            if attempt > 1:
+                self.clock.sleep(self.reopen_backoff_s * (attempt - 1))
+            try:
+                self._teardown()
                 if attempt > 1:
-                    self.clock.sleep(self.reopen_backoff_s * (attempt - 1))
-                try:
-                    self._teardown()
-                    if attempt > 1:
-                        self._producer.refresh()
-                    self._create()
-                    self._apply(self._settings)
-                    frame = self._grab_once(timeout_s)
-                except _DeviceGone as exc:
-                    cause = exc.__cause__ or exc
-                    continue
-                except CameraTimeout as exc:
-                    cause = exc
-                    continue
-                except CameraError as exc:
-                    cause = exc
-                    continue
-                self.reopen_count += 1
-                frame.meta["reopened_after_attempts"] = attempt
-                log.info("camera %s: reopened after %d attempt(s)", self.name, attempt)
-                return frame
-            self._teardown()
-            raise CameraLost(
-                f"camera {self.name!r} ({self.device_selector!r} on {self.cti_path}) is lost:"
-                f" {cause}; {self.reopen_attempts} reopen attempts failed -- check its cable"
-                " and power") from cause
+                    self._producer.refresh()
+                self._create()
+                result = action()
+            except _DeviceGone as exc:
+                cause = exc.__cause__ or exc
+                continue
+            except CameraError as exc:  # not found yet, timeout on the new acquirer ...
+                cause = exc
+                continue
+            self.reopen_count += 1
+            log.info("camera %s: reopened after %d attempt(s)", self.name, attempt)
+            return result, attempt
+        self._teardown()
+        raise CameraLost(
+            f"camera {self.name!r} ({self.device_selector!r} on {self.cti_path}) is lost:"
+            f" {cause}; {self.reopen_attempts} reopen attempts failed -- check its cable"
+            " and power") from cause
 
     def _require_open(self) -> None:
         if self._producer is None:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections import deque
 from typing import Callable
 
@@ -168,8 +169,8 @@ class SerialFrontPanel:
                 self._stop.wait(0.5)
                 continue
             now = self.clock.now()
-            with self._lock:
-                frames = self.reader.feed(data, now)
+            with self._lock:  # gaps inside a frame are wire time, hence monotonic
+                frames = self.reader.feed(data, time.monotonic())
             for frame in frames:
                 self._handle(frame, now)
             if now - self._last_hb >= self.heartbeat_s:

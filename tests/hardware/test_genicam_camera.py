@@ -154,6 +154,12 @@ def test_lost_device_is_reopened_and_settings_reapplied(keepalive):
         # the acquirer torn down from underneath (destroy) is recovered too
         cam.acquirer.destroy()
         assert cam.grab(3.0).image.shape == (200, 256, 3) and cam.reopen_count == 2
+        # lost while configuring: reopened, and the new settings land on the new acquirer
+        cam.acquirer.device.close()
+        report = cam.configure(CameraSettings(pixel_format="RGBa8", width=300, height=300))
+        assert report.applied == {"pixel_format": "RGBa8", "width": 300, "height": 300}
+        assert cam.reopen_count == 3
+        assert cam.grab(3.0).image.shape == (300, 300, 3)
     finally:
         cam.close()
 

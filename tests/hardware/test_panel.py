@@ -9,7 +9,7 @@ import pytest
 from firmware_sim.panel import SimulatedPanel
 from station.clock import RealClock, VirtualClock
 from station.hardware.panel import PanelLinkError, SerialFrontPanel
-from station.hardware.panel_protocol import Led
+from station.hardware.panel_protocol import Led, checksum
 from station.hardware.protocols import FrontPanel, KeyEvent
 
 
@@ -96,6 +96,19 @@ def test_garbage_is_counted_and_later_frames_still_work(link):
     assert stats["noise_bytes"] == len(b"\x00\xff\x13 line noise \r\n")
     assert stats["bad_checksum"] == 2 and stats["truncated"] == 1 and stats["overlong"] == 1
     assert panel.poll_keys() == []
+
+
+def test_a_frame_cut_off_by_silence_is_dropped(link):
+    sim, panel = link
+    wire = b"$KEY,200,up*%02X\n" % checksum(b"KEY,200,up")
+    sim.inject(wire[:6])
+    time.sleep(0.7)  # longer than the 0.5 s frame timeout
+    sim.inject(wire[6:])
+    wait_until(lambda: panel.stats["truncated"] == 1)
+    wait_until(lambda: panel.stats["noise_bytes"] == len(wire) - 6)
+    assert panel.poll_keys() == []
+    sim.inject(wire)
+    assert collect_keys(panel, 1) == ["up"]
 
 
 def test_repeated_key_frames_are_delivered_once(link):
