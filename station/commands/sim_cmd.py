@@ -8,6 +8,7 @@ entry of DEVICES: a name and a function that starts it and returns what it serve
 from __future__ import annotations
 
 import argparse
+import sys
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -74,9 +75,14 @@ def _run(args) -> int:
     clock = RealClock()
     served: list[Served] = []
     try:
-        for i, (_name, start) in enumerate(DEVICES):
+        for i, (name, start) in enumerate(DEVICES):
             port = args.socket + i if args.socket else 0
-            served.append(start(args, clock, port))
+            try:
+                served.append(start(args, clock, port))
+            except OSError as e:
+                where = f"port {port}" if args.socket is not None else "a pseudo-terminal"
+                print(f"station sim: cannot serve the {name} on {where}: {e}", file=sys.stderr)
+                return 1
         for s in served:
             print(f"{s.name}: {s.url}", flush=True)
         print("station file:", flush=True)
