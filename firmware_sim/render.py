@@ -74,7 +74,7 @@ class RenderSettings:
     depth_jump_rel: float = 0.03  # neighbouring depths differing by more -> edge
     colour_jump: float = 0.04  # neighbouring radiance differing by more -> edge
     tile_rays: int = 1 << 18  # rays cast per batch (bounds the shading temporaries)
-    seed: int = 0  # jitter pattern of the anti-aliasing samples
+    seed: int = 0  # jitter pattern of the anti-aliasing samples (hashed per pixel)
 
 
 @dataclass
@@ -226,6 +226,20 @@ class _RayCache:
 _RAYS = _RayCache()
 
 
+def _pixel_jitter(u: np.ndarray, v: np.ndarray, samples: int, seed: int) -> np.ndarray:
+    """(n, samples, 2) offsets in [0, 1) hashed from the pixel and sample index alone, so a
+    pixel's anti-aliasing never depends on which other pixels were supersampled."""
+    k = np.arange(samples * 2, dtype=np.uint64)[None, :]
+    h = (u.astype(np.uint64)[:, None] * np.uint64(0x9E3779B1) + v.astype(np.uint64)[:, None]
+         * np.uint64(0x85EBCA77) + k * np.uint64(0xC2B2AE3D) + np.uint64(seed & 0xFFFFFFFF) * np.uint64(0x27D4EB2F))
+    h ^= h >> np.uint64(15)
+    h *= np.uint64(0x2C1B3C6D)
+    h ^= h >> np.uint64(12)
+    h *= np.uint64(0x297A2D39)
+    h ^= h >> np.uint64(15)
+    return ((h & np.uint64(0xFFFFFF)).astype(np.float64) / float(1 << 24)).reshape(len(u), samples, 2)
+
+
 def _newton_undistort(intr: Intrinsics, x, y, xd, yd, steps: int = 2, h: float = 1e-7):
     """Refine normalised (x, y) so that distort(x, y) = (xd, yd): Newton with a
     finite-difference Jacobian (quadratic, where the plain fixed point crawls in the
@@ -324,13 +338,12 @@ class Renderer:
             edge = _edge_mask(part, depth, radiance, st)
             vs, us = np.nonzero(edge)
             n_edge = len(vs)
-            rng = np.random.default_rng(st.seed)
             per_batch = max(1, st.tile_rays // (S * S))
             cells = (np.arange(S * S) % S, np.arange(S * S) // S)
             for k0 in range(0, n_edge, per_batch):
                 ku, kv = us[k0:k0 + per_batch], vs[k0:k0 + per_batch]
                 n = len(ku)
-                jit = rng.random((n, S * S, 2))
+                jit = _pixel_jitter(ku, kv, S * S, st.seed)
                 ou = (cells[0][None, :] + jit[:, :, 0]) / S - 0.5
                 ov = (cells[1][None, :] + jit[:, :, 1]) / S - 0.5
                 su = (ku[:, None] + ou).ravel()

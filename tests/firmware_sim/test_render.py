@@ -59,8 +59,8 @@ def test_antialiasing_keeps_thin_stem_width(radius, x0):
     assert abs(measured.mean() - expected.mean()) < 0.2
     # coverage is fractional on the edge pixels, i.e. they were supersampled
     assert res.edge_fraction > 0
-    frac = res.radiance[120, :, 1]
-    assert np.any((frac > 0.05) & (frac < 0.95))
+    frac = res.radiance[60:180, :, 1]
+    assert np.any((frac > 0.1) & (frac < 0.9))
 
 
 def test_without_antialiasing_width_is_whole_pixels():

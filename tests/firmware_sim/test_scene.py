@@ -181,3 +181,34 @@ def test_bad_specs_are_errors():
         Chessboard().mesh_part(np.diag([2.0, 1.0, 1.0, 1.0]))
     with pytest.raises(ValueError, match="set_board"):
         StationWorld().board_corners_world()
+
+
+def test_the_real_seedling_sways_after_a_move_and_settles():
+    from firmware_sim.camera import SimCamera
+    from firmware_sim.world.population import draw_spec
+    from firmware_sim.world.seedling import build_seedling
+    from station.hardware.protocols import CameraSettings
+
+    clock = VirtualClock()
+    motion = MotionPlan()
+    w = StationWorld(seedling=build_seedling(draw_spec(0)), motion=motion, clock=clock)
+    native = demo_cameras(3840, 2748)["front"]
+    cam = SimCamera("front", w, native.intrinsics, native.pose, clock, noise_sigma=0.0)
+    cam.open()
+    cam.configure(CameraSettings(width=320, height=229))
+    end = motion.plan(clock.now(), 5.0, 60.0, 300.0).t_end
+    clock.sleep(end - clock.now() + 0.1)
+    swaying = cam.grab(1.0)
+    assert np.linalg.norm(swaying.meta["sway_mm"]) > 1.0 and swaying.meta["sub_instants"] == 3
+    clock.sleep(60.0)
+    settled = cam.grab(1.0)
+    assert settled.meta["sub_instants"] == 1
+    assert settled.meta["turntable_deg"] == pytest.approx(swaying.meta["turntable_deg"])
+    # same table angle: the bent crown differs, the block does not
+    lab = cam.sim_last_result.labels
+    crown = np.isin(lab, [LABEL_STEM, 2])  # stem, needles
+    diff = np.abs(swaying.image.astype(int) - settled.image.astype(int)).max(axis=-1) > 20
+    assert diff[crown].sum() > 20
+    still_parts = cv2.erode((lab == LABEL_BLOCK).astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    assert still_parts.sum() > 100
+    assert diff[still_parts].sum() == 0
