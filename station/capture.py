@@ -1,0 +1,121 @@
+"""One view: wait out the sway, then grab every camera and write the images losslessly.
+
+Why one object per scan: the cameras are configured once (the profile's exposure and
+gain, the station's resolution) and the settle camera is switched to a reduced
+resolution only while it watches the sway (cheap frames: a real camera would use
+binning or a region of interest; the simulator renders fewer rays), then back before
+the capture. Each view's metadata records what a later stage needs to trust the image:
+encoder angle, settle time and residual motion, warnings, exposure. `timings` keeps
+clock seconds per phase (settle, capture) and real seconds for writing, for
+`station bench scan`.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Callable
+
+from station.clock import Clock
+from station.config import Profile, StationConfig
+from station.hardware.protocols import Camera, CameraSettings, ConfigureReport
+from station.settle import MotionMeter, SettleResult, wait_fixed, wait_settled
+
+log = logging.getLogger("station.capture")
+
+
+class Capturer:
+    """Settle + capture for every view of one scan (cameras keyed by station name)."""
+
+    def __init__(self, cameras: dict[str, Camera], station: StationConfig, profile: Profile, clock: Clock,
+                 settle_camera: str | None = None, settle_scale: float = 0.5, grab_timeout_s: float = 3.0,
+                 settle_mode: str | None = None, fixed_delay_s: float | None = None) -> None:
+        missing = [c.name for c in station.cameras if c.name not in cameras]
+        if missing:
+            raise ValueError(f"station {station.name!r}: no device for camera(s) {', '.join(missing)}")
+        self.cameras = cameras
+        self.station = station
+        self.profile = profile
+        self.clock = clock
+        self.settle_camera = settle_camera or station.cameras[0].name
+        self.settle_scale = settle_scale
+        self.grab_timeout_s = grab_timeout_s
+        self.settle_mode = settle_mode or profile.settle.mode
+        self.fixed_delay_s = profile.settle.fixed_delay_s if fixed_delay_s is None else fixed_delay_s
+        self.meter = MotionMeter()
+        self.reports: dict[str, ConfigureReport] = {}
+        self.timings = {"settle": 0.0, "capture": 0.0, "write": 0.0}
+        self._low = False
+
+    def _full_settings(self, name: str) -> CameraSettings:
+        cc = self.station.camera(name)
+        cap = self.profile.capture
+        return CameraSettings(width=cc.width, height=cc.height, pixel_format=cc.pixel_format,
+                              exposure_us=cc.exposure_us or cap.exposure_us, gain_db=cap.gain_db, trigger=True)
+
+    def prepare(self) -> dict[str, ConfigureReport]:
+        """Configure every camera for capture; log what a device could not set."""
+        for name, cam in self.cameras.items():
+            rep = cam.configure(self._full_settings(name))
+            self.reports[name] = rep
+            for key, why in rep.unsupported.items():
+                log.info("camera %s: %s not set (%s)", name, key, why)
+        self._low = False
+        return self.reports
+
+    def _set_low(self, low: bool) -> None:
+        if low == self._low or self.settle_scale >= 1.0:
+            return
+        name = self.settle_camera
+        s = self._full_settings(name)
+        if low:
+            cc = self.station.camera(name)
+            s.width = max(16, int(round(cc.width * self.settle_scale)))
+            s.height = max(16, int(round(cc.height * self.settle_scale)))
+        self.cameras[name].configure(s)
+        self._low = low
+
+    def settle(self, should_abort: Callable[[], bool] | None = None) -> SettleResult:
+        """Wait out the sway per the profile (adaptive or fixed)."""
+        st = self.profile.settle
+        cam = self.cameras[self.settle_camera]
+        full_w = self.station.camera(self.settle_camera).width
+        t0 = self.clock.now()
+        self._set_low(True)
+        try:
+            if self.settle_mode == "fixed":
+                res = wait_fixed(self.clock, self.fixed_delay_s, cam, st.threshold_px, full_w,
+                                 st.frame_interval_s, self.grab_timeout_s, self.meter)
+            else:
+                res = wait_settled(cam, self.clock, st.threshold_px, st.consecutive_frames, st.frame_interval_s,
+                                   st.max_wait_s, full_w, self.grab_timeout_s, should_abort, self.meter)
+        finally:
+            self._set_low(False)
+        self.timings["settle"] += self.clock.now() - t0
+        return res
+
+    def capture(self, folder, view: int, angle_deg: float, encoder_deg: float, settle: SettleResult,
+                extra_meta: dict | None = None) -> list:
+        """Grab every camera once and write each image + its manifest line; returns the paths."""
+        self._set_low(False)
+        t0 = self.clock.now()
+        frames = {name: cam.grab(self.grab_timeout_s) for name, cam in self.cameras.items()}
+        self.timings["capture"] += self.clock.now() - t0
+        paths = []
+        w0 = time.perf_counter()
+        try:
+            for name, frame in frames.items():
+                s = self._full_settings(name)
+                rep = self.reports.get(name)
+                meta = {"encoder_deg": round(float(encoder_deg), 4), "frame_time": frame.timestamp,
+                        "exposure_us": s.exposure_us if rep is None or "exposure_us" not in rep.unsupported else None,
+                        "gain_db": s.gain_db, **settle.meta(), **(extra_meta or {})}
+                meta.update({k: v for k, v in frame.meta.items() if k not in meta and _jsonable(v)})
+                paths.append(folder.write_view(name, view, angle_deg, frame.image, meta))
+        finally:
+            self.timings["write"] += time.perf_counter() - w0
+        return paths
+
+
+def _jsonable(v) -> bool:
+    return isinstance(v, (str, int, float, bool)) or v is None

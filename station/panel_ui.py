@@ -1,0 +1,160 @@
+"""The operator's screens on the front panel (keypad + character LCD).
+
+The UI turns keys into commands for the daemon (`Command("start", "00123")`) and the
+daemon's state into screens; it decides nothing itself, so every command still goes
+through the state machine, and a refused one comes back as a one-line message. E-stop
+and stop are recognised on every screen. The key flow is documented in
+docs/front-panel-operation.md.
+"""
+
+from __future__ import annotations
+
+import textwrap
+from dataclasses import dataclass
+
+from station.hardware.protocols import FrontPanel, KeyEvent
+
+MAX_ID_LEN = 16
+
+
+@dataclass(frozen=True)
+class Command:
+    name: str  # "start", "stop", "estop", "ack", "resume", "close"
+    arg: str | None = None
+
+
+class PanelUI:
+    """Screens: idle (plant-ID entry), scanning (progress), result, fault, estop, resume offer."""
+
+    def __init__(self, panel: FrontPanel | None, width: int = 20, lines: int = 4) -> None:
+        self.panel = panel
+        self.width = width
+        self.lines = lines
+        self.screen = "boot"
+        self.plant_id = ""
+        self.note = ""  # one-line message (a refused command, a hint)
+        self._shown: list[str] | None = None
+        self._led: str | None = None
+        self._ctx: dict = {}
+
+    # --- keys -> commands -------------------------------------------------------------
+    def handle(self, keys: list[KeyEvent]) -> list[Command]:
+        out: list[Command] = []
+        for ev in keys:
+            cmd = self._key(ev.key)
+            if cmd is not None:
+                out.append(cmd)
+        if keys:
+            self._redraw()
+        return out
+
+    def _key(self, key: str) -> Command | None:
+        if key == "estop":
+            return Command("estop")
+        if key == "stop":
+            return Command("stop")
+        s = self.screen
+        if s in ("fault", "estop"):
+            return Command("ack") if key == "ok" else None
+        if s == "resume":
+            if key == "ok":
+                return Command("resume", self._ctx.get("scan"))
+            if key == "back":
+                return Command("close", self._ctx.get("scan"))
+            return None
+        if s == "result":
+            self.show_idle()
+            if not key.isdigit():
+                return None
+            s = "idle"
+        if s == "idle":
+            if key.isdigit():
+                if len(self.plant_id) < MAX_ID_LEN:
+                    self.plant_id += key
+                self.note = ""
+            elif key == "back":
+                self.plant_id = self.plant_id[:-1]
+            elif key in ("start", "ok"):
+                if not self.plant_id:
+                    self.note = "enter plant ID first"
+                    return None
+                return Command("start", self.plant_id)
+        return None
+
+    # --- screens ----------------------------------------------------------------------
+    def show_idle(self, note: str = "") -> None:
+        self.screen, self._ctx = "idle", {}
+        self.note = note
+        self._redraw()
+
+    def show_booting(self, text: str) -> None:
+        self.screen, self._ctx = "boot", {"text": text}
+        self._redraw()
+
+    def show_scanning(self, plant_id: str, view: int, views: int, phase: str, detail: str = "") -> None:
+        self.screen = "scanning"
+        self._ctx = {"plant": plant_id, "view": view, "views": views, "phase": phase, "detail": detail}
+        self._redraw()
+
+    def show_result(self, title: str, detail: str, detail2: str = "") -> None:
+        self.screen, self._ctx = "result", {"title": title, "detail": detail, "detail2": detail2}
+        self.plant_id = ""
+        self.note = ""
+        self._redraw()
+
+    def show_fault(self, message: str, estop: bool = False) -> None:
+        self.screen = "estop" if estop else "fault"
+        self._ctx = {"message": message}
+        self._redraw()
+
+    def show_resume(self, scan_name: str, plant_id: str, next_view: int, views: int) -> None:
+        self.screen = "resume"
+        self._ctx = {"scan": scan_name, "plant": plant_id, "view": next_view, "views": views}
+        self._redraw()
+
+    def flash(self, note: str) -> None:
+        """A one-line message under the current screen (e.g. a refused command)."""
+        self.note = note
+        self._redraw()
+
+    def render(self) -> list[str]:
+        c, w = self._ctx, self.width
+        s = self.screen
+        if s == "boot":
+            body = ["station", c.get("text", "")]
+            led = "amber"
+        elif s == "idle":
+            body = ["Ready", f"Plant ID: {self.plant_id}_", "START=scan BACK=del"]
+            led = "green"
+        elif s == "scanning":
+            body = [f"Scan {c['plant']}", f"view {c['view']}/{c['views']}",
+                    f"{c['phase']} {c['detail']}".strip(), "STOP=stop"]
+            led = "amber"
+        elif s == "result":
+            body = [c["title"], c["detail"], c["detail2"], "OK=next"]
+            led = "green"
+        elif s in ("fault", "estop"):
+            head = "E-STOP" if s == "estop" else "FAULT"
+            msg = textwrap.wrap(c["message"], w)[: max(self.lines - 2, 1)]
+            body = [head, *msg, "OK=acknowledge"]
+            led = "blink-red" if s == "estop" else "red"
+        elif s == "resume":
+            body = ["Unfinished scan", f"{c['plant']} view {c['view']}/{c['views']}", "OK=resume", "BACK=close"]
+            led = "amber"
+        else:
+            body, led = [s], "off"
+        if self.note:
+            body = body[: self.lines - 1] + [self.note]
+        self._led_state = led
+        return [line[:w] for line in body[: self.lines]]
+
+    def _redraw(self) -> None:
+        lines = self.render()
+        if self.panel is None:
+            return
+        if lines != self._shown:
+            self.panel.show(lines)
+            self._shown = lines
+        if self._led_state != self._led:
+            self.panel.set_led(self._led_state)
+            self._led = self._led_state
