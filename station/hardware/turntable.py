@@ -139,6 +139,7 @@ class ModbusTurntable:
             with contextlib.suppress(OSError):
                 self._client.close()
             self._client = None
+        self._identified = False  # whatever answers next may be a rebooted controller
 
     def _transact(self, what: str, register: str, fc: int, call: Callable,
                   urgent: bool = False, size: int = 0):

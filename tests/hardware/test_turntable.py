@@ -265,3 +265,25 @@ def test_bad_urls_and_absent_endpoints(vclock):
     tt = ModbusTurntable("/dev/does-not-exist", 1, timeout_s=0.1, retries=0, clock=vclock)
     with pytest.raises(TurntableCommError, match="/dev/does-not-exist"):
         tt.status()
+
+
+def test_reconnects_to_a_restarted_controller(vclock):
+    from firmware_sim.turntable import SimTurntable
+
+    first = SimTurntable(vclock)
+    url = first.serve("socket")
+    port = int(url.rsplit(":", 1)[1])
+    tt = make_driver(url, vclock)
+    tt.home()
+    assert tt.status().homed
+    first.close()
+    second = SimTurntable(vclock)  # power-cycled: not homed, LAST_SEQ back to 0
+    second.serve("socket", port=port)
+    try:
+        assert not tt.status().homed
+        tt.home()
+        assert tt.move_by(5.0) == pytest.approx(5.0, abs=0.011)
+        assert [e.replay for e in second.wire_log if e.command == "MOVE_ABS"] == [False]
+    finally:
+        tt.close()
+        second.close()
