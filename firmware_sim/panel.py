@@ -61,6 +61,7 @@ class SimulatedPanel:
         self.url = os.ttyname(self._slave)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._closed = False
 
     # --- life cycle -----------------------------------------------------------------
 
@@ -80,6 +81,9 @@ class SimulatedPanel:
 
     def close(self) -> None:
         self.stop()
+        if self._closed:
+            return  # never close a file descriptor number twice: it may be reused
+        self._closed = True
         for fd in (self._master, self._slave):
             try:
                 os.close(fd)

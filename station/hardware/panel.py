@@ -37,7 +37,7 @@ class SerialFrontPanel:
 
     def __init__(self, url: str, clock: Clock, width: int = 20, lines: int = 4,
                  heartbeat_s: float = 1.0, link_timeout_s: float = 3.0,
-                 baudrate: int = 115200, poll_interval_s: float = 0.005,
+                 baudrate: int = 115200, poll_interval_s: float = 0.005, reopen_s: float = 0.5,
                  on_key: Callable[[KeyEvent], None] | None = None) -> None:
         if not 1 <= width <= MAX_TEXT or not 1 <= lines <= MAX_LINES:
             raise ValueError(f"panel LCD {lines}x{width} is outside 1..{MAX_LINES} x 1..{MAX_TEXT}")
@@ -49,10 +49,12 @@ class SerialFrontPanel:
         self.link_timeout_s = link_timeout_s
         self.baudrate = baudrate
         self.poll_interval_s = poll_interval_s
+        self.reopen_s = reopen_s
         self.on_key = on_key
         self.hello: Hello | None = None  # what the panel said about itself
         self.reader = FrameReader()
-        self._counts = {"keys": 0, "duplicate_keys": 0, "tx_frames": 0, "read_errors": 0}
+        self._counts = {"keys": 0, "duplicate_keys": 0, "tx_frames": 0, "read_errors": 0,
+                        "reconnects": 0}
         self._port: serial.SerialBase | None = None
         self._lock = threading.Lock()  # port writes, shared state
         self._display_lock = threading.RLock()  # show/set_led vs. redraw on HELLO
@@ -65,23 +67,30 @@ class SerialFrontPanel:
         self._started_at = clock.now()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._opened = False
+        self._link_error = ""  # why the port is down while it is being reopened
 
     # --- life cycle -----------------------------------------------------------------
 
     def open(self) -> None:
-        if self._port is not None:
+        if self._opened:
             return
-        try:
-            self._port = serial.serial_for_url(self.url, baudrate=self.baudrate, timeout=0,
-                                               write_timeout=1.0)
-        except (serial.SerialException, ValueError, OSError) as exc:
-            raise PanelLinkError(f"front panel: cannot open {self.url}: {exc}") from exc
+        self._port = self._open_port()
+        self._opened = True
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="panel-reader", daemon=True)
         self._thread.start()
         self._send(Query())
 
+    def _open_port(self) -> serial.SerialBase:
+        try:
+            return serial.serial_for_url(self.url, baudrate=self.baudrate, timeout=0,
+                                         write_timeout=1.0)
+        except (serial.SerialException, ValueError, OSError) as exc:
+            raise PanelLinkError(f"front panel: cannot open {self.url}: {exc}") from exc
+
     def close(self) -> None:
+        self._opened = False
         self._stop.set()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
@@ -151,6 +160,9 @@ class SerialFrontPanel:
         wire = encode(frame)
         with self._lock:
             if self._port is None:
+                if self._opened:
+                    raise PanelLinkError(f"front panel link on {self.url} is down"
+                                         f" ({self._link_error}); reconnecting")
                 raise PanelLinkError(f"front panel on {self.url} is not open (call open())")
             try:
                 self._port.write(wire)
@@ -160,13 +172,15 @@ class SerialFrontPanel:
 
     def _run(self) -> None:
         while not self._stop.is_set():
+            port = self._port
+            if port is None:  # the link went down (USB adapter unplugged ...)
+                if not self._stop.wait(self.reopen_s):
+                    self._try_reopen()
+                continue
             try:
-                data = self._port.read(256) if self._port is not None else b""
+                data = port.read(256)
             except (serial.SerialException, OSError) as exc:
-                with self._lock:
-                    self._counts["read_errors"] += 1
-                log.warning("front panel: read from %s failed: %s", self.url, exc)
-                self._stop.wait(0.5)
+                self._drop_port(exc)
                 continue
             now = self.clock.now()
             with self._lock:  # gaps inside a frame are wire time, hence monotonic
@@ -178,6 +192,31 @@ class SerialFrontPanel:
                 self._send_quietly(Heartbeat(int((now - self._started_at) * 1000) % 2**32))
             if not data:
                 self._stop.wait(self.poll_interval_s)
+
+    def _drop_port(self, exc: BaseException) -> None:
+        log.warning("front panel: read from %s failed (%s); reconnecting every %.1f s",
+                    self.url, exc, self.reopen_s)
+        with self._lock:
+            self._counts["read_errors"] += 1
+            port, self._port = self._port, None
+            self._link_error = str(exc) or type(exc).__name__
+        try:
+            if port is not None:
+                port.close()
+        except (serial.SerialException, OSError) as close_exc:
+            log.debug("front panel: closing the failed port: %s", close_exc)
+
+    def _try_reopen(self) -> None:
+        try:
+            port = self._open_port()
+        except PanelLinkError as exc:
+            self._link_error = str(exc)
+            return
+        with self._lock:
+            self._port = port
+            self._counts["reconnects"] += 1
+        log.info("front panel: %s reopened", self.url)
+        self._send_quietly(Query())  # its HELLO makes the display be sent again
 
     def _send_quietly(self, frame: PanelFrame) -> None:
         try:

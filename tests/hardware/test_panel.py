@@ -185,3 +185,38 @@ def test_loop_url_echo_is_handled():
         panel.show(["echo"])
         wait_until(lambda: panel.stats["ok"] >= 4)
         assert panel.poll_keys() == [] and panel.reader.rejected == 0
+
+
+def test_unplugged_panel_is_reconnected_and_redrawn(tmp_path):
+    """The station opens a stable name (like /dev/serial/by-id/...); the adapter is
+    unplugged, then a panel comes back under the same name."""
+    clock = RealClock()
+    first = SimulatedPanel(clock).start()
+    by_id = tmp_path / "usb-panel"
+    by_id.symlink_to(first.url)
+    panel = SerialFrontPanel(str(by_id), clock, reopen_s=0.05)
+    second = None
+    try:
+        panel.open()
+        wait_until(lambda: panel.hello is not None)
+        panel.show(["Ready", "P00123"])
+        panel.set_led("green")
+        wait_until(lambda: first.led == "green")
+        first.close()  # unplugged
+        wait_until(lambda: panel.stats["read_errors"] >= 1)
+        with pytest.raises(PanelLinkError, match="is down"):
+            panel.beep()
+        assert panel.poll_keys() == []
+        second = SimulatedPanel(clock).start()  # plugged back in
+        by_id.unlink()
+        by_id.symlink_to(second.url)
+        wait_until(lambda: panel.stats["reconnects"] == 1)
+        wait_until(lambda: second.lcd_lines()[:2] == ["Ready".ljust(20), "P00123".ljust(20)]
+                   and second.led == "green")
+        second.press("start")
+        assert collect_keys(panel, 1) == ["start"]
+    finally:
+        panel.close()
+        first.close()
+        if second is not None:
+            second.close()
