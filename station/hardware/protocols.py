@@ -84,6 +84,14 @@ class Turntable(Protocol):
     def estop(self) -> None:
         """Cut motion at once; the controller latches a fault until homed again."""
 
+    def clear_fault(self) -> None:
+        """Acknowledge a latched fault (the table must be homed again before moving)."""
+
+    def set_motion(self, speed_dps: float, accel_dps2: float) -> None:
+        """Speed and acceleration of the following moves (the profile's values)."""
+
+    def close(self) -> None: ...
+
 
 @runtime_checkable
 class Lights(Protocol):
