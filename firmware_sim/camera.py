@@ -138,6 +138,7 @@ class SimCamera:
             raise CameraTimeout(f"camera {self.name}: exposure {exposure_s:.3f} s exceeds the "
                                 f"grab timeout {timeout_s} s")
         t0 = self.clock.now()
+        self.sim_last_result = None  # let the previous frame's maps go before rendering
         radiance, result, instants = self._integrate(t0, exposure_s)
         gain = self.exposure_us / self.ref_exposure_us * 10.0 ** (self.gain_db / 20.0)
         rng = np.random.default_rng([self.seed, self._index]) if self.noise_sigma > 0 else None

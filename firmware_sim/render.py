@@ -1,21 +1,22 @@
 """CPU ray casting of the synthetic station: what a camera of the real station would see.
 
-Why ray casting (open3d's Embree `RaycastingScene`) and not a rasteriser: one ray per
-pixel goes through the exact OpenCV distortion model (rays come from
-`CameraModel.rays`, i.e. the inverse of `Intrinsics.project`), so the calibration and
-reconstruction code downstream meet precisely the lens model they estimate.
+Why ray casting (open3d's Embree `RaycastingScene`) and not a rasteriser: every ray goes
+through the exact inverse of the OpenCV distortion model of `station.camera_model`, so
+calibration and reconstruction downstream meet precisely the lens model they estimate.
 
 One frame:
-1. primary rays through pixel centres (per-pixel directions cached per camera and
-   resolution; they never change), cast in row tiles to bound memory;
+1. primary rays through pixel centres: per-pixel ray coordinates are cached per
+   intrinsics (they never change); only rays inside the scene's pinhole bounding box are
+   cast, in tiles, to bound time and memory;
 2. Lambert shading of every hit from the strip lights (each a few point samples,
    inverse-square falloff) plus a small ambient term, albedo from the part's procedural
    texture at the REST-frame hit point (barycentric interpolation with primitive_uvs),
    smooth normals from the posed vertices (face normals across sharp creases);
 3. adaptive anti-aliasing: pixels whose 4-neighbours differ (another part, a depth jump
-   or a colour jump: chessboard squares, pot labels) are re-rendered with S x S
-   jittered-stratified samples (deterministic jitter) and box-filtered, so thin stems
-   keep their sub-pixel width and board corners their sub-pixel position;
+   or a brightness jump: chessboard squares, pot labels) are re-rendered with S x S
+   jittered-stratified samples (jitter hashed from the pixel: deterministic and local)
+   and box-filtered, so thin stems keep their sub-pixel width and board corners their
+   sub-pixel position;
 4. `sensor_image` turns linear radiance into 8-bit RGB with gain and seeded Gaussian
    read noise (same seed, same bytes).
 
