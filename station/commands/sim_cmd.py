@@ -69,6 +69,11 @@ def register(sub) -> None:
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="stop after S seconds instead of waiting for Ctrl-C")
     p.set_defaults(func=_run)
+    what = p.add_subparsers(dest="sim_command", metavar="WHAT",
+                            help="without WHAT: serve the devices; or one of:")
+    from station.commands.sim_seedling import register_seedling
+
+    register_seedling(what)
 
 
 def _run(args) -> int:
