@@ -26,8 +26,9 @@ class Command:
 class PanelUI:
     """Screens: idle (plant-ID entry), scanning (progress), result, fault, estop, resume offer."""
 
-    def __init__(self, panel: FrontPanel | None, width: int = 20, lines: int = 4) -> None:
+    def __init__(self, panel: FrontPanel | None, width: int = 20, lines: int = 4, id_prefix: str = "P") -> None:
         self.panel = panel
+        self.id_prefix = id_prefix  # the keypad has digits only; labels read "P00123"
         self.width = width
         self.lines = lines
         self.screen = "boot"
@@ -78,7 +79,7 @@ class PanelUI:
                 if not self.plant_id:
                     self.note = "enter plant ID first"
                     return None
-                return Command("start", self.plant_id)
+                return Command("start", self.id_prefix + self.plant_id)
         return None
 
     # --- screens ----------------------------------------------------------------------
@@ -105,11 +106,13 @@ class PanelUI:
     def show_fault(self, message: str, estop: bool = False) -> None:
         self.screen = "estop" if estop else "fault"
         self._ctx = {"message": message}
+        self.note = ""
         self._redraw()
 
     def show_resume(self, scan_name: str, plant_id: str, next_view: int, views: int) -> None:
         self.screen = "resume"
         self._ctx = {"scan": scan_name, "plant": plant_id, "view": next_view, "views": views}
+        self.note = ""
         self._redraw()
 
     def flash(self, note: str) -> None:
@@ -124,7 +127,7 @@ class PanelUI:
             body = ["station", c.get("text", "")]
             led = "amber"
         elif s == "idle":
-            body = ["Ready", f"Plant ID: {self.plant_id}_", "START=scan BACK=del"]
+            body = ["Ready", f"Plant ID: {self.id_prefix}{self.plant_id}_", "START=scan BACK=del"]
             led = "green"
         elif s == "scanning":
             body = [f"Scan {c['plant']}", f"view {c['view']}/{c['views']}",

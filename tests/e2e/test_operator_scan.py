@@ -1,0 +1,134 @@
+"""End to end through the simulated devices; the operator acts only on the panel."""
+
+from __future__ import annotations
+
+import json
+
+from firmware_sim.faults import Fault
+from station.registry import Registry
+from station.queue import JobQueue
+from station.scan.folder import ScanFolder
+from station.scan.manifest import sha256_file
+
+from e2e_rig import slow_profile, wait_for
+
+
+def _scan_dirs(data_dir):
+    return sorted(p for p in (data_dir / "scans").iterdir() if not p.name.startswith("."))
+
+
+def _images_listed_and_intact(folder: ScanFolder) -> set[tuple[str, int]]:
+    seen = set()
+    for rec in folder.manifest():
+        f = folder.path / rec["image"]
+        assert f.is_file(), f"listed image missing: {rec['image']}"
+        assert sha256_file(f) == rec["sha256"], f"hash mismatch: {rec['image']}"
+        seen.add((rec["camera"], rec["view"]))
+    return seen
+
+
+def test_full_scan_with_plant_id(rig_factory):
+    rig = rig_factory(views=6)
+    rig.panel.type_digits("0042")
+    rig.wait_lcd("Plant ID: P0042_")
+    rig.panel.press("start")
+    lcd = rig.wait_lcd("Scan complete")
+    assert "P0042 6/6 views" in lcd and "queued job" in lcd
+    [scan] = _scan_dirs(rig.data_dir)
+    folder = ScanFolder.open(scan)
+    doc = folder.status()
+    assert doc["status"] == "complete" and doc["plant_id"] == "P0042" and doc["views"] == 6
+    assert doc["ended_at"] >= doc["started_at"]
+    assert _images_listed_and_intact(folder) == {(c, v) for c in ("front", "oblique") for v in range(6)}
+    for rec in folder.manifest():
+        assert abs(rec["encoder_deg"] - rec["angle_deg"]) < 0.06, rec
+        assert rec["angle_deg"] == rec["view"] * 5.0
+        assert rec["settle_time_s"] > 0 and rec["residual_motion_px"] < 0.3 or rec["settle_warning"]
+        assert rec["width"] == 320 and rec["height"] == 229
+    # handed over: registered and queued, never reconstructed here
+    assert [s["status"] for s in Registry(rig.data_dir).scans()] == ["complete"]
+    jobs = JobQueue(rig.data_dir).jobs()
+    assert len(jobs) == 1 and jobs[0]["status"] in ("queued", "ready", "pending")
+    assert not (scan / "stages").exists()
+    # lights safe after the scan
+    assert not any(rig.sim.turntable.lights)
+
+
+def test_stop_mid_scan(rig_factory):
+    rig = rig_factory(views=12)
+    rig.panel.type_digits("7")
+    rig.panel.press("start")
+    rig.wait_lcd("view 4/12")
+    rig.panel.press("stop")
+    lcd = rig.wait_lcd("Scan stopped")
+    assert "marked incomplete" in lcd
+    [scan] = _scan_dirs(rig.data_dir)
+    folder = ScanFolder.open(scan)
+    assert folder.status()["status"] == "incomplete"
+    got = _images_listed_and_intact(folder)
+    assert 3 <= len({v for _, v in got}) < 12
+    assert not rig.sim.turntable.motion.is_moving(rig.clock.now())
+    assert not any(rig.sim.turntable.lights)
+    assert rig.daemon.machine.state == "idle"
+
+
+def test_estop_mid_move_reaches_the_wire_before_the_next_poll(rig_factory):
+    rig = rig_factory(views=6, profile=slow_profile())
+    tt = rig.sim.turntable
+    rig.panel.type_digits("9")
+    rig.panel.press("start")
+    rig.wait_lcd("view 3/6")
+    wait_for(lambda: tt.motion.is_moving(rig.clock.now()), 60, "a move in progress")
+    rig.panel.press("estop")
+    lcd = rig.wait_lcd("E-STOP")
+    assert "OK=acknowledge" in lcd
+    seen_at = rig.daemon.stop_key_at
+    assert seen_at is not None
+    after = [e for e in list(tt.wire_log) if e.wall_s >= seen_at]
+    assert after and after[0].command == "ESTOP", [(e.function, e.command) for e in after[:5]]
+    assert not tt.motion.is_moving(rig.clock.now())
+    assert not any(tt.lights)
+    # acknowledged -> re-homed -> the unfinished scan is offered and resumed
+    rig.panel.press("ok")
+    rig.wait_lcd("Unfinished scan")
+    rig.panel.press("ok")
+    rig.wait_lcd("Scan complete")
+    [scan] = _scan_dirs(rig.data_dir)
+    folder = ScanFolder.open(scan)
+    assert folder.status()["status"] == "complete"
+    assert len(_images_listed_and_intact(folder)) == 12
+    events = [e["event"] for e in folder.events()]
+    assert "estop" in events and "resume" in events
+
+
+def test_fault_during_scan_shown_acknowledged_resumed(rig_factory):
+    rig = rig_factory(views=8)
+    tt = rig.sim.turntable
+    rig.panel.type_digits("55")
+    rig.panel.press("start")
+    rig.wait_lcd("view 3/8")
+    tt.faults.arm(Fault.STALL, times=1, value=2.0)
+    lcd = rig.wait_lcd("FAULT")
+    assert "stall" in lcd.lower() and "OK=acknowledge" in lcd
+    assert rig.panel.led == "red"
+    assert rig.daemon.machine.state == "fault"
+    # nothing but OK leaves the fault screen
+    rig.panel.press("start")
+    rig.panel.press("back")
+    wait_for(lambda: "FAULT" in rig.lcd(), 5, "still on the fault screen")
+    [scan] = _scan_dirs(rig.data_dir)
+    before = {r["image"]: r["sha256"] for r in ScanFolder(scan).manifest()}
+    rig.panel.press("ok")
+    rig.wait_lcd("Unfinished scan")
+    rig.panel.press("ok")
+    rig.wait_lcd("Scan complete")
+    folder = ScanFolder.open(scan)
+    assert folder.status()["status"] == "complete"
+    after = _images_listed_and_intact(folder)
+    assert after == {(c, v) for c in ("front", "oblique") for v in range(8)}
+    now = {r["image"]: r["sha256"] for r in folder.manifest()}
+    assert all(now[k] == v for k, v in before.items())  # nothing captured before was redone
+    ev = folder.events()
+    faults = [e for e in ev if e["event"] == "fault"]
+    assert faults and "stall" in faults[0]["message"].lower()
+    assert json.loads((scan / "scan.json").read_text())["resumes"] == 1
