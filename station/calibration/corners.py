@@ -15,6 +15,10 @@ import numpy as np
 from station.camera_model import Intrinsics
 
 
+SUBPIX_FRACTION = 0.3  # half window as a fraction of the square: wide = less noise
+SUBPIX_MAX_HALF = 11
+
+
 def inner_pattern(board_squares: tuple[int, int]) -> tuple[int, int]:
     """A board of sx x sy squares has (sx-1) x (sy-1) inner corners."""
     sx, sy = int(board_squares[0]), int(board_squares[1])
@@ -63,11 +67,36 @@ class Detection:
         return float(np.median(d))
 
 
-def _canonical(corners: np.ndarray, pattern: tuple[int, int]) -> np.ndarray:
-    """OpenCV may return the grid from either end; start at the end nearest the image's
-    top-left so that the same pose always gives the same order."""
-    d = corners[-1] - corners[0]
-    return corners[::-1].copy() if d[0] + d[1] < 0 else corners
+def _canonical(gray: np.ndarray, corners: np.ndarray, pattern: tuple[int, int]) -> np.ndarray:
+    """One order for one physical board, whichever way OpenCV walked the grid.
+
+    Handedness first (a board seen from the front has grid x cross grid y pointing into
+    the image). Then, on boards with an odd total of squares (5 x 4: no 180-degree
+    symmetry), corner 0 is the one whose outer diagonal square is black (square (0, 0),
+    as printed); on symmetric boards, the end nearest the image's top-left."""
+    nx, ny = pattern
+    c = corners.reshape(ny, nx, 2)
+    if ny > 1 and nx > 1:
+        ex, ey = c[0, 1] - c[0, 0], c[1, 0] - c[0, 0]
+        if ex[0] * ey[1] - ex[1] * ey[0] < 0:
+            c = c[:, ::-1]
+    flat = c.reshape(-1, 2)
+    if (nx + ny) % 2 == 1 and nx > 1 and ny > 1:
+        gi, gj = np.meshgrid(np.arange(nx), np.arange(ny))
+        H, _ = cv2.findHomography(np.stack([gi.ravel(), gj.ravel()], 1).astype(np.float64), flat)
+        if H is not None:
+            probe = np.array([[-0.5, -0.5], [0.5, -0.5], [nx - 0.5, ny - 0.5], [nx - 1.5, ny - 0.5]])
+            pts = cv2.perspectiveTransform(probe.reshape(-1, 1, 2), H).reshape(-1, 2)
+            h, w = gray.shape
+            xi = np.clip(np.rint(pts[:, 0]).astype(int), 0, w - 1)
+            yi = np.clip(np.rint(pts[:, 1]).astype(int), 0, h - 1)
+            v = cv2.GaussianBlur(gray, (3, 3), 0).astype(float)[yi, xi]
+            # start: (-.5,-.5) should be black and (.5,-.5) white; the far end the opposite
+            if (v[0] - v[1]) - (v[2] - v[3]) > 0:
+                c = c[::-1, ::-1]
+        return c.reshape(-1, 2).copy()
+    d = flat[-1] - flat[0]
+    return flat[::-1].copy() if d[0] + d[1] < 0 else flat.copy()
 
 
 def edge_width(gray: np.ndarray, corners: np.ndarray, half: int) -> float:
@@ -152,10 +181,10 @@ def detect_corners(image: np.ndarray, pattern: tuple[int, int], source: str = ""
 def _refine(gray: np.ndarray, c: np.ndarray, pattern: tuple[int, int], source: str) -> Detection:
     c = c.reshape(-1, 2).astype(np.float64)
     rough = Detection(c, tuple(pattern), (gray.shape[1], gray.shape[0]), 0.0, source)
-    half = int(np.clip(rough.square_px * 0.3, 2, 11))
+    half = int(np.clip(rough.square_px * SUBPIX_FRACTION, 2, SUBPIX_MAX_HALF))
     crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 40, 0.001)
     refined = cv2.cornerSubPix(gray, c.astype(np.float32).reshape(-1, 1, 2), (half, half), (-1, -1), crit)
-    refined = _canonical(refined.reshape(-1, 2).astype(np.float64), pattern)
+    refined = _canonical(gray, refined.reshape(-1, 2).astype(np.float64), pattern)
     return Detection(refined, tuple(pattern), rough.image_size, edge_width(gray, refined, half), source)
 
 
@@ -194,14 +223,14 @@ class CoverageTracker:
     min_tilt_deg: float = 15.0
     min_per_tilt: int = 2
     max_edge_width_px: float = 3.0
-    duplicate_px: float | None = None  # default: 2 % of the image diagonal
+    duplicate_px: float | None = None  # default: 1 % of the image diagonal
     accepted: list[Detection] = field(default_factory=list)
     tilts: list[tuple[float, float]] = field(default_factory=list)
     rejected: list[tuple[str, str]] = field(default_factory=list)  # (source, reason)
 
     def _dup_px(self) -> float:
         w, h = self.image_size
-        return self.duplicate_px if self.duplicate_px is not None else 0.02 * float(np.hypot(w, h))
+        return self.duplicate_px if self.duplicate_px is not None else 0.01 * float(np.hypot(w, h))
 
     def offer(self, det: Detection | None, source: str = "") -> Verdict:
         if det is None:

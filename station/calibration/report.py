@@ -1,0 +1,94 @@
+"""Pictures and a short text for each calibration, stored next to its JSON.
+
+A technician (or whoever reviews a suspicious scan later) should see at a glance what
+the routine saw: the detected corners over a frame, where the residuals are large, and
+the fitted axis or block drawn over a real view.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from station.camera_model import CameraModel, Intrinsics
+
+
+def _bgr(image: np.ndarray) -> np.ndarray:
+    img = np.asarray(image)
+    if img.ndim == 2:
+        return cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    return cv2.cvtColor(img[:, :, :3], cv2.COLOR_RGB2BGR)
+
+
+def _brighten(bgr: np.ndarray) -> np.ndarray:
+    hi = float(np.percentile(bgr, 99.5)) or 1.0
+    return np.clip(bgr.astype(np.float32) * (220.0 / hi), 0, 255).astype(np.uint8)
+
+
+def png(bgr: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", bgr)
+    if not ok:
+        raise ValueError("could not encode the report picture as PNG")
+    return buf.tobytes()
+
+
+def corners_picture(image: np.ndarray, corners: np.ndarray, pattern: tuple[int, int], title: str) -> bytes:
+    img = _brighten(_bgr(image))
+    cv2.drawChessboardCorners(img, tuple(pattern), corners.astype(np.float32).reshape(-1, 1, 2), True)
+    cv2.putText(img, title, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 255, 255), 1, cv2.LINE_AA)
+    return png(img)
+
+
+def residual_picture(size: tuple[int, int], corners: list[np.ndarray], residuals: list[np.ndarray],
+                     title: str, gain: float = 100.0) -> bytes:
+    """Every kept corner as a dot with its residual drawn `gain` times longer; colour =
+    magnitude (green < 0.2 px < yellow < 0.5 px < red)."""
+    w, h = size
+    s = min(1.0, 900.0 / max(w, h))
+    img = np.full((int(h * s) + 1, int(w * s) + 1, 3), 30, np.uint8)
+    for c, r in zip(corners, residuals):
+        for (u, v), (du, dv) in zip(c, r):
+            m = float(np.hypot(du, dv))
+            col = (0, 200, 0) if m < 0.2 else (0, 220, 220) if m < 0.5 else (0, 0, 255)
+            p0 = (int(u * s), int(v * s))
+            p1 = (int((u + gain * du) * s), int((v + gain * dv) * s))
+            cv2.line(img, p0, p1, col, 1, cv2.LINE_AA)
+            cv2.circle(img, p0, 1, (200, 200, 200), -1)
+    cv2.putText(img, title, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(img, f"residuals x{gain:g}", (8, 40), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (180, 180, 180), 1,
+                cv2.LINE_AA)
+    return png(img)
+
+
+def axis_picture(image: np.ndarray, model: CameraModel, centres_world: np.ndarray | None,
+                 title: str, height_mm: float = 250.0, radius_mm: float = 150.0) -> bytes:
+    """The fitted axis (plant y) and the platter rim circle drawn over a view."""
+    img = _brighten(_bgr(image))
+    axis = np.array([[0.0, y, 0.0] for y in np.linspace(0.0, height_mm, 40)])
+    ang = np.linspace(0, 2 * np.pi, 120)
+    rim = np.stack([radius_mm * np.cos(ang), np.zeros_like(ang), radius_mm * np.sin(ang)], 1)
+    for pts, col in ((rim, (255, 128, 0)), (axis, (0, 0, 255))):
+        uv = model.project(pts)
+        keep = np.all(np.isfinite(uv), axis=1)
+        cv2.polylines(img, [uv[keep].astype(np.int32).reshape(-1, 1, 2)], False, col, 2, cv2.LINE_AA)
+    if centres_world is not None and len(centres_world):
+        for u, v in model.project(centres_world):
+            cv2.circle(img, (int(u), int(v)), 4, (0, 255, 0), 1, cv2.LINE_AA)
+    cv2.putText(img, title, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 255, 255), 1, cv2.LINE_AA)
+    return png(img)
+
+
+def box_picture(image: np.ndarray, intr: Intrinsics, corners_cam: np.ndarray, title: str) -> bytes:
+    """The fitted block's 12 edges over a view (corners_cam: (8, 3) in the camera frame,
+    ordered as `scale.box_corners`)."""
+    img = _brighten(_bgr(image))
+    uv = intr.project_camera_points(corners_cam)
+    edges = [(0, 1), (1, 3), (3, 2), (2, 0), (4, 5), (5, 7), (7, 6), (6, 4), (0, 4), (1, 5), (2, 6), (3, 7)]
+    for a, b in edges:
+        cv2.line(img, tuple(int(x) for x in uv[a]), tuple(int(x) for x in uv[b]), (0, 0, 255), 1, cv2.LINE_AA)
+    cv2.putText(img, title, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 255, 255), 1, cv2.LINE_AA)
+    return png(img)
+
+
+def text_report(title: str, lines: list[str]) -> bytes:
+    return ("\n".join([title, "=" * len(title), *lines]) + "\n").encode("utf-8")

@@ -1,0 +1,331 @@
+"""The technician's routines end to end: capture, solve, check, report, store.
+
+Hardware comes in through the protocols (Camera, Turntable), so `--sim` and a real box
+run the same code. Nothing is stored unless the result passed every check; with
+simulator truth at hand the result also records the truth and each estimate's error.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from station.calibration import report
+from station.calibration.corners import CoverageTracker, find_board
+from station.calibration.errors import BoardNotFound, CalibrationRejected, NotEnoughPoses
+from station.calibration.guided import Technician, guided_capture
+from station.calibration.intrinsics import IntrinsicsLimits, solve_intrinsics
+from station.calibration.store import latest_calibration, save_calibration
+from station.calibration.turntable_axis import (AxisFit, AxisLimits, board_body_corners,
+                                                board_corners_object, fit_axis)
+from station.camera_model import CameraModel, Intrinsics, Pose
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class BoardGeometry:
+    """The printed board: squares from the station config, margin/thickness/stand measured."""
+
+    squares: tuple[int, int]
+    square_mm: float
+    margin_mm: float
+    thickness_mm: float = 2.0
+    stand_mm: float = 0.0  # height of the board's lowest edge above the platter
+
+    @classmethod
+    def from_config(cls, cal, margin_mm: float | None = None, thickness_mm: float = 2.0,
+                    stand_mm: float = 0.0) -> "BoardGeometry":
+        sq = float(cal.board_square_mm)
+        return cls((int(cal.board_squares[0]), int(cal.board_squares[1])), sq,
+                   0.5 * sq if margin_mm is None else float(margin_mm), thickness_mm, stand_mm)
+
+    @property
+    def pattern(self) -> tuple[int, int]:
+        return self.squares[0] - 1, self.squares[1] - 1
+
+    def object_points(self) -> np.ndarray:
+        return board_corners_object(self.squares, self.square_mm)
+
+    def body(self) -> np.ndarray:
+        """The board's box corners (board frame); its lowest point stands `stand_mm` above the platter."""
+        return board_body_corners(self.squares, self.square_mm, self.margin_mm, self.thickness_mm)
+
+    def to_dict(self) -> dict:
+        return {"squares": list(self.squares), "square_mm": self.square_mm, "margin_mm": self.margin_mm,
+                "thickness_mm": self.thickness_mm, "stand_mm": self.stand_mm}
+
+
+def intrinsics_error(est: Intrinsics, true: Intrinsics) -> dict:
+    return {"focal_rel": float(max(abs(est.fx / true.fx - 1), abs(est.fy / true.fy - 1))),
+            "principal_px": float(np.hypot(est.cx - true.cx, est.cy - true.cy)),
+            "k1_abs": float(abs(est.dist[0] - true.dist[0]))}
+
+
+# --- camera ---------------------------------------------------------------------------
+
+def calibrate_camera(camera, name: str, station, technician: Technician, data_dir, *,
+                     nominal: Intrinsics, board: BoardGeometry, max_frames: int = 120,
+                     show: Callable[[str], None] | None = None, panel=None,
+                     true_intrinsics: Intrinsics | None = None, now=None,
+                     min_images: int | None = None, expose: bool = True) -> dict:
+    """Guided capture + Zhang solve for one camera; stores a new version and returns its
+    summary (the `--out` figures). Raises a CalibrationError subclass, storing nothing."""
+    cal = station.calibration
+    cam_cfg = station.camera(name)
+    obj = board.object_points()
+    need = int(min_images if min_images is not None else cal.min_images)
+    tracker = CoverageTracker((nominal.width, nominal.height), obj, nominal, min_images=need)
+    first = False
+    if expose:
+        from station.calibration.guided import auto_expose
+
+        if not technician.next_pose("hold the board in the middle of the image"):
+            raise NotEnoughPoses(f"camera {name}: capture cancelled")
+        auto_expose(camera)
+        first = True
+    log_ = guided_capture(camera, technician, tracker, board.pattern, max_frames=max_frames,
+                          show=show, panel=panel, camera_name=name, first_pose_ready=first)
+    if not log_.kept:
+        why = "; ".join(sorted({r for _, r in tracker.rejected})) or "no frames"
+        raise BoardNotFound(
+            f"camera {name}: no usable board in {log_.frames} frames ({why}). Check that a "
+            f"{board.squares[0]} x {board.squares[1]}-square board (calibration.board_squares) is in view, "
+            f"lit and in focus")
+    if not tracker.sufficient():
+        raise NotEnoughPoses(f"camera {name}: capture stopped with coverage incomplete: "
+                             f"{'; '.join(tracker.missing())}. Run again and follow the hints")
+    limits = IntrinsicsLimits(focal_tolerance_rel=cam_cfg.focal_tolerance_rel, max_rms_px=cal.max_rms_px,
+                              min_images=min(need, len(log_.kept)))
+    res = solve_intrinsics(log_.kept, obj, nominal, limits, camera=name)
+    I = res.intrinsics
+    summary = {"rms_px": res.rms_px, "fx": I.fx, "fy": I.fy, "cx": I.cx, "cy": I.cy, "dist": list(I.dist),
+               "images": len(res.kept), "frames": log_.frames, "outliers": res.outliers,
+               "rejected": [f"{s}: {r}" for s, r in tracker.rejected]}
+    sections = {"intrinsics": I.to_dict(),
+                "camera_calibration": {**res.to_dict(), "board": board.to_dict(), "frames": log_.frames,
+                                       "rejected": summary["rejected"], "coverage": tracker.coverage(),
+                                       "nominal": nominal.to_dict()},
+                "turntable": None, "scale": None}  # new intrinsics invalidate the old axis
+    if true_intrinsics is not None:
+        err = intrinsics_error(I, true_intrinsics)
+        summary["error"] = err
+        sections["sim"] = {"true_intrinsics": true_intrinsics.to_dict(), "intrinsics_error": err}
+    files = {"residuals.png": report.residual_picture(
+        (I.width, I.height), [d.corners for d in res.kept], res.residuals,
+        f"{name}: RMS {res.rms_px:.3f} px, {len(res.kept)} images")}
+    if log_.first_image is not None:
+        files["corners.png"] = report.corners_picture(log_.first_image, res.kept[0].corners, board.pattern,
+                                                      f"{name}: {res.kept[0].source}")
+    lines = [f"camera {name}: {len(res.kept)} images kept of {log_.frames} frames",
+             f"fx {I.fx:.2f} fy {I.fy:.2f} cx {I.cx:.2f} cy {I.cy:.2f} px; dist {np.round(I.dist, 5).tolist()}",
+             f"RMS reprojection {res.rms_px:.3f} px (first solve {res.first_rms_px:.3f})",
+             *[f"  {k}: {v:.3f} px" for k, v in res.per_image_rms.items()],
+             f"outliers dropped: {res.outliers or 'none'}"]
+    if "error" in summary:
+        lines.append(f"sim error: {summary['error']}")
+    files["report.txt"] = report.text_report(f"Camera calibration: {name}", lines)
+    stored = save_calibration(data_dir, name, "camera", sections, station=station.name, now=now,
+                              extra_files=files)
+    summary["id"] = stored.id
+    summary["path"] = str(stored.path)
+    return summary
+
+
+# --- turntable --------------------------------------------------------------------------
+
+def _unwrap(enc: float, commanded: float) -> float:
+    return enc - 360.0 * round((enc - commanded) / 360.0)
+
+
+def capture_turntable_views(turntable, cameras: dict, pattern: tuple[int, int], angles: list[float],
+                            clock, settle_s: float = 0.5, grab_timeout_s: float = 2.0,
+                            home: bool = True) -> tuple[dict[str, list], dict[str, dict]]:
+    """Turn through `angles` (deg from encoder zero); at each, grab every camera and detect.
+    Returns ({camera: [(encoder deg, corners)]}, {camera: {encoder deg: image}})."""
+    if home:
+        turntable.home()
+    views = {n: [] for n in cameras}
+    images = {n: {} for n in cameras}
+    here = 0.0
+    for a in angles:
+        enc = turntable.move_by(a - here)
+        here = a
+        clock.sleep(settle_s)
+        enc = _unwrap(float(enc), a)
+        for n, cam in cameras.items():
+            fr = cam.grab(grab_timeout_s)
+            det, why = find_board(fr.image, pattern, source=f"{n}@{enc:.2f}")
+            if det is not None:
+                views[n].append((enc, det.corners))
+                images[n][enc] = fr.image
+            else:
+                log.info("camera %s at %.2f deg: %s", n, enc, why)
+    turntable.move_by(-here)  # back to zero for the next routine
+    return views, images
+
+
+def calibrate_turntable(turntable, cameras: dict, station, data_dir, *, board: BoardGeometry,
+                        angles: list[float], clock, intrinsics: dict[str, Intrinsics] | None = None,
+                        true_poses: dict[str, Pose] | None = None, now=None,
+                        limits: AxisLimits | None = None) -> dict:
+    """Axis + pose at encoder 0 for every camera; stores a new version per camera (all or
+    none) and returns {"cameras": {name: summary}}."""
+    intr = {}
+    for n in cameras:
+        if intrinsics and n in intrinsics:
+            intr[n] = intrinsics[n]
+            continue
+        latest = latest_calibration(data_dir, n)
+        if latest is None or latest.intrinsics is None:
+            raise NotEnoughPoses(f"camera {n}: no camera calibration in {data_dir}: run "
+                                 f"`station calibrate camera --camera {n}` first")
+        intr[n] = latest.intrinsics
+    tt = station.turntable
+    lim = limits or AxisLimits(axis_tolerance_mm=tt.axis_tolerance_mm,
+                               axis_position_mm=tuple(tt.axis_position_mm),
+                               max_rms_px=max(station.calibration.max_rms_px, 0.5))
+    from station.calibration.guided import auto_expose
+
+    turntable.home()
+    for cam in cameras.values():
+        auto_expose(cam)
+    views, images = capture_turntable_views(turntable, cameras, board.pattern, angles, clock, home=False)
+    obj = board.object_points()
+    body = board.body()
+    fits: dict[str, AxisFit] = {}
+    for n in cameras:
+        if not views[n]:
+            raise BoardNotFound(f"camera {n}: no board of {board.pattern[0]} x {board.pattern[1]} inner corners "
+                                f"at any of {len(angles)} table angles: stand the board on the platter facing "
+                                f"the cameras (calibration.board_squares must match it)")
+        nominal_pose = station.camera(n).nominal_pose()
+        fits[n] = fit_axis(n, intr[n], obj, views[n], body, nominal_pose, lim)
+        if board.stand_mm:
+            f = fits[n]
+            f.axis_point = f.axis_point - board.stand_mm * f.axis_dir
+            f.pose_at_zero = Pose(f.pose_at_zero.R, f.axis_point.copy())
+    out = {}
+    staged = []
+    for n, f in fits.items():
+        summ = {k: v for k, v in f.to_dict().items() if k not in ("pose_at_zero",)}
+        sections = {"turntable": {**f.to_dict(), "board": board.to_dict(), "intrinsics_used": intr[n].to_dict()}}
+        if true_poses is not None and n in true_poses:
+            err = axis_error(f, true_poses[n])
+            summ["error"] = err
+            sections["sim_turntable"] = {"true_pose_at_zero": true_poses[n].to_dict(), "error": err}
+        model = CameraModel(intr[n], f.pose_at_zero)
+        enc0 = sorted(images[n])[len(images[n]) // 2]
+        files = {"axis.png": report.axis_picture(images[n][enc0], _model_at(model, enc0), None,
+                                                 f"{n}: axis, table at {enc0:.1f} deg, RMS {f.rms_px:.2f} px"),
+                 "report.txt": report.text_report(f"Turntable calibration: {n}", [
+                     f"angles {np.round(f.angles_deg, 2).tolist()}",
+                     f"per-angle RMS px {np.round(f.per_angle_rms_px, 3).tolist()}",
+                     f"axis direction (camera) {np.round(f.axis_dir, 5).tolist()}",
+                     f"plant origin (camera, mm) {np.round(f.axis_point, 2).tolist()}",
+                     f"camera azimuth at encoder 0: {f.azimuth_deg:.2f} deg",
+                     f"board circle: radius {f.radius_mm:.1f} mm, radial rms {f.circle_rms_mm:.2f} mm, "
+                     f"plane rms {f.plane_rms_mm:.2f} mm",
+                     *([f"sim error: {summ['error']}"] if "error" in summ else [])])}
+        staged.append((n, sections, files))
+        out[n] = summ
+    for n, sections, files in staged:  # every camera passed: store them all
+        stored = save_calibration(data_dir, n, "turntable", sections, station=station.name, now=now,
+                                  extra_files=files)
+        out[n]["id"] = stored.id
+    return {"cameras": out}
+
+
+def _model_at(model: CameraModel, encoder_deg: float) -> CameraModel:
+    return CameraModel(model.intrinsics, model.pose.compose_turntable(encoder_deg))
+
+
+def axis_error(fit: AxisFit, true_pose: Pose) -> dict:
+    """Against the simulator: plant +y and origin seen from the true camera (the sim's
+    encoder zero is the platter's rest frame, i.e. the station frame)."""
+    a_true = true_pose.R @ np.array([0.0, 1.0, 0.0])
+    o_true = true_pose.t
+    ang = float(np.degrees(np.arccos(np.clip(np.dot(a_true, fit.axis_dir), -1.0, 1.0))))
+    d = o_true - fit.axis_point
+    perp = d - np.dot(d, fit.axis_dir) * fit.axis_dir
+    est_c = fit.pose_at_zero.center
+    true_c = true_pose.center
+    az_true = float(np.degrees(np.arctan2(true_c[0], true_c[2])))
+    return {"axis_angle_err_deg": ang, "axis_pos_err_mm": float(np.linalg.norm(perp)),
+            "platter_height_err_mm": float(abs(np.dot(d, fit.axis_dir))),
+            "camera_centre_err_mm": float(np.linalg.norm(est_c - true_c)),
+            "azimuth_err_deg": float((fit.azimuth_deg - az_true + 180.0) % 360.0 - 180.0)}
+
+
+def require_calibrated(data_dir, names) -> dict[str, CameraModel]:
+    """{camera: model at encoder 0} from the latest calibrations; raises if one is missing."""
+    out = {}
+    for n in names:
+        c = latest_calibration(data_dir, n)
+        if c is None or c.intrinsics is None or c.pose_at_zero is None:
+            raise CalibrationRejected(f"camera {n}: needs a camera and a turntable calibration first "
+                                      f"(`station calibrate camera`, `station calibrate turntable`)")
+        out[n] = CameraModel(c.intrinsics, c.pose_at_zero)
+    return out
+
+
+# --- scale ---------------------------------------------------------------------------------
+
+def turn_and_grab(turntable, cameras: dict, angles: list[float], clock, settle_s: float = 0.5,
+                  grab_timeout_s: float = 2.0) -> dict[str, dict[float, np.ndarray]]:
+    """{camera: {commanded angle: image}} over `angles` from encoder zero, back to zero after."""
+    out = {n: {} for n in cameras}
+    here = 0.0
+    for a in angles:
+        turntable.move_by(a - here)
+        here = a
+        clock.sleep(settle_s)
+        for n, cam in cameras.items():
+            out[n][float(a)] = cam.grab(grab_timeout_s).image
+    turntable.move_by(-here)
+    return out
+
+
+def check_scale(turntable, cameras: dict, station, data_dir, *, angles: list[float], clock,
+                place_block: Callable[[bool], None], true_size_mm=None, now=None,
+                max_scale_error: float = 0.02) -> dict:
+    """Measure the calibration block with the calibrated cameras: the views with the block,
+    then the same views of the empty platter (`place_block(False)` asks for it to be
+    removed). Stores a `scale` section for every camera and returns the figures."""
+    from station.calibration.guided import auto_expose
+    from station.calibration.scale import box_corners, measure_block
+
+    models = require_calibrated(data_dir, list(cameras))
+    turntable.home()
+    place_block(True)
+    for cam in cameras.values():
+        auto_expose(cam)
+    with_block = turn_and_grab(turntable, cameras, angles, clock)
+    place_block(False)
+    empty = turn_and_grab(turntable, cameras, angles, clock)
+    fig = measure_block(with_block, models, station.calibration_block, empty=empty,
+                        max_scale_error=max_scale_error)
+    if true_size_mm is not None:
+        t = np.asarray(true_size_mm, float)
+        fig["error"] = {"scale_rel": float(abs(fig["measured_mm"][1] / t[1] - 1.0)),
+                        "size_rel": (np.abs(np.asarray(fig["measured_mm"]) / t - 1.0)).tolist()}
+    corners = box_corners(fig["params"][0:2], fig["params"][2], fig["params"][3:6])
+    section = {k: v for k, v in fig.items() if k != "params"}
+    ids = {}
+    for n, m in models.items():
+        a0 = sorted(with_block[n])[0]
+        pc = m.pose.compose_turntable(a0).to_camera(corners)
+        files = {"block.png": report.box_picture(with_block[n][a0], m.intrinsics, pc,
+                                                 f"{n}: block {np.round(fig['measured_mm'], 2).tolist()} mm"),
+                 "report.txt": report.text_report("Scale check (calibration block)", [
+                     f"measured {np.round(fig['measured_mm'], 3).tolist()} mm, true {fig['true_mm']} mm",
+                     f"scale factor (true/measured height) {fig['scale']:.5f}, error {fig['scale_error_rel'] * 100:+.3f} %",
+                     f"outline fit RMS {fig['rms_px']:.3f} px over {len(fig['views'])} views"])}
+        stored = save_calibration(data_dir, n, "scale", {"scale": section}, station=station.name, now=now,
+                                  extra_files=files)
+        ids[n] = stored.id
+    fig["ids"] = ids
+    return fig
