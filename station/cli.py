@@ -19,6 +19,9 @@ COMMAND_MODULES = (
     "station.commands.process_cmd",
     "station.commands.status_cmd",
     "station.commands.bench_cmd",
+    "station.commands.calibrate_cmd",
+    "station.commands.scan_cmd",
+    "station.commands.run_cmd",
 )
 
 
