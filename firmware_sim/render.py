@@ -200,8 +200,8 @@ class _RayCache:
     def _build(self, intr: Intrinsics) -> np.ndarray:
         W, H = intr.width, intr.height
         g = np.empty((H + 2, W + 2, 2), np.float32)
-        # exact undistortion on a coarse lattice, bilinear in between, then two Newton
-        # steps per pixel (the lens map is smooth: the result matches `project` to ~1e-6 px)
+        # exact undistortion on a coarse lattice, bilinear in between, then one Newton
+        # step per pixel (the lens map is smooth: the result matches `project` to ~1e-6 px)
         step = self.coarse_step
         cu = np.arange(-1.0, W + 1 + step, step)
         cv = np.arange(-1.0, H + 1 + step, step)
@@ -241,21 +241,25 @@ def _pixel_jitter(u: np.ndarray, v: np.ndarray, samples: int, seed: int) -> np.n
     return ((h & np.uint64(0xFFFFFF)).astype(np.float64) / float(1 << 24)).reshape(len(u), samples, 2)
 
 
-def _newton_undistort(intr: Intrinsics, x, y, xd, yd, steps: int = 2, h: float = 1e-7):
-    """Refine normalised (x, y) so that distort(x, y) = (xd, yd): Newton with a
-    finite-difference Jacobian (quadratic, where the plain fixed point crawls in the
-    corners of a strong lens)."""
+def _newton_undistort(intr: Intrinsics, x, y, xd, yd, steps: int = 1):
+    """Refine normalised (x, y) so that distort(x, y) = (xd, yd): Newton steps with the
+    analytic Jacobian of OpenCV's k1, k2, p1, p2, k3 model (quadratic convergence, where
+    the plain fixed point crawls in the corners of a strong lens)."""
+    k1, k2, p1, p2, k3 = (tuple(intr.dist) + (0.0,) * 5)[:5]
     for _ in range(steps):
-        fx, fy = intr.distort_normalized(x, y)
-        ax, ay = intr.distort_normalized(x + h, y)
-        bx, by = intr.distort_normalized(x, y + h)
-        a, c = (ax - fx) / h, (ay - fy) / h  # d(xd, yd)/dx
-        b, d = (bx - fx) / h, (by - fy) / h  # d(xd, yd)/dy
-        ex, ey = fx - xd, fy - yd
-        det = a * d - b * c
+        xx, yy, xy2 = x * x, y * y, 2.0 * x * y
+        r2 = xx + yy
+        rad = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+        drad = 2.0 * (k1 + r2 * (2.0 * k2 + 3.0 * k3 * r2))  # d rad / d r, over r
+        ex = x * rad + p1 * xy2 + p2 * (r2 + 2.0 * xx) - xd
+        ey = y * rad + p1 * (r2 + 2.0 * yy) + p2 * xy2 - yd
+        a = rad + drad * xx + 2.0 * p1 * y + 6.0 * p2 * x  # d xd / dx
+        b = drad * x * y + 2.0 * p1 * x + 2.0 * p2 * y  # d xd / dy (= d yd / dx)
+        d = rad + drad * yy + 6.0 * p1 * y + 2.0 * p2 * x  # d yd / dy
+        det = a * d - b * b
         det = np.where(np.abs(det) > 1e-12, det, 1e-12)
         x = x - (d * ex - b * ey) / det
-        y = y - (a * ey - c * ex) / det
+        y = y - (a * ey - b * ex) / det
     return x, y
 
 
