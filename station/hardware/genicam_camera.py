@@ -127,6 +127,20 @@ def hold_producer(cti_path: str) -> Iterator[None]:
         _POOL.release(prod)
 
 
+def list_devices(cti_path: str) -> list[dict[str, Any]]:
+    """What the producer offers (index, serial_number, model, vendor, id_, name,
+    access_status), e.g. for `station` config checks and the technician."""
+    prod = _POOL.acquire(cti_path)
+    try:
+        with prod.lock:
+            return [{"index": i, **{k: _info_value(info, k) for k in
+                                    ("serial_number", "model", "vendor", "id_",
+                                     "user_defined_name", "access_status")}}
+                    for i, info in enumerate(prod.harvester.device_info_list)]
+    finally:
+        _POOL.release(prod)
+
+
 def _describe(info: Any) -> str:
     fields = []
     for key in ("serial_number", "model", "id_", "user_defined_name"):

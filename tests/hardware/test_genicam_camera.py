@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from station.clock import VirtualClock
-from station.hardware.genicam_camera import GenICamCamera, genicam_producer_path, hold_producer
+from station.hardware.genicam_camera import GenICamCamera, genicam_producer_path, hold_producer, list_devices
 from station.hardware.pixel_formats import SUPPORTED, UnsupportedPixelFormat, to_rgb8
 from station.hardware.protocols import (
     Camera, CameraError, CameraLost, CameraSettings, CameraTimeout,
@@ -183,6 +183,14 @@ def test_device_that_stays_gone_raises_camera_lost(keepalive):
     finally:
         cam.close()
         other.close()
+
+
+def test_list_devices(keepalive):
+    devices = list_devices(CTI)
+    assert [d["serial_number"] for d in devices] == ["0", "1", "2"]
+    assert [d["index"] for d in devices] == [0, 1, 2]
+    assert {d["model"] for d in devices} == {"Viky"}
+    assert devices[2]["id_"] == "VikyTL_DEV_blue"
 
 
 def test_grab_before_open_is_an_error():
