@@ -124,7 +124,7 @@ def wait_settled(camera: Camera, clock: Clock, threshold_px: float, consecutive:
                  frame_interval_s: float, max_wait_s: float, full_width: int | None = None,
                  grab_timeout_s: float = 2.0, should_abort: Callable[[], bool] | None = None,
                  meter: MotionMeter | None = None, min_span_s: float = 0.3,
-                 max_gap_s: float = 0.5) -> SettleResult:
+                 max_gap_s: float = 1.0) -> SettleResult:
     """Wait until `consecutive` motion samples in a row are below `threshold_px`.
 
     One sample is the motion between two back-to-back frames (`frame_interval_s` apart;
@@ -170,9 +170,9 @@ def wait_settled(camera: Camera, clock: Clock, threshold_px: float, consecutive:
             log.warning("settle: %s", warning)
             return SettleResult("adaptive", False, elapsed, residual, frames, warning, motions)
         gap = base_gap
-        if m > 3 * threshold_px:
+        if m > 1.5 * threshold_px:
             ratio = m / threshold_px if math.isfinite(m) else 100.0
-            gap = max(gap, min(max_gap_s, 0.25 * math.log(ratio / 3) + base_gap))
+            gap = max(gap, min(max_gap_s, 0.4 * math.log(ratio) + base_gap))
         gap = min(gap, max(t0 + max_wait_s - next_t - frame_interval_s, 0.0))
         next_t += gap
 

@@ -1,0 +1,156 @@
+"""`station scan`: one scan in the foreground, with a progress bar, then queued.
+
+`--sim` starts the simulated station in this process (turntable slave, panel, seedling,
+cameras) on a VirtualClock, so 72 views do not wait out real seconds of sway (the settle
+logic still sees every frame at its simulated instant); `--real-time` uses the wall
+clock. `--process` runs the worker's stages on the scan right away (in this process,
+through the job queue, exactly as `station worker --once` would).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import time
+from pathlib import Path
+
+log = logging.getLogger("station.scan_cmd")
+
+PROFILES = Path(__file__).resolve().parents[2] / "profiles"
+DEFAULT_STATION = PROFILES / "station-sim.yaml"
+DEFAULT_PROFILE = PROFILES / "massoniana-1y.yaml"
+
+
+def add_station_args(p: argparse.ArgumentParser, required: bool = False) -> None:
+    p.add_argument("--station", type=Path, default=None if required else DEFAULT_STATION, required=required,
+                   help="station file" + ("" if required else " (default: profiles/station-sim.yaml)"))
+    p.add_argument("--profile", type=Path, default=None if required else DEFAULT_PROFILE, required=required,
+                   help="species profile" + ("" if required else " (default: profiles/massoniana-1y.yaml)"))
+    p.add_argument("--sim", action="store_true", help="start the simulated station in this process")
+    p.add_argument("--seedling", type=Path, help="with --sim: the simulated seedling's spec (YAML)")
+    p.add_argument("--seed", type=int, default=0, help="with --sim: population seed of the seedling (default 0)")
+    p.add_argument("--real-time", action="store_true", help="with --sim: wall clock instead of simulated time")
+    p.add_argument("--views", type=int, help="views per scan (default: the profile's)")
+    p.add_argument("--settle-scale", type=float, default=0.5,
+                   help="settle frames at this fraction of the camera resolution (default 0.5)")
+
+
+def register(sub) -> None:
+    p = sub.add_parser("scan", help="scan one plant in the foreground (then queue it)")
+    add_station_args(p)
+    p.add_argument("--out", type=Path, help="data directory (default: the station file's data_dir)")
+    p.add_argument("--plant-id", default="P00001", help="the plant's label (default P00001)")
+    p.add_argument("--resume", action="store_true", help="resume the interrupted scan in the data directory")
+    p.add_argument("--process", action="store_true", help="run the processing stages on the finished scan")
+    p.set_defaults(func=_scan)
+
+
+class ProgressBar:
+    """A carriage-return bar on stderr (silent when stderr is not a terminal and quiet)."""
+
+    def __init__(self, stream=sys.stderr, width: int = 30) -> None:
+        self.stream, self.width = stream, width
+        self.t0 = time.perf_counter()
+
+    def __call__(self, done: int, total: int, phase: str) -> None:
+        n = int(self.width * done / max(total, 1))
+        el = time.perf_counter() - self.t0
+        self.stream.write(f"\r[{'#' * n}{'.' * (self.width - n)}] view {done}/{total} {phase:<9} {el:6.1f} s")
+        self.stream.flush()
+
+    def done(self) -> None:
+        self.stream.write("\n")
+        self.stream.flush()
+
+
+def open_station(args, data_dir: Path | None):
+    """(station config, profile, clock, devices, simulated station or None)."""
+    from station.clock import RealClock, VirtualClock
+    from station.config import load_profile, load_station
+    from station.hardware.factory import build_devices
+
+    st = load_station(args.station)
+    prof = load_profile(args.profile)
+    if args.sim:
+        from firmware_sim.station import SimulatedStation
+
+        clock = RealClock() if args.real_time else VirtualClock(start=time.time())
+        sim = SimulatedStation(st, clock, seedling_spec=args.seedling, seed=args.seed, data_dir=data_dir)
+        sst = sim.start()
+        try:
+            devices = sim.devices(frame_interval_s=prof.settle.frame_interval_s)
+        except BaseException:
+            sim.close()
+            raise
+        return sst, prof, clock, devices, sim
+    clock = RealClock()
+    if data_dir is not None:
+        import dataclasses
+        st = dataclasses.replace(st, data_dir=data_dir)
+    return st, prof, clock, build_devices(st, clock), None
+
+
+def _scan(args) -> int:
+    from station.config import ConfigError
+    from station.daemon import Daemon
+    from station.hardware.protocols import HardwareError
+    from station.scan.folder import ScanWriteError, find_interrupted
+
+    try:
+        st, prof, clock, devices, sim = open_station(args, args.out)
+    except (ConfigError, HardwareError, ValueError, OSError) as e:
+        print(f"station scan: {e}", file=sys.stderr)
+        return 2
+    data_dir = args.out or st.data_dir
+    bar = ProgressBar()
+    daemon = Daemon(st, prof, devices, clock, data_dir=data_dir, views=args.views, on_progress=bar,
+                    settle_scale=args.settle_scale, resume_policy="ask")
+    old = signal.signal(signal.SIGTERM, lambda s, f: daemon.terminate(s))
+    t0 = time.perf_counter()
+    try:
+        daemon.start_up()
+        if daemon.machine.state != "idle":
+            print(f"station scan: {daemon.last_fault or daemon.machine.state}", file=sys.stderr)
+            return 1
+        if args.resume:
+            todo = find_interrupted(Path(data_dir))
+            if not todo:
+                print(f"station scan: no interrupted scan in {data_dir}", file=sys.stderr)
+                return 1
+            outcome = daemon.resume(todo[0])
+        else:
+            outcome = daemon.scan(args.plant_id, args.views)
+    except (ScanWriteError, ValueError) as e:
+        bar.done()
+        print(f"station scan: {e}", file=sys.stderr)
+        return 1
+    finally:
+        signal.signal(signal.SIGTERM, old)
+        devices.close()
+        if sim is not None:
+            sim.close()
+    bar.done()
+    wall = time.perf_counter() - t0
+    folder = outcome.folder
+    if sim is not None:
+        sim.write_ground_truth(folder.path)
+    recs = folder.manifest()
+    settle = [r.get("settle_time_s") or 0.0 for r in recs]
+    warn = sum(1 for r in recs if r.get("settle_warning"))
+    print(f"{folder.path}: {outcome.status} ({len(recs)} images, {len({r['view'] for r in recs})} views"
+          f"{', ' + outcome.message if outcome.message else ''})")
+    print(f"wall {wall:.1f} s; settle mean {sum(settle) / max(len(settle), 1):.2f} s per view "
+          f"(simulated clock)" if sim is not None and not args.real_time else f"wall {wall:.1f} s")
+    if warn:
+        print(f"{warn} image(s) captured after a settle warning (see manifest settle_warning)")
+    if outcome.job_id is not None:
+        print(f"queued as job {outcome.job_id}")
+    if args.process and outcome.status == "complete":
+        from station.worker import run_worker
+
+        run_worker(Path(data_dir), "scan-cli", once=True)
+        stages = folder.path / "stages"
+        print(f"processed: {', '.join(sorted(p.name for p in stages.iterdir())) if stages.is_dir() else 'nothing'}")
+    return 0 if outcome.status == "complete" else 1
