@@ -166,8 +166,14 @@ def _is_subsequence(needles, haystack):
     return all(any(n == h for h in it) for n in needles)
 
 
+# line noise, and the nastier kind: a '$' followed by a long run without a newline
+garbage = st.one_of(st.binary(max_size=80),
+                    st.binary(min_size=60, max_size=150).map(
+                        lambda b: b"$" + b.replace(b"\n", b"")))
+
+
 @settings(max_examples=200, deadline=None)
-@given(st.lists(st.tuples(st.binary(max_size=80), frames, st.booleans(), st.integers(0, 63),
+@given(st.lists(st.tuples(garbage, frames, st.booleans(), st.integers(0, 63),
                           st.integers(1, 255)), max_size=12),
        st.binary(max_size=40), st.integers(1, 17))
 def test_valid_frames_survive_interleaved_garbage(items, tail, chunk):
