@@ -133,6 +133,12 @@ def load_calibration(path: str | os.PathLike) -> StoredCalibration:
     return StoredCalibration(data["id"], path, data)
 
 
+def _serial(stem: str) -> int:
+    """`<timestamp>-<n>`: the n-th version written within the same microsecond."""
+    tail = stem.rsplit("-", 1)
+    return int(tail[1]) if len(tail) == 2 and tail[1].isdigit() else 0
+
+
 def list_calibrations(data_dir, camera: str) -> tuple[list[StoredCalibration], list[str]]:
     """(valid versions oldest first, problems with the files that were skipped)."""
     d = camera_dir(data_dir, camera)
@@ -145,7 +151,7 @@ def list_calibrations(data_dir, camera: str) -> tuple[list[StoredCalibration], l
         except CalibrationFileError as e:
             log.warning("skipping calibration file: %s", e)
             bad.append(str(e))
-    good.sort(key=lambda c: (c.data["created_utc"], c.path.name))
+    good.sort(key=lambda c: (c.data["created_utc"], _serial(c.path.stem)))
     return good, bad
 
 

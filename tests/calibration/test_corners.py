@@ -94,3 +94,28 @@ def test_blur_duplicate_and_coverage_rules():
     assert not tracker.sufficient()
     assert any("more poses" in m for m in tracker.missing())
     assert tracker.panel_lines(20, 4)[0].startswith("CAL 1/3")
+
+
+def test_rendered_asymmetric_board_keeps_its_own_corner_order():
+    """A 5 x 4-square board (the seed's) turned upside down in the image still gives its
+    corners in `inner_corners_board()` order: the turntable fit needs one order."""
+    from firmware_sim.world.chessboard import Chessboard
+    from firmware_sim.world.scene import StationWorld
+    from station.calibration.sim_technician import _rot, board_pose_in_world
+    from station.camera_model import CameraModel
+
+    board = Chessboard(5, 4, 20.0, 10.0)
+    world = StationWorld(None, None, None, block=None)
+    world.show_platter = False
+    intr = Intrinsics.from_lens(320, 240, 4.0, 5.0)
+    cam = Pose.look_at((0.0, 0.0, -500.0), (0.0, 0.0, 0.0))
+    centre = np.array([50.0, 40.0, 0.0])
+    for roll in (0.0, 100.0, 180.0, 260.0):
+        R = _rot("z", roll) @ _rot("y", 20.0)
+        held = Pose(R, np.array([0.0, 0.0, 450.0]) - R @ centre)
+        world.set_board(board, board_pose_in_world(cam, held))
+        img = world.render(CameraModel(intr, cam), gain=3.0)
+        det = detect_corners(img, board.pattern_size)
+        assert det is not None, roll
+        truth = CameraModel(intr, cam).project(world.board_corners_world())
+        assert np.abs(det.corners - truth).max() < 0.3, roll
