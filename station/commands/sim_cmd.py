@@ -35,9 +35,27 @@ def _start_turntable(args, clock: Clock, port: int) -> Served:
     return Served("turntable", url, f"turntable: {{url: {url}, unit_id: {args.unit}}}", sim.close)
 
 
+def _start_panel(args, clock: Clock, port: int) -> Served:
+    from firmware_sim.panel import SimulatedPanel
+
+    panel = SimulatedPanel(clock).start()
+    if args.socket is None:
+        return Served("panel", panel.url, f"panel: {{url: {panel.url}}}", panel.close)
+    from firmware_sim.tcp_bridge import PtyTcpBridge
+
+    bridge = PtyTcpBridge(panel.url, args.host, port)
+
+    def close() -> None:
+        bridge.close()
+        panel.close()
+
+    return Served("panel", bridge.url, f"panel: {{url: {bridge.url}}}", close)
+
+
 # (name, start(args, clock, port) -> Served); with --socket PORT the i-th device gets PORT+i
 DEVICES: tuple[tuple[str, Callable[..., Served]], ...] = (
     ("turntable", _start_turntable),
+    ("panel", _start_panel),
 )
 
 
@@ -57,7 +75,7 @@ def _fault_arg(text: str) -> tuple[Fault, float]:
 
 
 def register(sub) -> None:
-    p = sub.add_parser("sim", help="serve the simulated turntable (and other devices) for a station")
+    p = sub.add_parser("sim", help="serve the simulated turntable and front panel for a station")
     p.add_argument("--socket", type=int, metavar="PORT", default=None,
                    help="listen on socket://HOST:PORT (PORT+1, ... for further devices; "
                         "0 picks free ports) instead of pseudo-terminals")
