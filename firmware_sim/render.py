@@ -70,7 +70,7 @@ class Light:
 @dataclass
 class RenderSettings:
     supersample: int = 3  # S: S x S samples on edge pixels (1 = no anti-aliasing)
-    ambient: float = 0.05  # fraction of the full light power reaching every surface
+    ambient: float = 0.025  # fraction of the full light power reaching every surface
     background: tuple[float, float, float] = (0.012, 0.013, 0.016)  # the black box, lit
     depth_jump_rel: float = 0.03  # neighbouring depths differing by more -> edge
     colour_jump: float = 0.04  # neighbouring radiance differing by more -> edge

@@ -27,13 +27,15 @@ PLATTER_THICKNESS_MM = 12.0
 
 
 def default_lights() -> tuple[Light, ...]:
-    """Vertical strips left and right of the plant, towards the cameras, and one strip
-    across the top front: channels 0, 1, 2."""
-    return (
-        Light((-320.0, 40.0, 220.0), (-320.0, 520.0, 220.0), channel=0, power=0.70),
-        Light((320.0, 40.0, 220.0), (320.0, 520.0, 220.0), channel=1, power=0.70),
-        Light((-250.0, 620.0, 260.0), (250.0, 620.0, 260.0), channel=2, power=0.50),
-    )
+    """The box's strips, symmetric front/back so a camera on either side (+z or -z) sees
+    the plant lit: channel 0 the two vertical strips on the left wall (x < 0), channel 1
+    the two on the right wall, channel 2 the two across the top."""
+    out = []
+    for z in (220.0, -220.0):
+        out.append(Light((-320.0, 40.0, z), (-320.0, 520.0, z), channel=0, power=0.70, samples=3))
+        out.append(Light((320.0, 40.0, z), (320.0, 520.0, z), channel=1, power=0.70, samples=3))
+        out.append(Light((-250.0, 620.0, z * 1.2), (250.0, 620.0, z * 1.2), channel=2, power=0.50, samples=3))
+    return tuple(out)
 
 
 def demo_cameras(width: int = 1280, height: int = 916) -> dict[str, CameraModel]:
@@ -124,12 +126,12 @@ def platter_part(radius_mm: float = PLATTER_RADIUS_MM, thickness_mm: float = PLA
     def albedo(points: np.ndarray, tri_ids: np.ndarray) -> np.ndarray:
         r = np.hypot(points[:, 0], points[:, 2])
         th = np.degrees(np.arctan2(points[:, 2], points[:, 0])) % 360.0
-        out = np.tile(np.array([0.075, 0.075, 0.08]), (len(points), 1))
+        out = np.tile(np.array([0.065, 0.065, 0.07]), (len(points), 1))
         top = points[:, 1] > -1e-3
         tick = top & (r > radius_mm - 14) & (r < radius_mm - 4) & (np.abs((th + 7.5) % 15.0 - 7.5) < 0.8)
         index = top & (r > radius_mm - 30) & (np.abs(((th + 180) % 360) - 180) < 1.5)
         ring_line = top & (np.abs(r - (radius_mm - 20)) < 0.8)
-        out[tick | ring_line] = (0.16, 0.16, 0.17)
+        out[tick | ring_line] = (0.15, 0.15, 0.16)
         out[index] = (0.20, 0.19, 0.18)
         return out
 
