@@ -37,13 +37,19 @@ class SimRig:
     true_poses: dict[str, Pose]
     board: Chessboard
     block: BlockSpec
+    panel: object | None = None  # SerialFrontPanel talking to `sim_panel`
+    sim_panel: object | None = None  # firmware_sim.panel.SimulatedPanel
     notes: dict = field(default_factory=dict)
 
     def close(self) -> None:
         try:
             self.turntable.close()
+            if self.panel is not None:
+                self.panel.close()
         finally:
             self.sim_turntable.close()
+            if self.sim_panel is not None:
+                self.sim_panel.close()
 
     def __enter__(self) -> "SimRig":
         return self
@@ -76,7 +82,7 @@ def lights_facing(station) -> tuple[Light, ...]:
 def build_sim_rig(station, width: int | None = None, height: int | None = None, seed: int = 0,
                   supersample: int = 3, shift_mm: float = 3.0, turn_deg: float = 0.4,
                   exposure_us: float = 80_000.0, noise_sigma: float = 1.0,
-                  board_margin_mm: float | None = None) -> SimRig:
+                  board_margin_mm: float | None = None, with_panel: bool = False) -> SimRig:
     """A simulated box for `station` (a StationConfig). `width`/`height` bin the sensors
     (tests use small images); `seed` fixes the truth's perturbation and the sensor noise."""
     rng = np.random.default_rng(seed)
@@ -111,7 +117,17 @@ def build_sim_rig(station, width: int | None = None, height: int | None = None, 
                        noise_sigma=noise_sigma, seed=seed * 100 + k, sub_instants=1)
         sc.open()
         cams[cam.name], intr[cam.name], poses[cam.name] = sc, true, pose
-    return SimRig(station, clock, world, sim_tt, driver, cams, intr, poses, board, block)
+    rig = SimRig(station, clock, world, sim_tt, driver, cams, intr, poses, board, block)
+    if with_panel and station.panel is not None:
+        from firmware_sim.panel import SimulatedPanel
+        from station.clock import RealClock
+        from station.hardware.panel import SerialFrontPanel
+
+        rig.sim_panel = SimulatedPanel(RealClock(), cols=station.panel.width, rows=station.panel.lines).start()
+        rig.panel = SerialFrontPanel(rig.sim_panel.url, RealClock(), width=station.panel.width,
+                                     lines=station.panel.lines)
+        rig.panel.open()
+    return rig
 
 
 def nominal_for(station, cam_name: str, width: int, height: int) -> Intrinsics:

@@ -91,7 +91,8 @@ def _run_sim(args, st, data_dir: Path) -> dict:
 
     w, h = (args.width, args.height) if args.width and args.height else (None, None)
     board = _board(args, st)
-    rig = build_sim_rig(st, w, h, seed=args.seed, board_margin_mm=board.margin_mm)
+    rig = build_sim_rig(st, w, h, seed=args.seed, board_margin_mm=board.margin_mm,
+                        with_panel=args.what == "camera")
     try:
         if args.what == "camera":
             names = [args.camera] if args.camera else [c.name for c in st.cameras]
@@ -106,7 +107,7 @@ def _run_sim(args, st, data_dir: Path) -> dict:
                 out[n] = routines.calibrate_camera(rig.cameras[n], n, st, tech, data_dir, nominal=nominal,
                                                    board=board, max_frames=args.max_frames,
                                                    show=lambda s: print(s, flush=True),
-                                                   true_intrinsics=true)
+                                                   panel=rig.panel, true_intrinsics=true)
                 rig.world.clear_board()
             return {"cameras": out}
         if args.what == "turntable":

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -119,7 +120,7 @@ def test_bad_input_gets_a_clear_message_and_stores_nothing(station_file, tmp_pat
     data = tmp_path / "data"
     before = save_calibration(data, "front", "camera", {"intrinsics": {"width": W, "height": H, "fx": 1.0e3,
                               "fy": 1.0e3, "cx": 240.0, "cy": 172.0, "dist": [0, 0, 0, 0, 0]}})
-    with build_sim_rig(st, W, H, seed=9) as rig:
+    with build_sim_rig(st, W, H, seed=9, with_panel=True) as rig:
         with pytest.raises(BoardNotFound, match="no usable board in 3 frames.*11 x 8 inner corners"):
             _camera_run(st, rig, _NoBoard(), data, max_frames=3)
         # the config's board (5 x 4 squares) is not the one the technician holds (12 x 9)
@@ -133,7 +134,14 @@ def test_bad_input_gets_a_clear_message_and_stores_nothing(station_file, tmp_pat
         tech = SimTechnician(rig.world, rig.true_poses["front"], rig.true_intrinsics["front"], rig.board, 5,
                              np.random.default_rng(10), blur_every=0, repeat_every=0)
         with pytest.raises(NotEnoughPoses, match="more poses"):
-            _camera_run(st, rig, tech, data)
+            _camera_run(st, rig, tech, data, panel=rig.panel)
+        # the front panel showed the coverage (through the real panel driver and protocol)
+        deadline = time.monotonic() + 3.0
+        while not rig.sim_panel.lcd_lines()[0].startswith("CAL 5/15") and time.monotonic() < deadline:
+            time.sleep(0.01)
+        lcd = rig.sim_panel.lcd_lines()
+        assert lcd[0].startswith("CAL 5/15 cells"), lcd
+        assert lcd[1].startswith("tilt L"), lcd
     good, bad = list_calibrations(data, "front")
     assert [c.id for c in good] == [before.id] and not bad
     assert sorted(p.name for p in (data / "calibration" / "front").iterdir()) == [before.path.name]
