@@ -76,10 +76,11 @@ class BlockSpec:
 
         def albedo(points: np.ndarray, tri_ids: np.ndarray) -> np.ndarray:
             pb = (points - t) @ R  # block frame, y from 0 (platter) to sy
-            axis = (np.asarray(tri_ids) // 4).astype(int)  # box_mesh: 2 faces x 2 tris per axis
+            face = np.asarray(tri_ids).astype(int) // 2  # box_mesh: 2 triangles per face,
+            axis = face // 2  # 2 faces per axis
             a = np.take_along_axis(pb, ((axis + 1) % 3)[:, None], 1)[:, 0]
             b = np.take_along_axis(pb, ((axis + 2) % 3)[:, None], 1)[:, 0]
-            return _block_print(a, b, axis)
+            return _block_print(a, b, face)
 
         return MeshPart("block", LABEL_BLOCK, vb @ R.T + t, tris, albedo, None, True, True)
 
