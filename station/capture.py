@@ -95,11 +95,12 @@ class Capturer:
         return res
 
     def capture(self, folder, view: int, angle_deg: float, encoder_deg: float, settle: SettleResult,
-                extra_meta: dict | None = None) -> list:
-        """Grab every camera once and write each image + its manifest line; returns the paths."""
+                extra_meta: dict | None = None, skip: frozenset[str] = frozenset()) -> list:
+        """Grab every camera once (but those in `skip`: already captured for this view, never
+        overwritten) and write each image + its manifest line; returns the paths."""
         self._set_low(False)
         t0 = self.clock.now()
-        frames = {name: cam.grab(self.grab_timeout_s) for name, cam in self.cameras.items()}
+        frames = {name: cam.grab(self.grab_timeout_s) for name, cam in self.cameras.items() if name not in skip}
         self.timings["capture"] += self.clock.now() - t0
         paths = []
         w0 = time.perf_counter()

@@ -424,8 +424,12 @@ class Daemon:
             if set_motion is not None:
                 set_motion(self.profile.scan.speed_dps, self.profile.scan.accel_dps2)
             self._lights(True)
+            have = folder.captured(verify_hash=False) if start_view > 0 else set()
             for view in range(start_view, views):
                 self.current_view = view
+                done = frozenset(c for c, v in have if v == view)
+                if done >= set(self.devices.cameras):
+                    continue  # captured before an interruption: never redone
                 self.ui.show_scanning(plant, view + 1, views, "rotating")
                 self._progress(view, views, "rotating")
                 self.machine.fire("rotate", f"view {view + 1}/{views}")
@@ -439,7 +443,7 @@ class Daemon:
                     folder.append_event({"event": "warning", "view": view, "message": res.warning})
                     self.ui.show_scanning(plant, view + 1, views, "settle", "WARN")
                 self.machine.fire("capture", f"view {view + 1}/{views} settled in {res.settle_time_s:.2f} s")
-                self.capturer.capture(folder, view, view * step, encoder, res)
+                self.capturer.capture(folder, view, view * step, encoder, res, skip=done)
                 self._progress(view + 1, views, "captured")
                 self._tick()
                 if self._terminate.is_set() and view + 1 < views:
