@@ -18,7 +18,9 @@ from station.config import load_station
 from station.hardware.protocols import CameraSettings
 from station.settle import MotionMeter, foreground_mask, wait_fixed, wait_settled
 
-from e2e.e2e_rig import STATION  # noqa: E402 - the repo's default station file
+from pathlib import Path
+
+STATION = Path(__file__).resolve().parents[1] / "profiles" / "station-sim.yaml"
 
 FULL = (320, 229)  # the "full" resolution of these tests; settle frames at half of it
 STEP = (5.0, 45.0, 180.0)
