@@ -12,6 +12,7 @@ import importlib
 
 BENCHMARKS = {
     "render": "station.bench.render",
+    "scan": "station.bench.scan",
 }
 
 
