@@ -132,3 +132,45 @@ def test_fault_during_scan_shown_acknowledged_resumed(rig_factory):
     faults = [e for e in ev if e["event"] == "fault"]
     assert faults and "stall" in faults[0]["message"].lower()
     assert json.loads((scan / "scan.json").read_text())["resumes"] == 1
+
+
+def test_worker_killed_mid_job_is_retried(rig_factory):
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from e2e_rig import REPO
+
+    rig = rig_factory(views=12)
+    rig.panel.type_digits("8")
+    rig.panel.press("start")
+    rig.wait_lcd("Scan complete")
+    data = rig.data_dir
+    q = JobQueue(data)
+    [job] = q.jobs()
+    env = dict(os.environ)
+    cmd = [sys.executable, "-m", "station.cli", "worker", "--data-dir", str(data), "--poll", "0.02"]
+    w = subprocess.Popen(cmd + ["--lease", "1"], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+    try:
+        wait_for(lambda: q.job(job["id"])["status"] == "running", 60, "the worker to take the job")
+        w.send_signal(signal.SIGKILL)
+        w.wait(10)
+    finally:
+        if w.poll() is None:
+            w.kill()
+    killed = q.job(job["id"])
+    assert killed["status"] == "running" and killed["attempts"] == 1  # died holding the lease
+    # `--once` exits when nothing is ready: rerun it until the dead worker's lease has run out
+    def retried():
+        r = subprocess.run(cmd + ["--once", "--lease", "30"], cwd=REPO, env=env, capture_output=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        return q.job(job["id"])["status"] == "done"
+    wait_for(retried, 60, "the job retried to completion")
+    final = q.job(job["id"])
+    assert final["attempts"] == 2
+    scan = ScanFolder.open(_scan_dirs(data)[0]).path
+    verify = json.loads((scan / "stages" / "verify.json").read_text())
+    assert (scan / "stages" / "contact_sheet.png").is_file()
+    assert verify["counts"]["ok"] == verify["counts"]["expected"] == 24 and verify["problems"] == []
