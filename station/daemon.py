@@ -474,7 +474,8 @@ class Daemon:
             self.on_progress(done, views, phase)
 
     def _abort_requested(self) -> bool:
-        """Settle-loop hook: peek for stop / e-stop without losing other keys."""
+        """Settle-loop hook (every frame pair): the loop is alive; peek for stop / e-stop."""
+        self._tick()
         cmds = self._commands()
         stop = [c for c in cmds if c.name in ("stop", "estop")]
         for c in cmds:
