@@ -98,6 +98,10 @@ def _scan(args) -> int:
     from station.hardware.protocols import HardwareError
     from station.scan.folder import ScanWriteError, find_interrupted
 
+    if not getattr(args, "verbose", False):
+        # the progress bar says it; state changes stay in the scan's events.jsonl
+        for name in ("station.machine", "station.worker", "station.stages"):
+            logging.getLogger(name).setLevel(logging.WARNING)
     try:
         st, prof, clock, devices, sim = open_station(args, args.out)
     except (ConfigError, HardwareError, ValueError, OSError) as e:
