@@ -17,6 +17,7 @@ from station.camera_model import Intrinsics
 
 SUBPIX_FRACTION = 0.3  # half window as a fraction of the square: wide = less noise
 SUBPIX_MAX_HALF = 11
+UPSCALE_BELOW_PX = 1400  # images this small get a second, 2x upscaled search
 
 
 def inner_pattern(board_squares: tuple[int, int]) -> tuple[int, int]:
@@ -162,6 +163,12 @@ def find_board(image: np.ndarray, pattern: tuple[int, int], source: str = "") ->
     pattern = (int(pattern[0]), int(pattern[1]))
     flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
     found, c = cv2.findChessboardCorners(gray, pattern, flags=flags)
+    if (not found or c is None) and max(gray.shape) <= UPSCALE_BELOW_PX:
+        # small squares (a binned sensor, a far board): the quad finder wants ~15 px squares
+        big = cv2.resize(gray, None, fx=2.0, fy=2.0, interpolation=cv2.INTER_CUBIC)
+        found, c = cv2.findChessboardCorners(big, pattern, flags=flags)
+        if found and c is not None:
+            c = (c + 0.5) / 2.0 - 0.5
     if not found or c is None or len(c) != pattern[0] * pattern[1]:
         return None, f"no board of {pattern[0]} x {pattern[1]} inner corners in view"
     side = _part_of_larger_board(gray, c.reshape(-1, 2).astype(np.float64), pattern)

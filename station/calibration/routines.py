@@ -15,7 +15,7 @@ import numpy as np
 
 from station.calibration import report
 from station.calibration.corners import CoverageTracker, find_board
-from station.calibration.errors import BoardNotFound, CalibrationRejected, NotEnoughPoses
+from station.calibration.errors import BoardNotFound, CalibrationRejected, CameraMoved, NotEnoughPoses
 from station.calibration.guided import Technician, guided_capture
 from station.calibration.intrinsics import IntrinsicsLimits, solve_intrinsics
 from station.calibration.store import latest_calibration, save_calibration
@@ -41,7 +41,7 @@ class BoardGeometry:
                     stand_mm: float = 0.0) -> "BoardGeometry":
         sq = float(cal.board_square_mm)
         return cls((int(cal.board_squares[0]), int(cal.board_squares[1])), sq,
-                   0.5 * sq if margin_mm is None else float(margin_mm), thickness_mm, stand_mm)
+                   sq if margin_mm is None else float(margin_mm), thickness_mm, stand_mm)
 
     @property
     def pattern(self) -> tuple[int, int]:
@@ -165,6 +165,17 @@ def capture_turntable_views(turntable, cameras: dict, pattern: tuple[int, int], 
             else:
                 log.info("camera %s at %.2f deg: %s", n, enc, why)
     turntable.move_by(-here)  # back to zero for the next routine
+    clock.sleep(settle_s)
+    for n, cam in cameras.items():  # the closing check: the board where it was at zero?
+        zero = [uv for enc, uv in views[n] if abs(enc) < 0.2]
+        if not zero:
+            continue
+        det, _ = find_board(cam.grab(grab_timeout_s).image, pattern)
+        shift = float(np.max(np.linalg.norm(det.corners - zero[0], axis=1))) if det is not None else np.inf
+        if shift > 1.0:
+            raise CameraMoved(
+                f"camera {n}: back at 0 deg the board is {shift:.1f} px from where this camera saw it at "
+                f"0 deg at the start: the camera (or the board) moved during the run; fix it and run again")
     return views, images
 
 

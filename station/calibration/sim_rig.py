@@ -106,7 +106,7 @@ def build_sim_rig(station, width: int | None = None, height: int | None = None, 
     cal = station.calibration
     sq = float(cal.board_square_mm)
     board = Chessboard(int(cal.board_squares[0]), int(cal.board_squares[1]), sq,
-                       board_margin_mm if board_margin_mm is not None else 0.5 * sq, 2.0)
+                       board_margin_mm if board_margin_mm is not None else sq, 2.0)
     cams, intr, poses = {}, {}, {}
     for k, cam in enumerate(station.cameras):
         true = cam.sim_true_intrinsics()

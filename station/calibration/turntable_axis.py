@@ -39,6 +39,7 @@ class AxisLimits:
     moved_px: float = 1.0  # one angle's residual above this (and 4 x median) = moved
     min_angles: int = 5
     min_span_deg: float = 60.0
+    max_obliquity_deg: float = 70.0  # views of the board seen more edge-on are not used
 
 
 @dataclass
@@ -122,6 +123,18 @@ def fit_axis(camera: str, intr: Intrinsics, obj: np.ndarray, views: list[tuple[f
             f"{np.ptp(angles) if len(views) else 0:.0f} deg; at least {limits.min_angles} angles over "
             f"{limits.min_span_deg:.0f} deg needed: put the board where this camera sees it while the table turns")
     pnp = [_pnp(obj, uv, intr) for _, uv in views]
+    # Corners of a board seen nearly edge-on are unreliable: keep views within 70 deg.
+    keep = [i for i, (R, t) in enumerate(pnp)
+            if abs(np.dot(R[:, 2], (R @ obj.mean(axis=0) + t) / np.linalg.norm(R @ obj.mean(axis=0) + t)))
+            > np.cos(np.deg2rad(limits.max_obliquity_deg))]
+    if len(keep) < len(views):
+        views = [views[i] for i in keep]
+        pnp = [pnp[i] for i in keep]
+        angles = angles[keep]
+        if len(views) < limits.min_angles or np.ptp(angles) < limits.min_span_deg:
+            raise NotEnoughPoses(
+                f"camera {camera}: only {len(views)} views see the board less than "
+                f"{limits.max_obliquity_deg:g} deg from face-on: turn the board to face this camera")
     Rs, ts = [p[0] for p in pnp], [p[1] for p in pnp]
     a0, p0 = _initial_axis(Rs, ts, angles)
     e1, e2 = _perp_basis(a0)
@@ -150,7 +163,8 @@ def fit_axis(camera: str, intr: Intrinsics, obj: np.ndarray, views: list[tuple[f
             out.append((proj.reshape(-1, 2) - uv).ravel())
         return np.concatenate(out)
 
-    sol = least_squares(residuals, x0, method="lm", x_scale="jac")
+    # soft_l1: one misdetected corner must not tilt the axis (it shows in the residuals)
+    sol = least_squares(residuals, x0, method="trf", loss="soft_l1", f_scale=0.5, x_scale="jac")
     a, p, Rb, tb = unpack(sol.x)
     r = sol.fun.reshape(len(views), -1, 2)
     per = np.sqrt(np.mean(np.sum(r * r, axis=2), axis=1))

@@ -45,8 +45,8 @@ def register(sub) -> None:
         q.add_argument("--width", type=int, help="sim: bin the sensors to this width (with --height)")
         q.add_argument("--height", type=int)
         q.add_argument("--seed", type=int, default=0, help="sim: seed of the truth and the poses")
-        q.add_argument("--board-margin-mm", type=float, help="white margin around the squares (default: half a square)")
-        q.add_argument("--stand-mm", type=float, default=30.0 if what == "turntable" else 0.0,
+        q.add_argument("--board-margin-mm", type=float, help="white margin around the squares (default: one square)")
+        q.add_argument("--stand-mm", type=float, default=60.0 if what == "turntable" else 0.0,
                        help="turntable: height of the board's lower edge above the platter")
         if what == "camera":
             q.add_argument("--camera", help="only this camera (default: all, one after another)")

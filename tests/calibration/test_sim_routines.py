@@ -64,25 +64,40 @@ def test_cli_camera_sim_meets_the_bars(station_file, tmp_path):
     assert "duplicate" in reasons
 
 
-def test_turntable_then_scale_meet_the_bars(station_file, tmp_path):
+def test_turntable_meets_the_bars(station_file, tmp_path):
+    """640 x 458: at 480 px the front camera sees the 9 mm squares only ~10 px wide."""
     st = load_station(station_file)
     data = tmp_path / "data"
-    with build_sim_rig(st, W, H, seed=8) as rig:
+    with build_sim_rig(st, 640, 458, seed=8) as rig:
         # Isolate the turntable step: the camera calibrations are the simulator's truth.
         for n, intr in rig.true_intrinsics.items():
             save_calibration(data, n, "camera", {"intrinsics": intr.to_dict()}, station=st.name)
-        board = routines.BoardGeometry.from_config(st.calibration, stand_mm=30.0)
-        place_board_upright(rig, stand_mm=30.0)
+        board = routines.BoardGeometry.from_config(st.calibration, stand_mm=60.0)
+        place_board_upright(rig, stand_mm=60.0)
         res = routines.calibrate_turntable(rig.turntable, rig.cameras, st, data, board=board,
-                                           angles=list(range(-75, 76, 15)), clock=rig.clock,
+                                           angles=list(range(-60, 61, 15)), clock=rig.clock,
                                            true_poses=rig.true_poses)
-        for n, r in res["cameras"].items():
-            assert r["error"]["axis_angle_err_deg"] < 0.2, (n, r["error"])
-            assert r["error"]["axis_pos_err_mm"] < 1.0, (n, r["error"])
-            assert len(r["angles_deg"]) >= 5
-            c = latest_calibration(data, n)
-            assert c.id == r["id"] and c.intrinsics == rig.true_intrinsics[n]
-            assert c.path.with_name(f"{c.path.stem}.axis.png").read_bytes()[:4] == b"\x89PNG"
+    for n, r in res["cameras"].items():
+        assert r["error"]["axis_angle_err_deg"] < 0.2, (n, r["error"])
+        assert r["error"]["axis_pos_err_mm"] < 1.0, (n, r["error"])
+        assert len(r["angles_deg"]) >= 5
+        c = latest_calibration(data, n)
+        assert c.id == r["id"] and c.intrinsics == rig.true_intrinsics[n]
+        assert c.path.with_name(f"{c.path.stem}.axis.png").read_bytes()[:4] == b"\x89PNG"
+        # the stored pose at an encoder angle is the true camera seen from the turned plant
+        p = c.pose_at(30.0)
+        assert np.linalg.norm(p.center - rig.true_poses[n].compose_turntable(30.0).center) < 3.0
+
+
+def test_scale_meets_the_bar(station_file, tmp_path):
+    """Isolate the scale step: camera and turntable calibrations are the simulator's truth."""
+    st = load_station(station_file)
+    data = tmp_path / "data"
+    with build_sim_rig(st, W, H, seed=12) as rig:
+        for n, intr in rig.true_intrinsics.items():
+            save_calibration(data, n, "camera", {"intrinsics": intr.to_dict()}, station=st.name)
+            save_calibration(data, n, "turntable", {"turntable": {"pose_at_zero": rig.true_poses[n].to_dict()}},
+                             station=st.name)
         rig.world.clear_board()
 
         def place(on: bool) -> None:
@@ -90,12 +105,14 @@ def test_turntable_then_scale_meet_the_bars(station_file, tmp_path):
 
         fig = routines.check_scale(rig.turntable, rig.cameras, st, data, angles=list(range(0, 360, 30)),
                                    clock=rig.clock, place_block=place, true_size_mm=rig.block.size_mm)
+        centre = rig.block.center_xz
     assert fig["error"]["scale_rel"] < 0.005, fig
     assert abs(fig["scale"] - 1.0) < 0.005
-    assert np.allclose(fig["centre_xz_mm"], rig.block.center_xz, atol=2.0)
+    assert np.allclose(fig["centre_xz_mm"], centre, atol=2.0)
     for n in rig.cameras:
         c = latest_calibration(data, n)
         assert c.data["kind"] == "scale" and c.data["turntable"] is not None and c.id == fig["ids"][n]
+        assert c.path.with_name(f"{c.path.stem}.block.png").read_bytes()[:4] == b"\x89PNG"
 
 
 class _NoBoard:
@@ -145,3 +162,39 @@ def test_bad_input_gets_a_clear_message_and_stores_nothing(station_file, tmp_pat
     good, bad = list_calibrations(data, "front")
     assert [c.id for c in good] == [before.id] and not bad
     assert sorted(p.name for p in (data / "calibration" / "front").iterdir()) == [before.path.name]
+
+
+class _KnockedAt:
+    """The simulated camera, knocked to `new_pose` once the table passes `angle` (a sim fault)."""
+
+    def __init__(self, cam, world, angle: float, new_pose) -> None:
+        self.cam, self.world, self.angle, self.new_pose = cam, world, angle, new_pose
+
+    def __getattr__(self, name):
+        return getattr(self.cam, name)
+
+    def grab(self, timeout_s):
+        if abs((self.world.angle_at(self.world.clock.now()) - self.angle + 180.0) % 360.0 - 180.0) < 1.0:
+            self.cam.pose = self.new_pose
+        return self.cam.grab(timeout_s)
+
+
+def test_turntable_camera_knocked_mid_run_is_refused(station_file, tmp_path):
+    from station.calibration.errors import CameraMoved
+    from station.calibration.turntable_axis import rot
+    from station.camera_model import Pose
+
+    st = load_station(station_file)
+    data = tmp_path / "data"
+    with build_sim_rig(st, 640, 458, seed=11) as rig:
+        cam = rig.cameras["front"]
+        save_calibration(data, "front", "camera", {"intrinsics": rig.true_intrinsics["front"].to_dict()})
+        before = latest_calibration(data, "front").id
+        place_board_upright(rig, stand_mm=60.0)
+        p = cam.pose
+        knocked = _KnockedAt(cam, rig.world, 15.0, Pose(rot([0, 1, 0], 0.25) @ p.R, p.t + np.array([1.5, 0.0, 0.0])))
+        with pytest.raises(CameraMoved, match="moved"):
+            routines.calibrate_turntable(rig.turntable, {"front": knocked}, st, data,
+                                         board=routines.BoardGeometry.from_config(st.calibration, stand_mm=60.0),
+                                         angles=list(range(-60, 61, 15)), clock=rig.clock)
+    assert latest_calibration(data, "front").id == before
