@@ -116,6 +116,7 @@ class Daemon:
         self.timings = {"rotate": 0.0}
         self._registry = None
         self._queue = None
+        self._opened = False
         self._update_status()
 
     # --- services -------------------------------------------------------------------
@@ -230,10 +231,7 @@ class Daemon:
         self.ui.show_booting("starting")
         cleanup_staging(self.data_dir)
         try:
-            for cam in self.devices.cameras.values():
-                cam.open()
-            self.capturer.prepare()
-            self._lights(False)
+            self._open_devices()
             self.machine.fire("booted", "devices open")
             self._home("start-up")
         except HardwareError as e:
@@ -244,6 +242,13 @@ class Daemon:
             self.notifier.ready()
         self._offer_or_apply(interrupted)
         return interrupted
+
+    def _open_devices(self) -> None:
+        for cam in self.devices.cameras.values():
+            cam.open()
+        self.capturer.prepare()
+        self._lights(False)
+        self._opened = True
 
     def _home(self, why: str) -> None:
         self.ui.show_booting("homing")
@@ -330,6 +335,10 @@ class Daemon:
         except (CommandRefused, ValueError) as e:
             log.info("refused %s: %s", cmd.name, e)
             self.ui.flash(str(e)[: self.ui.width * 2])
+        except ScanWriteError as e:  # e.g. the disk is full before the first image
+            self._fault(str(e))
+        except HardwareError as e:  # e.g. homing after an acknowledge
+            self._fault(str(e))
         return None
 
     def _interrupted_named(self, name: str | None) -> ScanFolder:
@@ -343,6 +352,8 @@ class Daemon:
         self.machine.fire("acknowledge", "acknowledged by the operator")
         self.last_fault = ""
         try:
+            if not self._opened:
+                self._open_devices()
             self._home("after acknowledge")
         except HardwareError as e:
             self._fault(f"homing failed: {e}")

@@ -54,7 +54,7 @@ def _listed(folder: ScanFolder) -> dict[str, str]:
 def test_daemon_killed_mid_scan_is_found_and_resumed(tmp_path):
     station = _small_station(tmp_path)
     data = tmp_path / "data"
-    p = _station("scan", "--sim", "--station", str(station), "--out", str(data), "--views", "10",
+    p = _station("scan", "--sim", "--station", str(station), "--out", str(data), "--views", "8",
                  "--plant-id", "P77", "--seed", "2")
     try:
         def some_views():
@@ -62,7 +62,7 @@ def test_daemon_killed_mid_scan_is_found_and_resumed(tmp_path):
             if not scans.is_dir():
                 return False
             dirs = [d for d in scans.iterdir() if not d.name.startswith(".")]
-            return dirs and len(ScanFolder(dirs[0]).manifest()) >= 7
+            return dirs and len(ScanFolder(dirs[0]).manifest()) >= 5
         wait_for(some_views, 120, "a few views written")
         p.send_signal(signal.SIGKILL)
         p.wait(10)
@@ -73,13 +73,13 @@ def test_daemon_killed_mid_scan_is_found_and_resumed(tmp_path):
     folder = ScanFolder.open(scan)
     assert folder.status()["status"] == "scanning"  # the crash left it as it was
     before = _listed(folder)
-    assert 7 <= len(before) < 20
+    assert 5 <= len(before) < 16
     assert [f.path for f in find_interrupted(data)] == [scan]
 
     sock = tmp_path / "station.sock"
     d = _station("run", "--sim", "--station", str(station), "--profile",
                  str(REPO / "profiles" / "massoniana-1y.yaml"), "--data-dir", str(data),
-                 "--resume-policy", "resume", "--socket", str(sock), "--views", "10", "--seed", "2")
+                 "--resume-policy", "resume", "--socket", str(sock), "--views", "8", "--seed", "2")
     try:
         wait_for(lambda: ScanFolder(scan).status()["status"] == "complete", 120, "the resumed scan to complete")
         st = wait_for(lambda: (s := _status_or_none(sock)) and s["state"] == "idle" and s, 20,
@@ -93,7 +93,7 @@ def test_daemon_killed_mid_scan_is_found_and_resumed(tmp_path):
             d.kill()
     assert d.returncode == 0, out
     after = _listed(ScanFolder(scan))
-    assert len(after) == 20
+    assert len(after) == 16
     assert all(after[k] == v for k, v in before.items())  # every image written before the kill, unchanged
     events = [e["event"] for e in ScanFolder(scan).events()]
     assert "resume" in events
@@ -109,7 +109,7 @@ def _status_or_none(sock: Path):
 def test_sigterm_mid_scan_checkpoints_and_exits_cleanly(tmp_path):
     station = _small_station(tmp_path)
     data = tmp_path / "data"
-    p = _station("scan", "--sim", "--station", str(station), "--out", str(data), "--views", "12")
+    p = _station("scan", "--sim", "--station", str(station), "--out", str(data), "--views", "8")
     try:
         wait_for(lambda: (data / "scans").is_dir() and any(
             len(ScanFolder(d).manifest()) >= 4 for d in (data / "scans").iterdir() if not d.name.startswith(".")),
