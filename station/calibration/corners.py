@@ -161,7 +161,8 @@ def find_board(image: np.ndarray, pattern: tuple[int, int], source: str = "") ->
     """(detection, "") or (None, why not) for the board of `pattern` inner corners."""
     gray = to_gray(image)
     pattern = (int(pattern[0]), int(pattern[1]))
-    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    # FAST_CHECK: an image without a board costs milliseconds instead of seconds
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE | cv2.CALIB_CB_FAST_CHECK
     found, c = cv2.findChessboardCorners(gray, pattern, flags=flags)
     if (not found or c is None) and max(gray.shape) <= UPSCALE_BELOW_PX:
         # small squares (a binned sensor, a far board): the quad finder wants ~15 px squares

@@ -103,7 +103,8 @@ def calibrate_camera(camera, name: str, station, technician: Technician, data_di
     res = solve_intrinsics(log_.kept, obj, nominal, limits, camera=name)
     I = res.intrinsics
     summary = {"rms_px": res.rms_px, "fx": I.fx, "fy": I.fy, "cx": I.cx, "cy": I.cy, "dist": list(I.dist),
-               "images": len(res.kept), "frames": log_.frames, "outliers": res.outliers,
+               "images": len(res.kept), "frames": log_.frames, "per_image_rms_px": res.per_image_rms,
+               "outliers": res.outliers,
                "rejected": [f"{s}: {r}" for s, r in tracker.rejected]}
     sections = {"intrinsics": I.to_dict(),
                 "camera_calibration": {**res.to_dict(), "board": board.to_dict(), "frames": log_.frames,
