@@ -223,7 +223,7 @@ class Daemon:
                     self.devices.turntable.stop()
                 raise ScanInterrupted("stop", "stopped by the operator")
             self.ui.flash(str(CommandRefused({"start": "start_scan", "ack": "acknowledge"}.get(cmd.name, cmd.name),
-                                             self.machine.state))[: self.ui.width])
+                                             self.machine.state)))
 
     # --- start-up -------------------------------------------------------------------
     def start_up(self) -> list[ScanFolder]:
@@ -334,7 +334,7 @@ class Daemon:
                 self.ui.flash(f"unknown command {cmd.name}")
         except (CommandRefused, ValueError) as e:
             log.info("refused %s: %s", cmd.name, e)
-            self.ui.flash(str(e)[: self.ui.width * 2])
+            self.ui.flash(str(e))
         except ScanWriteError as e:  # e.g. the disk is full before the first image
             self._fault(str(e))
         except HardwareError as e:  # e.g. homing after an acknowledge

@@ -62,7 +62,7 @@ _ASKED = {
     "acknowledge": "acknowledge",
 }
 _HINT = {
-    "fault": "acknowledge the fault first (OK on the panel, or `station ack`)",
+    "fault": "acknowledge the fault first (OK on the panel)",
     "estop": "release the e-stop and acknowledge (OK on the panel)",
     "homing": "wait for homing to finish",
     "booting": "wait for start-up to finish",

@@ -55,6 +55,8 @@ class PanelUI:
         if key == "stop":
             return Command("stop")
         s = self.screen
+        if key == "start" and s in ("scanning", "fault", "estop", "resume", "boot"):
+            return Command("start")  # the state machine refuses it, and the panel says why
         if s in ("fault", "estop"):
             return Command("ack") if key == "ok" else None
         if s == "resume":
@@ -90,6 +92,7 @@ class PanelUI:
 
     def show_booting(self, text: str) -> None:
         self.screen, self._ctx = "boot", {"text": text}
+        self.note = ""
         self._redraw()
 
     def show_scanning(self, plant_id: str, view: int, views: int, phase: str, detail: str = "") -> None:
@@ -147,7 +150,8 @@ class PanelUI:
         else:
             body, led = [s], "off"
         if self.note:
-            body = body[: self.lines - 1] + [self.note]
+            note = textwrap.wrap(self.note, w)[: 2 if self.lines >= 4 else 1]
+            body = body[: self.lines - len(note)] + note
         self._led_state = led
         return [line[:w] for line in body[: self.lines]]
 

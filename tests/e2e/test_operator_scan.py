@@ -112,10 +112,11 @@ def test_fault_during_scan_shown_acknowledged_resumed(rig_factory):
     assert "stall" in lcd.lower() and "OK=acknowledge" in lcd
     assert rig.panel.led == "red"
     assert rig.daemon.machine.state == "fault"
-    # nothing but OK leaves the fault screen
-    rig.panel.press("start")
+    # nothing but OK leaves the fault screen; a start is refused in words
     rig.panel.press("back")
-    wait_for(lambda: "FAULT" in rig.lcd(), 5, "still on the fault screen")
+    rig.panel.press("start")
+    rig.wait_lcd("cannot start a scan")
+    assert "FAULT" in rig.lcd() and rig.daemon.machine.state == "fault"
     [scan] = _scan_dirs(rig.data_dir)
     before = {r["image"]: r["sha256"] for r in ScanFolder(scan).manifest()}
     rig.panel.press("ok")
