@@ -400,21 +400,15 @@ class Daemon:
 
     def _calibration(self) -> dict:
         """Which calibration each camera would use, and warnings (none / too old)."""
-        try:
-            from station.calibration.store import calibration_status
-        except ImportError as e:
-            return {"warnings": [f"calibration store unavailable: {e}"], "ids": {}}
-        res = calibration_status(self.data_dir, [c.name for c in self.station.cameras],
-                                 self.profile.calibration_max_age_days, self.calibration_now())
-        if isinstance(res, dict):
-            out = dict(res)
-        elif isinstance(res, tuple) and len(res) == 2:
-            out = {"warnings": list(res[0]), "ids": res[1]}
-        else:
-            out = {"warnings": list(getattr(res, "warnings", [])), "ids": getattr(res, "ids", {})}
-        for w in out.get("warnings", []):
+        from station.calibration.store import calibration_status
+
+        names = [c.name for c in self.station.cameras]
+        now = self.calibration_now()
+        warnings, ids = calibration_status(self.data_dir, names, self.profile.calibration_max_age_days, now)
+        for w in warnings:
             log.warning("calibration: %s", w)
-        return out
+        return {"cameras": {n: {"id": ids.get(n)} for n in names}, "warnings": list(warnings),
+                "max_age_days": self.profile.calibration_max_age_days, "checked_at": now}
 
     def _register(self, folder: ScanFolder) -> None:
         try:

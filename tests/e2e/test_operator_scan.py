@@ -32,6 +32,8 @@ def test_full_scan_with_plant_id(rig_factory):
     rig.panel.type_digits("0042")
     rig.wait_lcd("Plant ID: P0042_")
     rig.panel.press("start")
+    during = rig.wait_lcd("WARN camera front")  # no calibration: said on the panel during the scan
+    assert "Scan P0042" in during
     lcd = rig.wait_lcd("Scan complete")
     assert "P0042 6/6 views" in lcd and "queued job" in lcd
     [scan] = _scan_dirs(rig.data_dir)
@@ -50,6 +52,11 @@ def test_full_scan_with_plant_id(rig_factory):
     jobs = JobQueue(rig.data_dir).jobs()
     assert len(jobs) == 1 and jobs[0]["status"] in ("queued", "ready", "pending")
     assert not (scan / "stages").exists()
+    # no calibration in this data directory: warned, and recorded with the scan
+    cal = json.loads((scan / "calibration.json").read_text())
+    assert cal["cameras"] == {"front": {"id": None}, "oblique": {"id": None}}
+    assert any("front: no calibration" in w for w in cal["warnings"])
+    assert doc["calibration"]["warnings"] == cal["warnings"]
     # lights safe after the scan
     assert not any(rig.sim.turntable.lights)
 
