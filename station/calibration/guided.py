@@ -46,7 +46,7 @@ class ConsoleTechnician:
 class CaptureLog:
     kept: list[Detection] = field(default_factory=list)
     frames: int = 0
-    first_image: np.ndarray | None = None  # a kept frame, for the report picture
+    images: dict[str, np.ndarray] = field(default_factory=dict)  # first kept frames, for the report
     lines: list[str] = field(default_factory=list)
 
 
@@ -71,8 +71,8 @@ def guided_capture(camera, technician: Technician, tracker: CoverageTracker, pat
         reason = v.reason if det is not None else why
         if det is None:
             tracker.rejected[-1] = (src, why)
-        elif v.accepted and (out.first_image is None or len(tracker.accepted) == 1):
-            out.first_image = frame.image
+        elif v.accepted and len(out.images) < 3:
+            out.images[src] = frame.image  # a few kept frames for the report picture
         line = f"{src}: {'kept' if v.accepted else 'rejected'}: {reason}"
         out.lines.append(line)
         log.info(line)

@@ -118,9 +118,10 @@ def calibrate_camera(camera, name: str, station, technician: Technician, data_di
     files = {"residuals.png": report.residual_picture(
         (I.width, I.height), [d.corners for d in res.kept], res.residuals,
         f"{name}: RMS {res.rms_px:.3f} px, {len(res.kept)} images")}
-    if log_.first_image is not None:
-        files["corners.png"] = report.corners_picture(log_.first_image, res.kept[0].corners, board.pattern,
-                                                      f"{name}: {res.kept[0].source}")
+    shown = next((d for d in res.kept if d.source in log_.images), None)
+    if shown is not None:
+        files["corners.png"] = report.corners_picture(log_.images[shown.source], shown.corners, board.pattern,
+                                                      f"{name}: {shown.source}")
     lines = [f"camera {name}: {len(res.kept)} images kept of {log_.frames} frames",
              f"fx {I.fx:.2f} fy {I.fy:.2f} cx {I.cx:.2f} cy {I.cy:.2f} px; dist {np.round(I.dist, 5).tolist()}",
              f"RMS reprojection {res.rms_px:.3f} px (first solve {res.first_rms_px:.3f})",
@@ -162,7 +163,8 @@ def capture_turntable_views(turntable, cameras: dict, pattern: tuple[int, int], 
             det, why = find_board(fr.image, pattern, source=f"{n}@{enc:.2f}")
             if det is not None:
                 views[n].append((enc, det.corners))
-                images[n][enc] = fr.image
+                if not images[n] or abs(enc) < abs(next(iter(images[n]))):
+                    images[n] = {enc: fr.image}  # one frame for the picture, not all of them
             else:
                 log.info("camera %s at %.2f deg: %s", n, enc, why)
     turntable.move_by(-here)  # back to zero for the next routine
@@ -230,7 +232,7 @@ def calibrate_turntable(turntable, cameras: dict, station, data_dir, *, board: B
             summ["error"] = err
             sections["sim_turntable"] = {"true_pose_at_zero": true_poses[n].to_dict(), "error": err}
         model = CameraModel(intr[n], f.pose_at_zero)
-        enc0 = sorted(images[n])[len(images[n]) // 2]
+        enc0 = next(iter(images[n]))
         files = {"axis.png": report.axis_picture(images[n][enc0], _model_at(model, enc0), None,
                                                  f"{n}: axis, table at {enc0:.1f} deg, RMS {f.rms_px:.2f} px"),
                  "report.txt": report.text_report(f"Turntable calibration: {n}", [
@@ -286,19 +288,17 @@ def require_calibrated(data_dir, names) -> dict[str, CameraModel]:
 
 # --- scale ---------------------------------------------------------------------------------
 
-def turn_and_grab(turntable, cameras: dict, angles: list[float], clock, settle_s: float = 0.5,
-                  grab_timeout_s: float = 2.0) -> dict[str, dict[float, np.ndarray]]:
-    """{camera: {commanded angle: image}} over `angles` from encoder zero, back to zero after."""
-    out = {n: {} for n in cameras}
+def turn_and_grab(turntable, cameras: dict, angles: list[float], clock, on_frame: Callable, settle_s: float = 0.5,
+                  grab_timeout_s: float = 2.0) -> None:
+    """Turn through `angles` from encoder zero calling `on_frame(camera, angle, image)`; back to zero after."""
     here = 0.0
     for a in angles:
         turntable.move_by(a - here)
         here = a
         clock.sleep(settle_s)
         for n, cam in cameras.items():
-            out[n][float(a)] = cam.grab(grab_timeout_s).image
+            on_frame(n, float(a), cam.grab(grab_timeout_s).image)
     turntable.move_by(-here)
-    return out
 
 
 def check_scale(turntable, cameras: dict, station, data_dir, *, angles: list[float], clock,
@@ -308,18 +308,34 @@ def check_scale(turntable, cameras: dict, station, data_dir, *, angles: list[flo
     then the same views of the empty platter (`place_block(False)` asks for it to be
     removed). Stores a `scale` section for every camera and returns the figures."""
     from station.calibration.guided import auto_expose
-    from station.calibration.scale import box_corners, measure_block
+    from station.calibration.scale import box_corners, measure_block_edges, silhouette_edges
 
     models = require_calibrated(data_dir, list(cameras))
     turntable.home()
     place_block(True)
     for cam in cameras.values():
         auto_expose(cam)
-    with_block = turn_and_grab(turntable, cameras, angles, clock)
+    import cv2
+
+    # Frames of the first pass are kept PNG-compressed (a 10-megapixel frame is 30 MB raw);
+    # the second pass turns each pair into outline points at once.
+    with_block: dict[str, dict[float, bytes]] = {n: {} for n in cameras}
+    shown: dict[str, tuple[float, np.ndarray]] = {}
+
+    def keep(n, a, img):
+        with_block[n][a] = cv2.imencode(".png", img)[1].tobytes()
+        shown.setdefault(n, (a, img))
+
+    turn_and_grab(turntable, cameras, angles, clock, keep)
     place_block(False)
-    empty = turn_and_grab(turntable, cameras, angles, clock)
-    fig = measure_block(with_block, models, station.calibration_block, empty=empty,
-                        max_scale_error=max_scale_error)
+    edges: dict[str, dict[float, np.ndarray]] = {n: {} for n in cameras}
+
+    def outline(n, a, empty_img):
+        img = cv2.imdecode(np.frombuffer(with_block[n].pop(a), np.uint8), cv2.IMREAD_UNCHANGED)
+        edges[n][a] = silhouette_edges(img, empty_img)
+
+    turn_and_grab(turntable, cameras, angles, clock, outline)
+    fig = measure_block_edges(edges, models, station.calibration_block, max_scale_error=max_scale_error)
     if true_size_mm is not None:
         t = np.asarray(true_size_mm, float)
         fig["error"] = {"scale_rel": float(abs(fig["measured_mm"][1] / t[1] - 1.0)),
@@ -328,9 +344,9 @@ def check_scale(turntable, cameras: dict, station, data_dir, *, angles: list[flo
     section = {k: v for k, v in fig.items() if k != "params"}
     ids = {}
     for n, m in models.items():
-        a0 = sorted(with_block[n])[0]
+        a0, img0 = shown[n]
         pc = m.pose.compose_turntable(a0).to_camera(corners)
-        files = {"block.png": report.box_picture(with_block[n][a0], m.intrinsics, pc,
+        files = {"block.png": report.box_picture(img0, m.intrinsics, pc,
                                                  f"{n}: block {np.round(fig['measured_mm'], 2).tolist()} mm"),
                  "report.txt": report.text_report("Scale check (calibration block)", [
                      f"measured {np.round(fig['measured_mm'], 3).tolist()} mm, true {fig['true_mm']} mm",

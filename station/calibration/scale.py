@@ -176,12 +176,19 @@ def measure_block(images: dict[str, dict[float, np.ndarray]], models: dict[str, 
     """Fit the block seen in `images` {camera: {encoder deg: image}} (and the same views of
     the empty platter, `empty`) with the calibrated `models` (plant frame at encoder 0).
     Returns the figures; raises if unusable."""
+    edges = {cam: {ang: silhouette_edges(img, (empty or {}).get(cam, {}).get(ang)) for ang, img in by.items()}
+             for cam, by in images.items()}
+    return measure_block_edges(edges, models, block_cfg, max_scale_error, max_rms_px)
+
+
+def measure_block_edges(edges: dict[str, dict[float, np.ndarray]], models: dict[str, CameraModel], block_cfg,
+                        max_scale_error: float = 0.02, max_rms_px: float = 1.0) -> dict:
+    """The same from outline points already found ({camera: {encoder deg: (K, 2) px}}), so
+    that a full-resolution run need not keep every frame in memory."""
     views = []
-    for cam, by_angle in images.items():
+    for cam, by_angle in edges.items():
         m = models[cam]
-        for ang, img in by_angle.items():
-            e0 = (empty or {}).get(cam, {}).get(ang)
-            e = silhouette_edges(img, e0)
+        for ang, e in by_angle.items():
             if len(e) < 50:
                 continue
             xy = m.intrinsics.undistort_pixels(e)
