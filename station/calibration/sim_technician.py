@@ -109,7 +109,9 @@ class SimTechnician:
         self.camera_pose = camera_pose
         self.board = board
         obj = board.inner_corners_board()
-        self.poses = technician_poses(true_intrinsics, obj, n, rng, board_outline_mm=board.size_mm)
+        # the squares (corner grid + one square) in view and filling the image; a wide
+        # white margin may stick out, as a technician would let it
+        self.poses = technician_poses(true_intrinsics, obj, n, rng)
         self.blur_every, self.repeat_every = blur_every, repeat_every
         self.index = -1
         self.count = 0

@@ -3,7 +3,7 @@
 Acceptance bars of issue 4. The seeds here (7, 8, 9) were not used while tuning the
 technician's poses or the solvers (tuning used seeds 0-2 and the CLI default 0). Images
 are 480 x 344 (the seed station's sensor binned) to keep rendering fast on 2 cores; the
-board is 12 x 9 squares of 9 mm: the seed's 5 x 4 board has too few corners for a 2 px
+board is 12 x 9 squares of 9 mm and 24 poses are kept: the seed's 5 x 4 board has too few corners for a 2 px
 principal point with a 22-degree lens (see docs/calibration-format.md).
 """
 
@@ -33,8 +33,8 @@ W, H = 480, 344
 def station_file(tmp_path_factory) -> Path:
     text = (ROOT / "profiles" / "station-sim.yaml").read_text()
     text = text.replace("board_squares: [5, 4]", "board_squares: [12, 9]").replace(
-        "board_square_mm: 20.0", "board_square_mm: 9.0")
-    assert "[12, 9]" in text
+        "board_square_mm: 20.0", "board_square_mm: 9.0").replace("min_images: 15", "min_images: 24")
+    assert "[12, 9]" in text and "min_images: 24" in text
     p = tmp_path_factory.mktemp("station") / "station-12x9.yaml"
     p.write_text(text)
     return p
@@ -43,8 +43,8 @@ def station_file(tmp_path_factory) -> Path:
 def test_cli_camera_sim_meets_the_bars(station_file, tmp_path):
     out = tmp_path / "camera.json"
     rc = main(["calibrate", "camera", "--sim", "--camera", "front", "--station", str(station_file),
-               "--width", str(W), "--height", str(H), "--seed", "7", "--data-dir", str(tmp_path / "data"),
-               "--out", str(out)])
+               "--width", str(W), "--height", str(H), "--seed", "7", "--poses", "36",
+               "--data-dir", str(tmp_path / "data"), "--out", str(out)])
     assert rc == 0
     fig = json.loads(out.read_text())["cameras"]["front"]
     err = fig["error"]
@@ -154,10 +154,10 @@ def test_bad_input_gets_a_clear_message_and_stores_nothing(station_file, tmp_pat
             _camera_run(st, rig, tech, data, panel=rig.panel)
         # the front panel showed the coverage (through the real panel driver and protocol)
         deadline = time.monotonic() + 3.0
-        while not rig.sim_panel.lcd_lines()[0].startswith("CAL 5/15") and time.monotonic() < deadline:
+        while not rig.sim_panel.lcd_lines()[0].startswith("CAL 5/24") and time.monotonic() < deadline:
             time.sleep(0.01)
         lcd = rig.sim_panel.lcd_lines()
-        assert lcd[0].startswith("CAL 5/15 cells"), lcd
+        assert lcd[0].startswith("CAL 5/24 cells"), lcd
         assert lcd[1].startswith("tilt L"), lcd
     good, bad = list_calibrations(data, "front")
     assert [c.id for c in good] == [before.id] and not bad
