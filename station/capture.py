@@ -1,10 +1,11 @@
 """One view: wait out the sway, then grab every camera and write the images losslessly.
 
 Why one object per scan: the cameras are configured once (the profile's exposure and
-gain, the station's resolution) and the settle camera is switched to a reduced
+gain, the station's resolution) and the settle cameras are switched to a reduced
 resolution only while it watches the sway (cheap frames: a real camera would use
 binning or a region of interest; the simulator renders fewer rays), then back before
-the capture. Each view's metadata records what a later stage needs to trust the image:
+the capture. The cameras take turns watching the sway: a stem swinging along one
+camera's line of sight is still seen by the other. Each view's metadata records what a later stage needs to trust the image:
 encoder angle, settle time and residual motion, warnings, exposure. `timings` keeps
 clock seconds per phase (settle, capture) and real seconds for writing, for
 `station bench scan`.
@@ -28,7 +29,7 @@ class Capturer:
     """Settle + capture for every view of one scan (cameras keyed by station name)."""
 
     def __init__(self, cameras: dict[str, Camera], station: StationConfig, profile: Profile, clock: Clock,
-                 settle_camera: str | None = None, settle_scale: float = 0.5, grab_timeout_s: float = 3.0,
+                 settle_cameras: list[str] | None = None, settle_scale: float = 0.5, grab_timeout_s: float = 3.0,
                  settle_mode: str | None = None, fixed_delay_s: float | None = None) -> None:
         missing = [c.name for c in station.cameras if c.name not in cameras]
         if missing:
@@ -37,7 +38,8 @@ class Capturer:
         self.station = station
         self.profile = profile
         self.clock = clock
-        self.settle_camera = settle_camera or station.cameras[0].name
+        # every camera takes turns watching the sway (one alone is blind along its axis)
+        self.settle_cameras = list(settle_cameras or [c.name for c in station.cameras])
         self.settle_scale = settle_scale
         self.grab_timeout_s = grab_timeout_s
         self.settle_mode = settle_mode or profile.settle.mode
@@ -66,29 +68,29 @@ class Capturer:
     def _set_low(self, low: bool) -> None:
         if low == self._low or self.settle_scale >= 1.0:
             return
-        name = self.settle_camera
-        s = self._full_settings(name)
-        if low:
-            cc = self.station.camera(name)
-            s.width = max(16, int(round(cc.width * self.settle_scale)))
-            s.height = max(16, int(round(cc.height * self.settle_scale)))
-        self.cameras[name].configure(s)
+        for name in self.settle_cameras:
+            s = self._full_settings(name)
+            if low:
+                cc = self.station.camera(name)
+                s.width = max(16, int(round(cc.width * self.settle_scale)))
+                s.height = max(16, int(round(cc.height * self.settle_scale)))
+            self.cameras[name].configure(s)
         self._low = low
 
     def settle(self, should_abort: Callable[[], bool] | None = None) -> SettleResult:
         """Wait out the sway per the profile (adaptive or fixed)."""
         st = self.profile.settle
-        cam = self.cameras[self.settle_camera]
-        full_w = self.station.camera(self.settle_camera).width
+        cams = [self.cameras[n] for n in self.settle_cameras]
+        widths = [self.station.camera(n).width for n in self.settle_cameras]
         t0 = self.clock.now()
         self._set_low(True)
         try:
             if self.settle_mode == "fixed":
-                res = wait_fixed(self.clock, self.fixed_delay_s, cam, st.threshold_px, full_w,
+                res = wait_fixed(self.clock, self.fixed_delay_s, cams[0], st.threshold_px, widths[0],
                                  st.frame_interval_s, self.grab_timeout_s, self.meter)
             else:
-                res = wait_settled(cam, self.clock, st.threshold_px, st.consecutive_frames, st.frame_interval_s,
-                                   st.max_wait_s, full_w, self.grab_timeout_s, should_abort, self.meter)
+                res = wait_settled(cams, self.clock, st.threshold_px, st.consecutive_frames, st.frame_interval_s,
+                                   st.max_wait_s, widths, self.grab_timeout_s, should_abort, self.meter)
         finally:
             self._set_low(False)
         self.timings["settle"] += self.clock.now() - t0

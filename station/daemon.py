@@ -221,6 +221,7 @@ class Daemon:
                 self.stop_key_at = time.monotonic()
                 if moving:
                     self.devices.turntable.stop()
+                    self._wait_at_rest()
                 raise ScanInterrupted("stop", "stopped by the operator")
             self.ui.flash(str(CommandRefused({"start": "start_scan", "ack": "acknowledge"}.get(cmd.name, cmd.name),
                                              self.machine.state)))
@@ -518,6 +519,17 @@ class Daemon:
         finally:
             self.timings["rotate"] += self.clock.now() - t0
         return float(encoder)
+
+    def _wait_at_rest(self) -> None:
+        """After a stop: poll until the table has decelerated to rest (e-stop still works)."""
+        t0 = self.clock.now()
+        while self.devices.turntable.status().moving and self.clock.now() - t0 < self.move_timeout_s:
+            for cmd in self._commands():
+                if cmd.name == "estop":
+                    self.stop_key_at = time.monotonic()
+                    self.devices.turntable.estop()
+                    raise ScanInterrupted("estop", "e-stop pressed")
+            self.clock.sleep(self.poll_s)
 
     def _interrupted(self, folder: ScanFolder, e: ScanInterrupted) -> ScanOutcome:
         if e.kind == "estop":

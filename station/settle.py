@@ -21,7 +21,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Sequence
 
 import cv2
 import numpy as np
@@ -120,8 +120,8 @@ def band_motion(prev: np.ndarray, cur: np.ndarray, mask: np.ndarray, bands: int 
     return worst
 
 
-def wait_settled(camera: Camera, clock: Clock, threshold_px: float, consecutive: int,
-                 frame_interval_s: float, max_wait_s: float, full_width: int | None = None,
+def wait_settled(camera: Camera | Sequence[Camera], clock: Clock, threshold_px: float, consecutive: int,
+                 frame_interval_s: float, max_wait_s: float, full_width: int | Sequence[int] | None = None,
                  grab_timeout_s: float = 2.0, should_abort: Callable[[], bool] | None = None,
                  meter: MotionMeter | None = None, min_span_s: float = 0.3,
                  max_gap_s: float = 1.0) -> SettleResult:
@@ -134,7 +134,13 @@ def wait_settled(camera: Camera, clock: Clock, threshold_px: float, consecutive:
     the threshold, samples are spaced further apart (up to `max_gap_s`): the swing
     decays on its own and every settle frame costs bus time (or a render). Ends with a
     warning at `max_wait_s`, or "aborted" when `should_abort()` says so.
+
+    With several cameras (and their full widths), samples take turns between them: one
+    camera cannot see a stem swinging along its line of sight, and the N deciding
+    samples then come from more than one direction at no extra frames.
     """
+    cams = list(camera) if isinstance(camera, (list, tuple)) else [camera]
+    widths = list(full_width) if isinstance(full_width, (list, tuple)) else [full_width] * len(cams)
     meter = meter or MotionMeter()
     t0 = clock.now()
     motions: list[float] = []
@@ -145,15 +151,16 @@ def wait_settled(camera: Camera, clock: Clock, threshold_px: float, consecutive:
     while True:
         meter.reset()
         m = None
+        k = len(motions) % len(cams)
         for _ in range(2):
             wait = next_t - clock.now()
             if wait > 0:
                 clock.sleep(wait)
-            frame = camera.grab(grab_timeout_s)
+            frame = cams[k].grab(grab_timeout_s)
             frames += 1
             next_t = max(next_t + frame_interval_s, clock.now())
             m = meter.feed(frame.image)
-        m = float(m) * _scale(full_width, frame.image)
+        m = float(m) * _scale(widths[k], frame.image)
         elapsed = clock.now() - t0
         motions.append(m)
         times.append(elapsed)
