@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 
 from station.calibration import routines
 from station.calibration.errors import BoardNotFound, NotEnoughPoses
@@ -31,12 +32,10 @@ W, H = 480, 344
 
 @pytest.fixture(scope="module")
 def station_file(tmp_path_factory) -> Path:
-    text = (ROOT / "profiles" / "station-sim.yaml").read_text()
-    text = text.replace("board_squares: [5, 4]", "board_squares: [12, 9]").replace(
-        "board_square_mm: 20.0", "board_square_mm: 9.0").replace("min_images: 15", "min_images: 24")
-    assert "[12, 9]" in text and "min_images: 24" in text
+    doc = yaml.safe_load((ROOT / "profiles" / "station-sim.yaml").read_text())
+    doc["station"]["calibration"].update(board_squares=[12, 9], board_square_mm=9.0, min_images=24)
     p = tmp_path_factory.mktemp("station") / "station-12x9.yaml"
-    p.write_text(text)
+    p.write_text(yaml.safe_dump(doc))
     return p
 
 
