@@ -51,8 +51,11 @@ station:
     position_mm: [95.0, 0.0]
     rotation_deg: 0.0
   calibration:
-    board_squares: [5, 4]
-    board_square_mm: 20.0
+    # The seed used 4 x 5 squares of 20 mm; with these 16 mm lenses that board fixes
+    # the principal point only to 4-7 px. 12 x 9 squares of 9 mm brings it inside 2 px
+    # (station calibrate camera --sim, tests/calibration).
+    board_squares: [12, 9]
+    board_square_mm: 9.0
     min_images: 15
     max_rms_px: 0.5
     max_age_days: 180
