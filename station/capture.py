@@ -29,7 +29,7 @@ class Capturer:
     """Settle + capture for every view of one scan (cameras keyed by station name)."""
 
     def __init__(self, cameras: dict[str, Camera], station: StationConfig, profile: Profile, clock: Clock,
-                 settle_cameras: list[str] | None = None, settle_scale: float = 0.5, grab_timeout_s: float = 3.0,
+                 settle_cameras: list[str] | None = None, settle_width: int = 320, grab_timeout_s: float = 3.0,
                  settle_mode: str | None = None, fixed_delay_s: float | None = None) -> None:
         missing = [c.name for c in station.cameras if c.name not in cameras]
         if missing:
@@ -40,7 +40,7 @@ class Capturer:
         self.clock = clock
         # every camera takes turns watching the sway (one alone is blind along its axis)
         self.settle_cameras = list(settle_cameras or [c.name for c in station.cameras])
-        self.settle_scale = settle_scale
+        self.settle_width = int(settle_width)  # settle frames this wide (or the camera's width)
         self.grab_timeout_s = grab_timeout_s
         self.settle_mode = settle_mode or profile.settle.mode
         self.fixed_delay_s = profile.settle.fixed_delay_s if fixed_delay_s is None else fixed_delay_s
@@ -66,14 +66,17 @@ class Capturer:
         return self.reports
 
     def _set_low(self, low: bool) -> None:
-        if low == self._low or self.settle_scale >= 1.0:
+        if low == self._low:
             return
         for name in self.settle_cameras:
+            cc = self.station.camera(name)
+            if cc.width <= self.settle_width:
+                continue
             s = self._full_settings(name)
             if low:
-                cc = self.station.camera(name)
-                s.width = max(16, int(round(cc.width * self.settle_scale)))
-                s.height = max(16, int(round(cc.height * self.settle_scale)))
+                scale = self.settle_width / cc.width
+                s.width = max(16, int(round(cc.width * scale)))
+                s.height = max(16, int(round(cc.height * scale)))
             self.cameras[name].configure(s)
         self._low = low
 

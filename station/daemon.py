@@ -78,7 +78,7 @@ class Daemon:
     """One station: call `start_up()` then `run()` (the service) or `scan(...)` (one scan)."""
 
     def __init__(self, station: StationConfig, profile: Profile, devices: Devices, clock: Clock,
-                 data_dir: Path | None = None, resume_policy: str = "ask", settle_scale: float = 0.5,
+                 data_dir: Path | None = None, resume_policy: str = "ask", settle_width: int = 320,
                  settle_mode: str | None = None, fixed_delay_s: float | None = None,
                  notifier=None, views: int | None = None, idle_poll_s: float = 0.05,
                  on_progress: Callable[[int, int, str], None] | None = None,
@@ -98,7 +98,7 @@ class Daemon:
         tt = station.turntable
         self.poll_s = tt.poll_interval_s
         self.move_timeout_s = tt.move_timeout_s
-        self.capturer = Capturer(devices.cameras, station, profile, clock, settle_scale=settle_scale,
+        self.capturer = Capturer(devices.cameras, station, profile, clock, settle_width=settle_width,
                                  settle_mode=settle_mode, fixed_delay_s=fixed_delay_s)
         pc = station.panel
         self.ui = PanelUI(devices.panel, pc.width if pc else 20, pc.lines if pc else 4)

@@ -44,7 +44,8 @@ def register(sub) -> None:
     p.add_argument("--views", type=int, default=12, help="views per scan (default 12, at most 60)")
     p.add_argument("--size", default="320x229", help="camera resolution WxH (default 320x229)")
     p.add_argument("--population", type=int, default=40, help="population drawn to pick from (default 40)")
-    p.add_argument("--settle-scale", type=float, default=0.5, help="settle frames at this fraction (default 0.5)")
+    p.add_argument("--settle-width", type=int, default=160,
+                   help="settle frames at most this wide (default 160: half the bench cameras)")
     p.add_argument("--station", type=Path, default=DEFAULT_STATION)
     p.add_argument("--profile", type=Path, default=DEFAULT_PROFILE)
     p.set_defaults(func=_run)
@@ -68,7 +69,7 @@ def pick_batch(n: int, population: int, species: str, thr_mm_s: float) -> list[i
     return [rows[i][1] for i in idx]
 
 
-def _scan_one(st, prof, seed: int, views: int, size, settle_scale: float, mode: str, delay_s: float | None,
+def _scan_one(st, prof, seed: int, views: int, size, settle_width: int, mode: str, delay_s: float | None,
               data_dir: Path) -> dict:
     from firmware_sim.station import SimulatedStation
     from station.clock import VirtualClock
@@ -79,7 +80,7 @@ def _scan_one(st, prof, seed: int, views: int, size, settle_scale: float, mode: 
     sst = sim.start()
     devices = sim.devices(frame_interval_s=prof.settle.frame_interval_s)
     try:
-        d = Daemon(sst, prof, devices, clock, data_dir=data_dir, views=views, settle_scale=settle_scale,
+        d = Daemon(sst, prof, devices, clock, data_dir=data_dir, views=views, settle_width=settle_width,
                    settle_mode=mode, fixed_delay_s=delay_s, queue_jobs=False)
         d.start_up()
         t0 = clock.now()
@@ -121,7 +122,7 @@ def _run(args) -> int:
     seeds = pick_batch(args.seedlings, max(args.population, args.seedlings), prof.species, thr_mm_s)
     t_wall = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="bench-scan-") as tmp:
-        adaptive = [_scan_one(st, prof, s, views, (w, h), args.settle_scale, "adaptive", None, Path(tmp) / f"a{s}")
+        adaptive = [_scan_one(st, prof, s, views, (w, h), args.settle_width, "adaptive", None, Path(tmp) / f"a{s}")
                     for s in seeds]
         # the batch's fixed delay: residual motion at every view no larger than adaptive's
         need = []
@@ -130,7 +131,7 @@ def _run(args) -> int:
             for v in a["views"]:
                 need.append(max(math.log(max(v["amp_end"], 1e-12) / max(v["amp_cap"], 1e-12)) / sm.sigma, 0.0))
         delay = max(need)
-        fixed = [_scan_one(st, prof, s, views, (w, h), args.settle_scale, "fixed", delay, Path(tmp) / f"f{s}")
+        fixed = [_scan_one(st, prof, s, views, (w, h), args.settle_width, "fixed", delay, Path(tmp) / f"f{s}")
                  for s in seeds]
     exposure_s = prof.capture.exposure_us * 1e-6
     limit = 0.0

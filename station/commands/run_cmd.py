@@ -38,7 +38,7 @@ def _run(args) -> int:
         return 2
     data_dir = Path(args.data_dir or st.data_dir)
     daemon = Daemon(st, prof, devices, clock, data_dir=data_dir, views=args.views,
-                    resume_policy=args.resume_policy, settle_scale=args.settle_scale)
+                    resume_policy=args.resume_policy, settle_width=args.settle_width)
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda s, f: daemon.terminate(s))
     server = StatusServer(args.socket or default_socket_path(data_dir), daemon.status)

@@ -33,8 +33,8 @@ def add_station_args(p: argparse.ArgumentParser, required: bool = False) -> None
     p.add_argument("--seed", type=int, default=0, help="with --sim: population seed of the seedling (default 0)")
     p.add_argument("--real-time", action="store_true", help="with --sim: wall clock instead of simulated time")
     p.add_argument("--views", type=int, help="views per scan (default: the profile's)")
-    p.add_argument("--settle-scale", type=float, default=0.5,
-                   help="settle frames at this fraction of the camera resolution (default 0.5)")
+    p.add_argument("--settle-width", type=int, default=320,
+                   help="settle frames at most this wide (binned / scaled; default 320 px)")
 
 
 def register(sub) -> None:
@@ -110,7 +110,7 @@ def _scan(args) -> int:
     data_dir = args.out or st.data_dir
     bar = ProgressBar()
     daemon = Daemon(st, prof, devices, clock, data_dir=data_dir, views=args.views, on_progress=bar,
-                    settle_scale=args.settle_scale, resume_policy="ask")
+                    settle_width=args.settle_width, resume_policy="ask")
     old = signal.signal(signal.SIGTERM, lambda s, f: daemon.terminate(s))
     t0 = time.perf_counter()
     try:

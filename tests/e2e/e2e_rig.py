@@ -43,7 +43,7 @@ class Rig:
         self.devices = self.sim.devices()
         self.profile = profile or load_profile(PROFILE)
         self.daemon = Daemon(self.station, self.profile, self.devices, self.clock, data_dir=data_dir,
-                             views=views, resume_policy=resume_policy)
+                             views=views, resume_policy=resume_policy, settle_width=160)
         self.data_dir = data_dir
         self.error: BaseException | None = None
         self.thread = threading.Thread(target=self._run, name="daemon", daemon=True)

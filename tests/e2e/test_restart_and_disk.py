@@ -55,7 +55,7 @@ def test_daemon_killed_mid_scan_is_found_and_resumed(tmp_path):
     station = _small_station(tmp_path)
     data = tmp_path / "data"
     p = _station("scan", "--sim", "--station", str(station), "--out", str(data), "--views", "8",
-                 "--plant-id", "P77", "--seed", "2")
+                 "--plant-id", "P77", "--seed", "2", "--settle-width", "160")
     try:
         def some_views():
             scans = data / "scans"
@@ -79,7 +79,7 @@ def test_daemon_killed_mid_scan_is_found_and_resumed(tmp_path):
     sock = tmp_path / "station.sock"
     d = _station("run", "--sim", "--station", str(station), "--profile",
                  str(REPO / "profiles" / "massoniana-1y.yaml"), "--data-dir", str(data),
-                 "--resume-policy", "resume", "--socket", str(sock), "--views", "8", "--seed", "2")
+                 "--resume-policy", "resume", "--socket", str(sock), "--views", "8", "--seed", "2", "--settle-width", "160")
     try:
         wait_for(lambda: ScanFolder(scan).status()["status"] == "complete", 120, "the resumed scan to complete")
         st = wait_for(lambda: (s := _status_or_none(sock)) and s["state"] == "idle" and s, 20,
@@ -109,7 +109,8 @@ def _status_or_none(sock: Path):
 def test_sigterm_mid_scan_checkpoints_and_exits_cleanly(tmp_path):
     station = _small_station(tmp_path)
     data = tmp_path / "data"
-    p = _station("scan", "--sim", "--station", str(station), "--out", str(data), "--views", "8")
+    p = _station("scan", "--sim", "--station", str(station), "--out", str(data), "--views", "8",
+                 "--settle-width", "160")
     try:
         wait_for(lambda: (data / "scans").is_dir() and any(
             len(ScanFolder(d).manifest()) >= 4 for d in (data / "scans").iterdir() if not d.name.startswith(".")),
