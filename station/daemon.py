@@ -237,6 +237,8 @@ class Daemon:
             self._home("start-up")
         except HardwareError as e:
             self._fault(f"start-up: {e}")
+            if self.notifier is not None:
+                self.notifier.ready()  # up, showing the fault: the operator acknowledges
             return []
         interrupted = find_interrupted(self.data_dir)
         if self.notifier is not None:
