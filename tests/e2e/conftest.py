@@ -1,3 +1,9 @@
-"""Fixtures of the end-to-end tests (the rig itself lives in e2e_rig.py)."""
+"""Fixtures of the end-to-end tests; the rig itself lives in e2e_rig.py, importable by the
+test modules under any --import-mode (this folder goes on sys.path first)."""
 
-from e2e_rig import rig_factory  # noqa: F401 - a fixture
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from e2e_rig import rig_factory  # noqa: E402,F401 - a fixture
