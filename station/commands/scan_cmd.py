@@ -100,7 +100,7 @@ def _scan(args) -> int:
 
     if not getattr(args, "verbose", False):
         # the progress bar says it; state changes stay in the scan's events.jsonl
-        for name in ("station.machine", "station.worker", "station.stages"):
+        for name in ("station.machine", "station.daemon", "station.worker", "station.stages"):
             logging.getLogger(name).setLevel(logging.WARNING)
     try:
         st, prof, clock, devices, sim = open_station(args, args.out)
