@@ -73,7 +73,7 @@ class MotionMeter:
     defeats tracking single dim needles. The motion is the largest band translation.
     """
 
-    def __init__(self, bands: int = 4) -> None:
+    def __init__(self, bands: int = 6) -> None:
         self.bands = bands
         self._prev: np.ndarray | None = None
 
@@ -89,7 +89,7 @@ class MotionMeter:
         return band_motion(prev, gray, foreground_mask(image), self.bands)
 
 
-def band_motion(prev: np.ndarray, cur: np.ndarray, mask: np.ndarray, bands: int = 4) -> float:
+def band_motion(prev: np.ndarray, cur: np.ndarray, mask: np.ndarray, bands: int = 6) -> float:
     """Largest translation (px) of `bands` horizontal bands of the foreground box."""
     ys, xs = np.nonzero(mask)
     if len(ys) < 8:

@@ -67,7 +67,7 @@ def test_meter_reads_known_shifts_and_ignores_noise(seedling):
 
 
 def test_adaptive_settle_waits_until_the_swing_has_decayed(seedling):
-    clock, motion, cam, px_per_mm = _rig(seedling)
+    clock, motion, cam, px_per_mm = _rig(seedling, FULL)  # settle frames 320 wide, as the daemon's
     t_end = _step(clock, motion)
     sm = seedling.sway_model
     thr = 0.15  # px at 320 x 229 (0.6 px at the station's 1280 x 916)
