@@ -35,6 +35,24 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
     _fsync_dir(path.parent)
 
 
+def write_bytes_new(path: str | os.PathLike, data: bytes) -> None:
+    """Like write_bytes_atomic, but never replaces an existing file (FileExistsError):
+    the temporary file is hard-linked to its name instead of renamed over it. For
+    versioned records (calibrations) that must never be overwritten."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.link(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    _fsync_dir(path.parent)
+
+
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     write_bytes_atomic(path, text.encode("utf-8"))
 

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
 
+from station.atomic import write_bytes_new
 from station.camera_model import Intrinsics, Pose, rotation_y
 
 log = logging.getLogger(__name__)
@@ -194,28 +195,6 @@ def calibration_status(data_dir, cameras, max_age_days: float,
     return warnings, ids
 
 
-def _fsync_dir(directory: Path) -> None:
-    fd = os.open(directory, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
-def _write_new(path: Path, data: bytes) -> None:
-    """Write `path` atomically and refuse to replace an existing file (link, not rename)."""
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.link(tmp, path)  # FileExistsError if someone took the name
-    finally:
-        tmp.unlink(missing_ok=True)
-    _fsync_dir(path.parent)
-
-
 def save_calibration(data_dir, camera: str, kind: str, sections: dict, station: str = "",
                      now: datetime | float | None = None, carry_forward: bool = True,
                      extra_files: dict[str, bytes] | None = None) -> StoredCalibration:
@@ -244,6 +223,6 @@ def save_calibration(data_dir, camera: str, kind: str, sections: dict, station: 
             "parent": parent.id if parent else None, "files": sorted(files), **body}
     validate(data, path)
     for name, blob in files.items():
-        _write_new(d / name, blob)
-    _write_new(path, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode("utf-8"))
+        write_bytes_new(d / name, blob)
+    write_bytes_new(path, (json.dumps(data, indent=2, sort_keys=True) + "\n").encode("utf-8"))
     return StoredCalibration(cid, path, data)
