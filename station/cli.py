@@ -22,6 +22,7 @@ COMMAND_MODULES = (
     "station.commands.calibrate_cmd",
     "station.commands.scan_cmd",
     "station.commands.run_cmd",
+    "station.commands.control_cmd",
 )
 
 

@@ -57,11 +57,14 @@ def _peer_uid(conn: socket.socket) -> int:
 
 
 class StatusServer:
-    """Answers "status" (the daemon's get_status() as JSON) and "ping" on a Unix socket."""
+    """Answers "status" (the daemon's get_status() as JSON), "ping", and the commands in
+    `actions` (e.g. "ack", "stop", "estop": name -> callable queuing it) on a Unix socket."""
 
-    def __init__(self, socket_path: Path, get_status: Callable[[], dict], timeout_s: float = 2.0):
+    def __init__(self, socket_path: Path, get_status: Callable[[], dict], timeout_s: float = 2.0,
+                 actions: dict[str, Callable[[], None]] | None = None):
         self.socket_path = Path(socket_path)
         self.get_status = get_status
+        self.actions = dict(actions or {})
         self.timeout_s = timeout_s
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
@@ -171,8 +174,12 @@ class StatusServer:
                 reply = {"ok": False, "error": f"status failed: {type(e).__name__}: {e}"}
         elif cmd == "ping":
             reply = {"ok": True, "pong": True, "pid": os.getpid()}
+        elif cmd in self.actions:
+            self.actions[cmd]()
+            reply = {"ok": True, "queued": cmd}
         else:
-            reply = {"ok": False, "error": f"unknown request {cmd[:40]!r} (expected 'status' or 'ping')"}
+            known = ", ".join(repr(c) for c in ("status", "ping", *self.actions))
+            reply = {"ok": False, "error": f"unknown request {cmd[:40]!r} (expected one of {known})"}
         conn.sendall((json.dumps(reply, default=str) + "\n").encode("utf-8"))
 
 
