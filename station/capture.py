@@ -51,9 +51,9 @@ class Capturer:
 
     def _full_settings(self, name: str) -> CameraSettings:
         cc = self.station.camera(name)
-        cap = self.profile.capture
+        cap = self.profile.capture  # the species' exposure wins over the camera's default
         return CameraSettings(width=cc.width, height=cc.height, pixel_format=cc.pixel_format,
-                              exposure_us=cc.exposure_us or cap.exposure_us, gain_db=cap.gain_db, trigger=True)
+                              exposure_us=cap.exposure_us, gain_db=cap.gain_db, trigger=True)
 
     def prepare(self) -> dict[str, ConfigureReport]:
         """Configure every camera for capture; log what a device could not set."""
