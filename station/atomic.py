@@ -19,7 +19,7 @@ def _fsync_dir(directory: Path) -> None:
         os.close(fd)
 
 
-def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
+def _write_durably(path: str | os.PathLike, data: bytes, replace: bool) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
@@ -28,29 +28,24 @@ def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+        if replace:
+            os.replace(tmp, path)
+        else:
+            os.link(tmp, path)  # FileExistsError rather than replacing
+    finally:
+        tmp.unlink(missing_ok=True)  # after a rename there is nothing left to remove
     _fsync_dir(path.parent)
+
+
+def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:
+    _write_durably(path, data, replace=True)
 
 
 def write_bytes_new(path: str | os.PathLike, data: bytes) -> None:
     """Like write_bytes_atomic, but never replaces an existing file (FileExistsError):
     the temporary file is hard-linked to its name instead of renamed over it. For
     versioned records (calibrations) that must never be overwritten."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.link(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    _fsync_dir(path.parent)
+    _write_durably(path, data, replace=False)
 
 
 def write_text_atomic(path: str | os.PathLike, text: str) -> None:
