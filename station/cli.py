@@ -23,6 +23,7 @@ COMMAND_MODULES = (
     "station.commands.scan_cmd",
     "station.commands.run_cmd",
     "station.commands.control_cmd",
+    "station.commands.cameras_cmd",
 )
 
 

@@ -38,15 +38,19 @@ def build_panel(st: StationConfig, clock: Clock):
     return panel
 
 
+def camera_selector(cc: CameraConfig) -> int | str:
+    """The GenICam device selector of a camera entry: `device` (digits = an index), or 0."""
+    if cc.device is None:
+        return 0
+    return int(cc.device) if cc.device.isdigit() else cc.device
+
+
 def build_camera(cc: CameraConfig, clock: Clock, world=None, seed: int = 0,
                  frame_interval_s: float = 0.05) -> Camera:
     if cc.driver == "genicam":
         from station.hardware.genicam_camera import GenICamCamera
 
-        selector = cc.device if cc.device is not None else 0
-        if isinstance(selector, str) and selector.isdigit():
-            selector = int(selector)
-        return GenICamCamera(cc.name, str(cc.cti), selector, clock)
+        return GenICamCamera(cc.name, str(cc.cti), camera_selector(cc), clock)
     if world is None:
         raise DeviceConfigError(f"camera {cc.name!r}: driver 'sim' needs the simulator "
                                 f"(run with --sim, or use a station file with genicam cameras)")

@@ -127,6 +127,43 @@ def hold_producer(cti_path: str) -> Iterator[None]:
         _POOL.release(prod)
 
 
+def select_device(infos: list, sel: int | str | dict[str, str], where: str) -> Any:
+    """The one device info that `sel` names: an index, a string matched against serial
+    number, id, user-defined name, then model, or a dict of fields; CameraError otherwise."""
+    listing = ", ".join(_describe(i) for i in infos) or "none"
+    if isinstance(sel, bool) or not isinstance(sel, (int, str, dict)):
+        raise CameraError(f"{where}: device_selector must be an index, a string or a"
+                          f" dict, not {sel!r}")
+    if isinstance(sel, int):
+        if 0 <= sel < len(infos):
+            return infos[sel]
+        raise CameraError(f"{where}: no device at index {sel}; devices: {listing}")
+    if isinstance(sel, dict):
+        hits = [i for i in infos
+                if all(str(_info_value(i, k)) == str(v) for k, v in sel.items())]
+    else:
+        hits = []
+        for key in ("serial_number", "id_", "user_defined_name", "model"):
+            hits = [i for i in infos if _info_value(i, key) == sel]
+            if hits:
+                break
+    if len(hits) == 1:
+        return hits[0]
+    what = "several devices match" if hits else "no device matches"
+    raise CameraError(f"{where}: {what} selector {sel!r}; devices: {listing}")
+
+
+def resolve_device(cti_path: str, sel: int | str | dict[str, str], where: str = "") -> int:
+    """Index of the device that `sel` opens on this producer (CameraError if none / several)."""
+    prod = _POOL.acquire(cti_path)
+    try:
+        with prod.lock:
+            infos = list(prod.harvester.device_info_list)
+            return infos.index(select_device(infos, sel, where or cti_path))
+    finally:
+        _POOL.release(prod)
+
+
 def list_devices(cti_path: str) -> list[dict[str, Any]]:
     """What the producer offers (index, serial_number, model, vendor, id_, name,
     access_status), e.g. for `station` config checks and the technician."""
@@ -225,30 +262,8 @@ class GenICamCamera:
         return self._ia
 
     def _find_device(self, harvester: Harvester) -> Any:
-        infos = list(harvester.device_info_list)
-        sel = self.device_selector
-        listing = ", ".join(_describe(i) for i in infos) or "none"
-        where = f"camera {self.name!r} on {self.cti_path}"
-        if isinstance(sel, bool) or not isinstance(sel, (int, str, dict)):
-            raise CameraError(f"{where}: device_selector must be an index, a string or a"
-                              f" dict, not {sel!r}")
-        if isinstance(sel, int):
-            if 0 <= sel < len(infos):
-                return infos[sel]
-            raise CameraError(f"{where}: no device at index {sel}; devices: {listing}")
-        if isinstance(sel, dict):
-            hits = [i for i in infos
-                    if all(str(_info_value(i, k)) == str(v) for k, v in sel.items())]
-        else:
-            hits = []
-            for key in ("serial_number", "id_", "user_defined_name", "model"):
-                hits = [i for i in infos if _info_value(i, key) == sel]
-                if hits:
-                    break
-        if len(hits) == 1:
-            return hits[0]
-        what = "several devices match" if hits else "no device matches"
-        raise CameraError(f"{where}: {what} selector {sel!r}; devices: {listing}")
+        return select_device(list(harvester.device_info_list), self.device_selector,
+                             f"camera {self.name!r} on {self.cti_path}")
 
     def _create(self) -> None:
         prod = self._producer
