@@ -41,5 +41,5 @@ def _send(args) -> int:
     if not reply.get("ok"):
         print(f"station {args.action}: {reply.get('error')}", file=sys.stderr)
         return 1
-    print(f"{args.action}: sent to the daemon")
+    print(f"{args.action}: sent; the daemon applies it if its state allows (see station status)")
     return 0
