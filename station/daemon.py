@@ -461,11 +461,13 @@ class Daemon:
             return self._interrupted(folder, e)
         except ScanWriteError as e:
             msg = f"disk full? {e}" if "disk full" in str(e) else str(e)
-            self._fault(msg)
+            # the folder's state is made durable before the operator is told: whoever
+            # reads the panel's FAULT finds the scan already closed
             try:
                 folder.set_status("incomplete", message=str(e), reason="write failed")
             except (ScanWriteError, ScanFolderError) as e2:
                 log.error("cannot mark %s incomplete: %s", folder.path.name, e2)
+            self._fault(msg)
             self._register(folder)
             return self._ended(ScanOutcome(folder, "incomplete", str(e), views_done=self.current_view))
         except HardwareError as e:
