@@ -138,6 +138,11 @@ class Daemon:
         """Thread-safe: queue a command (from the control socket, a signal, a test)."""
         self._requests.put(command)
 
+    def control_actions(self) -> dict:
+        """The panel's commands that the control socket offers (`station ack|stop|estop`),
+        each queuing the same Command a key press would."""
+        return {name: (lambda name=name: self.request(Command(name))) for name in ("ack", "stop", "estop")}
+
     def terminate(self, signum: int | None = None) -> None:
         """SIGTERM: finish (or checkpoint) the current view, leave the scan resumable, exit."""
         log.info("termination requested (signal %s)", signum)

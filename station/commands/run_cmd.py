@@ -41,10 +41,8 @@ def _run(args) -> int:
                     resume_policy=args.resume_policy, settle_width=args.settle_width)
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda s, f: daemon.terminate(s))
-    from station.panel_ui import Command
-
-    actions = {name: (lambda name=name: daemon.request(Command(name))) for name in ("ack", "stop", "estop")}
-    server = StatusServer(args.socket or default_socket_path(data_dir), daemon.status, actions=actions)
+    server = StatusServer(args.socket or default_socket_path(data_dir), daemon.status,
+                          actions=daemon.control_actions())
     try:
         data_dir.mkdir(parents=True, exist_ok=True)
         server.start()

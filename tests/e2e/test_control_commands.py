@@ -9,12 +9,11 @@ import sys
 from e2e_rig import wait_for
 from firmware_sim.faults import Fault
 from station.control import StatusServer, request
-from station.panel_ui import Command
 
 
 def _serve(rig, tmp_path):
-    actions = {n: (lambda n=n: rig.daemon.request(Command(n))) for n in ("ack", "stop", "estop")}
-    return StatusServer(tmp_path / "station.sock", rig.daemon.status, actions=actions).start()
+    return StatusServer(tmp_path / "station.sock", rig.daemon.status,
+                        actions=rig.daemon.control_actions()).start()
 
 
 def _cli(sock, action):
