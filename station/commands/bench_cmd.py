@@ -13,6 +13,7 @@ import importlib
 BENCHMARKS = {
     "render": "station.bench.render",
     "scan": "station.bench.scan",
+    "process": "station.bench.process",
 }
 
 
