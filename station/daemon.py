@@ -52,6 +52,9 @@ class Devices:
     cameras: dict[str, Camera]
     panel: FrontPanel | None = None
     closers: list[Callable[[], None]] = field(default_factory=list)
+    # files every new scan folder gets at creation ({relative path: bytes}), e.g. the
+    # simulator's ground_truth.json: the daemon adds them without knowing what they are
+    scan_files: list[Callable[[], dict[str, bytes]]] = field(default_factory=list)
 
     def close(self) -> None:
         for c in [*self.cameras.values(), self.panel, self.turntable]:
@@ -388,9 +391,12 @@ class Daemon:
         if not self.machine.allowed("start_scan"):
             raise CommandRefused("start_scan", self.machine.state)
         n = int(views or self.views)
-        cal = self._calibration()
+        cal, files = self._calibration()
+        for hook in self.devices.scan_files:
+            files.update(hook())
         folder = ScanFolder.create(self.data_dir, plant_id, self.profile, self.station, cal,
-                                   started_at=time.time(), views=n, cameras=list(self.devices.cameras))
+                                   started_at=time.time(), views=n, cameras=list(self.devices.cameras),
+                                   files=files)
         for w in cal.get("warnings", []):
             folder.append_event({"event": "warning", "message": w})
         self._register(folder)
@@ -406,17 +412,16 @@ class Daemon:
         log.info("resuming %s from view %d", folder.path.name, rep.first_missing_view)
         return self._scan_loop(folder, rep.first_missing_view, f"resume from view {rep.first_missing_view}")
 
-    def _calibration(self) -> dict:
-        """Which calibration each camera would use, and warnings (none / too old)."""
-        from station.calibration.store import calibration_status
+    def _calibration(self) -> tuple[dict, dict[str, bytes]]:
+        """Which calibration each camera uses, warnings (none / too old), and the copies of
+        those versions for the scan folder (station.scan.folder.calibration_record)."""
+        from station.scan.folder import calibration_record
 
-        names = [c.name for c in self.station.cameras]
-        now = self.calibration_now()
-        warnings, ids = calibration_status(self.data_dir, names, self.profile.calibration_max_age_days, now)
-        for w in warnings:
+        doc, files = calibration_record(self.data_dir, [c.name for c in self.station.cameras],
+                                        self.profile.calibration_max_age_days, self.calibration_now())
+        for w in doc["warnings"]:
             log.warning("calibration: %s", w)
-        return {"cameras": {n: {"id": ids.get(n)} for n in names}, "warnings": list(warnings),
-                "max_age_days": self.profile.calibration_max_age_days, "checked_at": now}
+        return doc, files
 
     def _register(self, folder: ScanFolder) -> None:
         try:

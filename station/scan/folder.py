@@ -32,6 +32,7 @@ STATUSES = ("scanning", "complete", "incomplete", "failed")
 Status = Literal["scanning", "complete", "incomplete", "failed"]
 RESERVE_NAME = ".reserve"
 RESERVE_BYTES = 256 * 1024
+CALIBRATION_DIR = "calibration"  # copies of the calibration versions a scan uses
 _SCAN_KEYS = ("format", "scan_id", "plant_id", "status", "profile", "station", "calibration",
               "started_at", "views", "cameras", "step_deg")
 
@@ -70,6 +71,66 @@ def _calibration_summary(calibration: dict) -> dict:
     return summary
 
 
+def calibration_copy(data_dir, calibration_id: str) -> tuple[str, bytes]:
+    """(path in the scan folder, exact bytes) of one stored calibration version, read from the
+    data dir's store and checked, so the scan carries the numbers it was made with."""
+    from station.calibration.store import CalibrationFileError, validate
+
+    camera, sep, stem = str(calibration_id).partition("/")
+    check_name("camera name", camera)
+    if not sep or not stem or "/" in stem or stem.startswith("."):
+        raise CalibrationFileError(f"calibration id {calibration_id!r}: expected <camera>/<timestamp>")
+    src = Path(data_dir) / CALIBRATION_DIR / camera / f"{stem}.json"
+    try:
+        blob = src.read_bytes()
+        data = json.loads(blob.decode("utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CalibrationFileError(f"{src}: cannot read: {e}") from e
+    validate(data, src)
+    if data["id"] != calibration_id:
+        raise CalibrationFileError(f"{src}: id: expected {calibration_id!r}, got {data['id']!r}")
+    return f"{CALIBRATION_DIR}/{camera}/{stem}.json", blob
+
+
+def calibration_record(data_dir, cameras: list[str], max_age_days: float,
+                       now: float) -> tuple[dict, dict[str, bytes]]:
+    """What a new scan records about its calibrations (calibration.json) and the byte-for-byte
+    copies it carries ({path in the scan: bytes}), so the scan processes the same elsewhere."""
+    from station.calibration.store import CalibrationFileError, calibration_status
+
+    warnings, ids = calibration_status(data_dir, cameras, max_age_days, now)
+    entries: dict[str, dict] = {}
+    files: dict[str, bytes] = {}
+    for n in cameras:
+        entries[n] = {"id": ids.get(n)}
+        if ids.get(n) is None:
+            continue
+        try:
+            rel, blob = calibration_copy(data_dir, ids[n])
+        except (CalibrationFileError, ValueError) as e:  # vanished or changed since the check
+            warnings.append(f"camera {n}: calibration {ids[n]} cannot be copied into the scan ({e}); "
+                            f"nominal lens and pose used")
+            entries[n] = {"id": None}
+            continue
+        entries[n].update(file=rel, sha256=sha256_bytes(blob))
+        files[rel] = blob
+    return ({"cameras": entries, "warnings": list(warnings), "max_age_days": max_age_days,
+             "checked_at": now}, files)
+
+
+def _check_extra_path(rel: str) -> str:
+    """A file a creator adds to a new scan: a relative path of safe names, not a core file."""
+    parts = str(rel).split("/")
+    if not parts or any(not p or p.startswith(".") or p == ".." for p in parts) or str(rel).startswith("/"):
+        raise ValueError(f"scan file {rel!r}: expected a relative path of plain names")
+    for p in parts:
+        check_name("scan file name part", p)
+    if rel in ("scan.json", "manifest.jsonl", "profile.yaml", "station.yaml", "calibration.json",
+               "events.jsonl") or parts[0] in ("images", "stages"):
+        raise ValueError(f"scan file {rel!r}: that name belongs to the scan folder itself")
+    return rel
+
+
 def _plain_yaml(root_key: str, obj: Any) -> bytes:
     """The config as loaded, under its root key, so `station config check` reads the copy back."""
     from station.schema import to_plain
@@ -101,8 +162,13 @@ class ScanFolder:
     # ---- creating and opening -------------------------------------------------------
     @classmethod
     def create(cls, data_dir: Path, plant_id: str, profile, station, calibration: dict,
-               started_at: float, views: int, cameras: list[str]) -> "ScanFolder":
+               started_at: float, views: int, cameras: list[str],
+               files: dict[str, bytes] | None = None) -> "ScanFolder":
+        """`files` {relative path: bytes}: more files that must be there from the start (the
+        calibration copies, a simulator's ground_truth.json), written inside the staging folder
+        so that they appear together with scan.json."""
         plant = sanitize_plant_id(plant_id)
+        files = {_check_extra_path(rel): bytes(blob) for rel, blob in (files or {}).items()}
         cameras = [check_name("camera name", c) for c in cameras]
         if not cameras:
             raise ValueError("a scan needs at least one camera")
@@ -125,6 +191,9 @@ class ScanFolder:
             write_bytes_atomic(staging / "calibration.json", (json.dumps(
                 calibration, indent=2, sort_keys=True, default=json_default) + "\n").encode("utf-8"))
             write_bytes_atomic(staging / "manifest.jsonl", b"")
+            for rel, blob in sorted(files.items()):
+                (staging / rel).parent.mkdir(parents=True, exist_ok=True)
+                write_bytes_atomic(staging / rel, blob)
             for cam in cameras:
                 (staging / "images" / cam).mkdir(parents=True)
             for n in range(1, 100000):
@@ -340,4 +409,4 @@ def find_interrupted(data_dir: Path) -> list[ScanFolder]:
 
 
 __all__ = ["ScanFolder", "ScanFolderError", "ScanWriteError", "ManifestError", "find_interrupted",
-           "sanitize_plant_id", "STATUSES"]
+           "sanitize_plant_id", "calibration_copy", "calibration_record", "CALIBRATION_DIR", "STATUSES"]

@@ -53,6 +53,12 @@ class StageContext:
 
         return load_station(self.folder.path / "station.yaml")
 
+    def cameras(self):
+        """Every image's camera, from the scan folder only (station.scan.cameras.scan_cameras)."""
+        from station.scan.cameras import scan_cameras
+
+        return scan_cameras(self.folder)
+
 
 @dataclass(frozen=True)
 class Stage:
