@@ -6,15 +6,25 @@ light coils light the scene; the panel is the operator's. `start()` brings them 
 pty links (or socket:// for the turntable) and returns a StationConfig whose URLs point
 at them, so the daemon is built exactly as for real hardware (station.hardware.factory);
 only the `sim` cameras take the world from here. The world's truth (the seedling's
-ground truth, the true camera parameters) is available for tests and is written next to
-every simulated scan (ground_truth.json).
+ground truth, the true camera parameters) is available for tests and is written into
+every simulated scan at its creation (ground_truth.json).
+
+One world: the true cameras (`true_cameras`) are the station file's nominal poses moved
+by a small perturbation seeded by the station file's `sim_seed`, with the configured
+true lens; `station calibrate --sim` (station/calibration/sim_rig.py) and the scans
+here use the same ones, so a simulated scan's calibration is its cameras'. Frames
+smaller than the station file's sensor are that sensor binned, as on the calibration rig.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import logging
+import zlib
 from pathlib import Path
+
+import numpy as np
 
 from firmware_sim.panel import SimulatedPanel
 from firmware_sim.turntable import SimTurntable
@@ -22,10 +32,69 @@ from firmware_sim.world.population import draw_spec
 from firmware_sim.world.scene import BlockSpec, StationWorld
 from firmware_sim.world.seedling import build_seedling
 from firmware_sim.world.spec import load_spec
+from station.camera_model import Intrinsics, Pose
 from station.clock import Clock
-from station.config import StationConfig
+from station.config import CameraConfig, StationConfig
 
 log = logging.getLogger("firmware_sim.station")
+
+
+TRUE_POSE_SHIFT_MM = 3.0  # how far the true cameras stand from the station file's nominal ones
+TRUE_POSE_TURN_DEG = 0.4
+
+
+def _rot(axis: int, deg: float) -> np.ndarray:
+    a = np.deg2rad(deg)
+    c, s = np.cos(a), np.sin(a)
+    i, j = [(1, 2), (2, 0), (0, 1)][axis]
+    R = np.eye(3)
+    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
+    return R
+
+
+def perturbed_pose(nominal: Pose, rng: np.random.Generator, shift_mm: float, turn_deg: float) -> Pose:
+    """The nominal camera moved by up to `shift_mm` and turned by up to `turn_deg`."""
+    dR = _rot(0, rng.uniform(-turn_deg, turn_deg)) @ _rot(1, rng.uniform(-turn_deg, turn_deg)) \
+        @ _rot(2, rng.uniform(-turn_deg, turn_deg))
+    c = nominal.center + rng.uniform(-shift_mm, shift_mm, 3)
+    R = dR @ nominal.R
+    return Pose(R, -R @ c)
+
+
+@dataclasses.dataclass(frozen=True)
+class TrueCamera:
+    """One simulated camera as it really is: lens at the station file's sensor size and pose
+    world -> camera (the world frame of station/camera_model.py: the plant frame at encoder 0)."""
+
+    name: str
+    intrinsics: Intrinsics
+    pose: Pose
+
+    def at_size(self, width: int, height: int) -> Intrinsics:
+        """The sensor binned to `width` x `height`."""
+        i = self.intrinsics
+        return i if (i.width, i.height) == (width, height) else i.scaled(width, height)
+
+
+def true_cameras(station: StationConfig, seed: int | None = None) -> dict[str, TrueCamera]:
+    """The simulated station's true cameras (seed: the station file's `sim_seed`). Each camera
+    draws from its own stream, so adding a camera does not move the others."""
+    seed = int(station.sim_seed if seed is None else seed)
+    out = {}
+    for cc in station.cameras:
+        rng = np.random.default_rng([seed, zlib.crc32(cc.name.encode("utf-8"))])
+        out[cc.name] = TrueCamera(cc.name, cc.sim_true_intrinsics(),
+                                  perturbed_pose(cc.nominal_pose(), rng, TRUE_POSE_SHIFT_MM, TRUE_POSE_TURN_DEG))
+    return out
+
+
+def binned_camera(cc: CameraConfig, width: int, height: int) -> CameraConfig:
+    """The camera entry for its sensor binned to `width` x `height`: bigger pixels, same lens,
+    so the nominal lens of the copy next to a scan still describes the images."""
+    k = cc.width / width
+    dx, dy = cc.sim_principal_offset_px
+    return dataclasses.replace(cc, width=width, height=height, pixel_um=cc.pixel_um * k,
+                               sim_principal_offset_px=(dx / k, dy * height / cc.height))
 
 
 class _WiredWorld(StationWorld):
@@ -59,6 +128,8 @@ class SimulatedStation:
         self.data_dir = data_dir
         self.spec = load_spec(seedling_spec) if seedling_spec is not None else draw_spec(seed, species)
         self.seedling = build_seedling(self.spec)
+        self.true_cameras = true_cameras(station)
+        self._gt: dict | None = None
         self.turntable: SimTurntable | None = None
         self.panel: SimulatedPanel | None = None
         self.world: StationWorld | None = None
@@ -82,7 +153,7 @@ class SimulatedStation:
                 changes["panel"] = None
             if self.camera_size is not None:
                 w, h = self.camera_size
-                changes["cameras"] = tuple(dataclasses.replace(c, width=w, height=h) for c in st.cameras)
+                changes["cameras"] = tuple(binned_camera(c, w, h) for c in st.cameras)
             if self.data_dir is not None:
                 changes["data_dir"] = Path(self.data_dir)
             self.station = dataclasses.replace(st, **changes)
@@ -99,13 +170,40 @@ class SimulatedStation:
 
         if self.station is None:
             raise RuntimeError("SimulatedStation.devices(): call start() first")
-        return build_devices(self.station, clock or self.clock, world=self.world, seed=self.seed,
-                             frame_interval_s=frame_interval_s)
+        devices = build_devices(self.station, clock or self.clock, world=self.world, seed=self.seed,
+                                frame_interval_s=frame_interval_s)
+        for name, cam in devices.cameras.items():  # the factory's sim cameras stand at the true poses
+            true = self.true_cameras[name]
+            cc = self.station.camera(name)
+            cam.native = true.intrinsics
+            cam.intrinsics = true.at_size(cc.width, cc.height)
+            cam.pose = true.pose
+        devices.scan_files.append(self.scan_files)
+        return devices
+
+    def ground_truth(self) -> dict:
+        """ground_truth.json: the seedling's traits, the true cameras at the scans' image size,
+        the block as placed (docs/scan-format.md)."""
+        from firmware_sim.world.ground_truth import ground_truth, station_truth
+
+        if self.station is None:
+            raise RuntimeError("SimulatedStation.ground_truth(): call start() first")
+        if self._gt is None:
+            sizes = {c.name: (c.width, c.height) for c in self.station.cameras}
+            self._gt = {**ground_truth(self.seedling),
+                        **station_truth(self.true_cameras, sizes, self.world.block, self.base.sim_seed)}
+        return self._gt
+
+    def scan_files(self) -> dict[str, bytes]:
+        """What the daemon puts into every new scan folder (Devices.scan_files)."""
+        return {"ground_truth.json": (json.dumps(self.ground_truth(), indent=2, sort_keys=True) + "\n").encode()}
 
     def write_ground_truth(self, scan_path: Path) -> dict:
-        from firmware_sim.world.ground_truth import write_ground_truth
+        from station.atomic import write_json_atomic
 
-        return write_ground_truth(Path(scan_path) / "ground_truth.json", self.seedling)
+        gt = self.ground_truth()
+        write_json_atomic(Path(scan_path) / "ground_truth.json", gt)
+        return gt
 
     def close(self) -> None:
         if self.panel is not None:

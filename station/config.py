@@ -116,6 +116,9 @@ class StationConfig:
     lights: LightsConfig = field(default_factory=LightsConfig)
     calibration_block: BlockConfig = field(default_factory=BlockConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
+    # The simulator's seed for its true camera poses (nominal + up to 3 mm / 0.4 deg), the
+    # same for calibration and scanning (firmware_sim.station.true_cameras).
+    sim_seed: int = field(default=0, metadata=_pos(0))
 
     def __post_init__(self) -> None:
         if not self.cameras:

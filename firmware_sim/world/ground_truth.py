@@ -60,6 +60,26 @@ def ground_truth(seedling) -> dict:
     return gt
 
 
+def station_truth(cameras: dict, sizes: dict[str, tuple[int, int]], block=None, sim_seed: int | None = None) -> dict:
+    """The simulated station's part of ground_truth.json: each true camera (`TrueCamera` of
+    firmware_sim.station) at the scan's image size, world -> camera in the station frame (= the
+    plant frame at encoder 0; at encoder a the camera is `pose.compose_turntable(a)`), and the block."""
+    out: dict = {"cameras": {}}
+    for name, cam in cameras.items():
+        w, h = sizes.get(name, (cam.intrinsics.width, cam.intrinsics.height))
+        out["cameras"][name] = {"intrinsics": cam.at_size(w, h).to_dict(),
+                                "sensor_intrinsics": cam.intrinsics.to_dict(),
+                                "pose_at_zero": cam.pose.to_dict(),
+                                "center_mm": [float(x) for x in cam.pose.center]}
+    if sim_seed is not None:
+        out["sim_seed"] = int(sim_seed)
+    if block is not None:
+        out["block"] = {"size_mm": [float(x) for x in block.size_mm],
+                        "center_xz_mm": [float(x) for x in block.center_xz],
+                        "yaw_deg": float(block.yaw_deg)}
+    return out
+
+
 def write_ground_truth(path: str | Path, seedling) -> dict:
     """Write the trait dict as JSON atomically; returns it."""
     gt = ground_truth(seedling)

@@ -2,10 +2,11 @@
 
 The turntable is the firmware simulator's Modbus slave driven through the real
 `ModbusTurntable` driver (so encoder angles come from the device, as on a real box);
-the cameras are `SimCamera`s rendering through the station config's true
-(`sim_*`) distortion. The true camera poses and block placement are the config's
-nominal ones plus a small seeded perturbation, so that the calibration has something to
-find and the result can be scored against the truth.
+the cameras are `SimCamera`s at the simulated station's true cameras
+(`firmware_sim.station.true_cameras`: the station file's nominal poses moved by up to
+3 mm / 0.4 deg, seeded by its `sim_seed`, and its true `sim_*` lens), the very cameras
+`station scan --sim` renders with, so a simulated scan's calibration is its cameras'.
+`seed` draws the rest (table start angle, block placement, sensor noise).
 """
 
 from __future__ import annotations
@@ -16,10 +17,10 @@ import numpy as np
 
 from firmware_sim.camera import SimCamera
 from firmware_sim.render import Light, RenderSettings
+from firmware_sim.station import perturbed_pose, true_cameras  # noqa: F401 - perturbed_pose re-exported
 from firmware_sim.turntable import SimTurntable
 from firmware_sim.world.chessboard import Chessboard
 from firmware_sim.world.scene import BlockSpec, StationWorld, default_lights
-from station.calibration.sim_technician import _rot
 from station.camera_model import Intrinsics, Pose
 from station.clock import VirtualClock
 from station.hardware.turntable import ModbusTurntable
@@ -58,15 +59,6 @@ class SimRig:
         self.close()
 
 
-def perturbed_pose(nominal: Pose, rng: np.random.Generator, shift_mm: float, turn_deg: float) -> Pose:
-    """The nominal camera moved by up to `shift_mm` and turned by up to `turn_deg`."""
-    dR = _rot("x", rng.uniform(-turn_deg, turn_deg)) @ _rot("y", rng.uniform(-turn_deg, turn_deg)) \
-        @ _rot("z", rng.uniform(-turn_deg, turn_deg))
-    c = nominal.center + rng.uniform(-shift_mm, shift_mm, 3)
-    R = dR @ nominal.R
-    return Pose(R, -R @ c)
-
-
 def lights_facing(station) -> tuple[Light, ...]:
     """The scene's default light strips, moved to the cameras' side of the axis (the
     station file may put the cameras at -z while the scene's defaults face +z)."""
@@ -80,11 +72,11 @@ def lights_facing(station) -> tuple[Light, ...]:
 
 
 def build_sim_rig(station, width: int | None = None, height: int | None = None, seed: int = 0,
-                  supersample: int = 3, shift_mm: float = 3.0, turn_deg: float = 0.4,
-                  exposure_us: float = 80_000.0, noise_sigma: float = 1.0,
+                  supersample: int = 3, exposure_us: float = 80_000.0, noise_sigma: float = 1.0,
                   board_margin_mm: float | None = None, with_panel: bool = False) -> SimRig:
     """A simulated box for `station` (a StationConfig). `width`/`height` bin the sensors
-    (tests use small images); `seed` fixes the truth's perturbation and the sensor noise."""
+    (tests use small images); the true cameras are the station's (`sim_seed`); `seed` fixes
+    the table's start, the block's placement and the sensor noise."""
     rng = np.random.default_rng(seed)
     clock = VirtualClock()
     tt = station.turntable
@@ -108,11 +100,11 @@ def build_sim_rig(station, width: int | None = None, height: int | None = None, 
     board = Chessboard(int(cal.board_squares[0]), int(cal.board_squares[1]), sq,
                        board_margin_mm if board_margin_mm is not None else sq, 2.0)
     cams, intr, poses = {}, {}, {}
+    truth = true_cameras(station)
     for k, cam in enumerate(station.cameras):
-        true = cam.sim_true_intrinsics()
-        if width is not None and height is not None:
-            true = true.scaled(width, height)
-        pose = perturbed_pose(cam.nominal_pose(), rng, shift_mm, turn_deg)
+        t = truth[cam.name]
+        true = t.at_size(width, height) if width is not None and height is not None else t.intrinsics
+        pose = t.pose
         sc = SimCamera(cam.name, world, true, pose, clock, exposure_us=exposure_us,
                        noise_sigma=noise_sigma, seed=seed * 100 + k, sub_instants=1)
         sc.open()

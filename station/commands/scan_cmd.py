@@ -44,6 +44,9 @@ def register(sub) -> None:
     p.add_argument("--plant-id", default="P00001", help="the plant's label (default P00001)")
     p.add_argument("--resume", action="store_true", help="resume the interrupted scan in the data directory")
     p.add_argument("--process", action="store_true", help="run the processing stages on the finished scan")
+    p.add_argument("--calibrate", action="store_true",
+                   help="with --sim: if the data directory has no calibration yet, calibrate the simulated "
+                        "station first (camera, turntable, scale by the simulated technician, ~2 min)")
     p.set_defaults(func=_scan)
 
 
@@ -103,6 +106,10 @@ def _scan(args) -> int:
         for name in ("station.machine", "station.daemon", "station.worker", "station.stages"):
             logging.getLogger(name).setLevel(logging.WARNING)
     try:
+        if getattr(args, "calibrate", False):
+            rc = _calibrate_if_needed(args)
+            if rc:
+                return rc
         st, prof, clock, devices, sim = open_station(args, args.out)
     except (ConfigError, HardwareError, ValueError, OSError) as e:
         print(f"station scan: {e}", file=sys.stderr)
@@ -138,8 +145,6 @@ def _scan(args) -> int:
     bar.done()
     wall = time.perf_counter() - t0
     folder = outcome.folder
-    if sim is not None:
-        sim.write_ground_truth(folder.path)
     recs = folder.manifest()
     settle = [r.get("settle_time_s") or 0.0 for r in recs]
     warn = sum(1 for r in recs if r.get("settle_warning"))
@@ -155,6 +160,49 @@ def _scan(args) -> int:
         from station.worker import run_worker
 
         run_worker(Path(data_dir), "scan-cli", once=True)
-        stages = folder.path / "stages"
-        print(f"processed: {', '.join(sorted(p.name for p in stages.iterdir())) if stages.is_dir() else 'nothing'}")
+        _print_outputs(folder.path)
     return 0 if outcome.status == "complete" else 1
+
+
+def _calibrate_if_needed(args) -> int:
+    """`--calibrate`: the simulated technician's session when a camera lacks a calibration."""
+    from station.calibration.errors import CalibrationError
+    from station.commands.sim_calibration import calibrate_sim_station, needs_calibration
+    from station.config import load_station
+
+    if not args.sim:
+        print("station scan: --calibrate needs --sim (a real station is calibrated by a technician: "
+              "station calibrate camera|turntable|scale)", file=sys.stderr)
+        return 2
+    st = load_station(args.station)
+    data_dir = Path(args.out or st.data_dir)
+    todo = needs_calibration(data_dir, st)
+    if not todo:
+        print(f"calibration: {data_dir / 'calibration'} has every camera's calibration; not calibrating again")
+        return 0
+    print(f"calibration: {', '.join(todo)} not calibrated in {data_dir}: the simulated technician calibrates "
+          f"the station (camera, turntable, scale)", flush=True)
+    t0 = time.perf_counter()
+    try:
+        fig = calibrate_sim_station(st, data_dir, show=lambda m: print(f"  {m}", flush=True))
+    except CalibrationError as e:
+        print(f"station scan: calibration refused, nothing stored: {e}", file=sys.stderr)
+        return 1
+    for n, c in fig["camera"]["cameras"].items():
+        tt = fig["turntable"]["cameras"][n]
+        print(f"  {n}: RMS {c['rms_px']:.3f} px, axis RMS {tt['rms_px']:.3f} px -> {c['id']} ... {tt['id']}")
+    print(f"  scale {fig['scale']['scale']:.5f} ({fig['scale']['scale_error_rel'] * 100:+.3f} %); "
+          f"calibrated in {time.perf_counter() - t0:.0f} s", flush=True)
+    return 0
+
+
+def _print_outputs(scan: Path) -> None:
+    """Where the processing results are: every file the stages wrote."""
+    stages = scan / "stages"
+    files = sorted(p for p in stages.rglob("*") if p.is_file()) if stages.is_dir() else []
+    if not files:
+        print("processed: nothing written")
+        return
+    print(f"processed: outputs in {stages}/")
+    for f in files:
+        print(f"  {f}")
