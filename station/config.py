@@ -166,6 +166,33 @@ class TraitsConfig:
 
 
 @dataclass(frozen=True)
+class CleanConfig:
+    """Cloud cleaning (docs/config.md): the seed's background colour box and SOR k = 6."""
+
+    background_rgb_min: tuple[int, int, int] = field(default=(0, 0, 0), metadata={"min": 0, "max": 255})
+    background_rgb_max: tuple[int, int, int] = field(default=(40, 45, 50), metadata={"min": 0, "max": 255})
+    sor_neighbours: int = field(default=6, metadata={"min": 1, "max": 100})
+    sor_std_ratio: float = field(default=2.0, metadata=_pos(0.1))
+    voxel_mm: float = field(default=0.0, metadata=_pos(0.0))  # 0: no down-sampling
+
+
+@dataclass(frozen=True)
+class QcConfig:
+    """Thresholds of the automatic reconstruction check (docs/config.md)."""
+
+    mask_iou_min: float = field(default=0.75, metadata={"min": 0.0, "max": 1.0})
+    pose_residual_max_px: float = field(default=2.0, metadata=_pos(0.0))
+    stem_points_per_mm_min: float = field(default=10.0, metadata=_pos(0.0))
+    block_tolerance_rel: float = field(default=0.02, metadata=_pos(0.0))
+
+
+@dataclass(frozen=True)
+class ReconstructConfig:
+    clean: CleanConfig = field(default_factory=CleanConfig)
+    qc: QcConfig = field(default_factory=QcConfig)
+
+
+@dataclass(frozen=True)
 class Profile:
     name: str
     species: Literal["massoniana", "millet"]
@@ -173,6 +200,7 @@ class Profile:
     settle: SettleConfig = field(default_factory=SettleConfig)
     capture: CaptureConfig = field(default_factory=CaptureConfig)
     traits: TraitsConfig = field(default_factory=TraitsConfig)
+    reconstruct: ReconstructConfig = field(default_factory=ReconstructConfig)
     calibration_max_age_days: float = field(default=90.0, metadata=_pos(0.0))
     description: str | None = None
 
