@@ -75,13 +75,13 @@ def _normals(points: np.ndarray, k: int = 10) -> np.ndarray:
 
     _, idx = cKDTree(points).query(points, k=k)
     nb = points[idx] - points[idx].mean(axis=1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", nb, nb)
+    cov = nb.transpose(0, 2, 1) @ nb
     _, vec = np.linalg.eigh(cov)
     return vec[:, :, 0]
 
 
 def similarity_fit(points: np.ndarray, truth: np.ndarray, iterations: int = 8, max_dist: float = 3.0,
-                   max_points: int = 40_000) -> dict:
+                   max_points: int = 20_000) -> dict:
     """Point-to-plane ICP for a similarity (scale about the origin, small rotation,
     translation) taking the cloud onto the truth: {"scale", "rot_deg", "offset_mm"}."""
     from scipy.spatial import cKDTree
@@ -147,7 +147,7 @@ def accuracy(points: np.ndarray, truth_points: np.ndarray, truth_labels: np.ndar
         out.update(height_mm=None, height_true_mm=None, height_rel_err=None)
     rigid = (L == 0) | (L == 1) | (L == 3)
     on_rigid = rigid[j]
-    Tr = T[rigid][:: max(1, int(rigid.sum()) // 120_000)]
+    Tr = T[rigid][:: max(1, int(rigid.sum()) // 40_000)]  # smooth surfaces: planes need few samples
     fit = similarity_fit(P[on_rigid], Tr) if rigid.sum() >= 100 and on_rigid.sum() >= 100 else None
     out["scale_rel_err"] = 1.0 / fit["scale"] - 1.0 if fit else None  # fit maps cloud -> truth
     out["frame_fit"] = fit

@@ -363,6 +363,7 @@ def align_to_pot(points: np.ndarray, *, camera_centres=None, camera_up=None, mm_
         messages.append(f"cloud units unknown: assumed 1 unit ~ {mm_per_unit:.4g} mm from the cloud's extent")
     k = float(mm_per_unit)
     P = P0 * k
+    Ps = P[:: max(1, len(P) // 50_000)]  # the wall search needs no more; the rim fit uses all
     if camera_centres is not None:
         rings = camera_centres if isinstance(camera_centres, (list, tuple)) else [camera_centres]
         u0, axis_pt, sign_known = up_from_cameras([np.asarray(r) * k for r in rings], camera_up)
@@ -373,8 +374,8 @@ def align_to_pot(points: np.ndarray, *, camera_centres=None, camera_up=None, mm_
         candidates, up_source, sign_known, axis_pt = list(vt), "principal_axes", False, None
     best = None
     for u in candidates:
-        ap = axis_pt if axis_pt is not None else _median_axis_point(P, u)
-        wall = _find_wall(P, u, ap, slice_mm, tol_mm, radius_range_mm, max_offset_mm)
+        ap = axis_pt if axis_pt is not None else _median_axis_point(Ps, u)
+        wall = _find_wall(Ps, u, ap, slice_mm, tol_mm, radius_range_mm, max_offset_mm)
         if wall is not None and (best is None or wall.score > best.score):
             best = wall
     if best is None:
@@ -383,7 +384,7 @@ def align_to_pot(points: np.ndarray, *, camera_centres=None, camera_up=None, mm_
                           f"{'camera ring axis' if up_source == 'cameras' else 'principal axes'} of the cloud")
     wall = best
     for _ in range(3):
-        end = _rim_end(P, wall, sign_known)
+        end = _rim_end(Ps, wall, sign_known)
         u = wall.u * end
         top = wall.slices[-1] if end > 0 else wall.slices[0]
         centre = (wall.origin + top[2][0] * wall.e1 + top[2][1] * wall.e2
@@ -397,7 +398,7 @@ def align_to_pot(points: np.ndarray, *, camera_centres=None, camera_up=None, mm_
                 break
         if math.degrees(math.acos(min(1.0, abs(float(n @ wall.u))))) < 3.0:
             break
-        nxt = _find_wall(P, n, centre, slice_mm, tol_mm, radius_range_mm, max_offset_mm)
+        nxt = _find_wall(Ps, n, centre, slice_mm, tol_mm, radius_range_mm, max_offset_mm)
         if nxt is None:
             break
         wall, sign_known = nxt, True  # slicing along n, which points to the plant

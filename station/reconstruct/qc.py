@@ -38,9 +38,9 @@ def reprojection_ious(points_world: np.ndarray, views: Sequence, *, max_points: 
                       scale: float = 0.5) -> list[float]:
     """IoU of the splatted cloud and the mask in every (CameraModel, bool mask) view.
 
-    Works at `scale` of the image size (speed); each point is drawn as a disc as wide as
-    the cloud's point spacing seen from that camera, then holes are closed, so a dense
-    enough correct cloud covers its silhouette."""
+    Works at `scale` of the image size (speed); each point marks its pixel, then a
+    closing as wide as the cloud's point spacing seen from that camera fills the gaps, so a dense
+    enough correct cloud covers its silhouette without thickening needles."""
     import cv2
     from scipy.spatial import cKDTree
 
@@ -66,9 +66,9 @@ def reprojection_ious(points_world: np.ndarray, views: Sequence, *, max_points: 
         img = np.zeros((hs, ws), np.uint8)
         img[vv[inside], uu[inside]] = 255
         z = float(np.median(pc[front, 2]))
-        r = int(np.clip(round(0.5 * cam.intrinsics.fx * ws / w * spacing / z), 1, 8))
+        r = int(np.clip(np.ceil(cam.intrinsics.fx * ws / w * spacing / z), 1, 8))
         k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
-        img = cv2.morphologyEx(cv2.dilate(img, k), cv2.MORPH_CLOSE, k) > 0
+        img = cv2.morphologyEx(img, cv2.MORPH_CLOSE, k) > 0  # fills gaps, keeps thin parts thin
         union = np.logical_or(img, m).sum()
         out.append(float(np.logical_and(img, m).sum() / union) if union else 0.0)
     return out

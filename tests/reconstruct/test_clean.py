@@ -1,0 +1,78 @@
+"""Cloud cleaning: background colour box, SOR (k = 6), voxels; every step counts."""
+
+import numpy as np
+import pytest
+
+from station.config import load_profile
+from station.reconstruct.clean import background_mask, clean_cloud, clean_with_config
+
+
+def _surface(n, rng):
+    """Points on a 100 x 100 mm sheet, a dense cluster SOR must keep."""
+    return np.stack([rng.uniform(0, 100, n), rng.uniform(0, 100, n), rng.normal(0, 0.1, n)], 1)
+
+
+def test_background_box_is_inclusive_and_counted():
+    col = np.array([[0, 0, 0], [40, 45, 50], [41, 45, 50], [40, 46, 50], [40, 45, 51], [20, 20, 20], [200, 10, 10]],
+                   np.uint8)
+    assert background_mask(col).tolist() == [True, True, False, False, False, True, False]
+    rng = np.random.default_rng(0)
+    pts = _surface(len(col) * 300, rng)
+    cols = np.repeat(col, 300, axis=0)
+    res = clean_cloud(pts, cols)
+    bg = res.steps[0]
+    assert bg["step"] == "background_colour" and bg["removed"] == 3 * 300
+    assert not background_mask(res.colours).any()
+    assert res.report()["input"] == len(pts) and res.report()["output"] == len(res.points)
+
+
+def test_sor_removes_far_outliers_and_reports_them():
+    rng = np.random.default_rng(1)
+    good = _surface(20_000, rng)
+    far = rng.uniform(-200, 300, (200, 3))
+    far[:, 2] = np.where(rng.uniform(size=200) < 0.5, -1, 1) * rng.uniform(20, 100, 200)  # off the sheet
+    pts = np.concatenate([good, far])
+    res = clean_cloud(pts, None, sor_neighbours=6, sor_std_ratio=2.0)
+    sor = res.steps[1]
+    assert sor["step"] == "statistical_outlier_removal" and sor["neighbours"] == 6
+    kept_far = (res.kept >= len(good)).sum()
+    assert kept_far <= 5, kept_far
+    lost_good = len(good) - (res.kept < len(good)).sum()
+    assert lost_good < 0.03 * len(good), lost_good
+    assert sor["removed"] == len(pts) - len(res.points)
+    assert res.steps[0].get("skipped") == "no colours"
+
+
+def test_voxel_downsampling_averages_and_counts():
+    # 4 points per 1 mm voxel on a 10 x 10 grid
+    base = np.stack(np.meshgrid(np.arange(10), np.arange(10), [0]), -1).reshape(-1, 3).astype(float)
+    offs = np.array([[0.2, 0.2, 0.2], [0.8, 0.2, 0.2], [0.2, 0.8, 0.8], [0.8, 0.8, 0.8]])
+    pts = (base[:, None, :] + offs[None]).reshape(-1, 3)
+    col = np.tile(np.array([[100, 60, 200], [120, 80, 220]] * 2, np.uint8), (100, 1))
+    res = clean_cloud(pts, col, sor_std_ratio=100.0, voxel_mm=1.0)
+    vox = res.steps[-1]
+    assert vox["step"] == "voxel_downsample" and vox["removed"] == 300 and len(res.points) == 100
+    assert np.allclose(res.points - np.floor(res.points), 0.5)
+    assert (res.colours == [110, 70, 210]).all()
+    again = clean_cloud(pts, col, sor_std_ratio=100.0, voxel_mm=1.0)
+    assert np.array_equal(again.points, res.points)  # deterministic
+
+
+def test_profile_section_drives_cleaning():
+    prof = load_profile("profiles/massoniana-1y.yaml")
+    c = prof.reconstruct.clean
+    assert (c.background_rgb_min, c.background_rgb_max, c.sor_neighbours) == ((0, 0, 0), (40, 45, 50), 6)
+    rng = np.random.default_rng(2)
+    pts = _surface(3000, rng)
+    col = np.full((3000, 3), 30, np.uint8)
+    col[:1000] = 90
+    res = clean_with_config(pts, col, c)
+    assert res.steps[0]["removed"] == 2000 and [s["step"] for s in res.steps] == [
+        "background_colour", "statistical_outlier_removal"]
+
+
+def test_bad_inputs_name_the_problem():
+    with pytest.raises(ValueError, match=r"points: expected an \(N,3\)"):
+        clean_cloud(np.zeros((5, 2)))
+    with pytest.raises(ValueError, match="colours: expected uint8"):
+        clean_cloud(np.zeros((5, 3)), np.zeros((5, 3), float))
