@@ -358,9 +358,21 @@ def align_to_pot(points: np.ndarray, *, camera_centres=None, camera_up=None, mm_
         raise PotNotFound(f"cloud: need an (N,3) array of at least 200 points to find a pot, got {P0.shape}")
     messages: list[str] = []
     if mm_per_unit is None:
+        # units unknown (an SfM cloud without cameras): guess from the extent, then wider
         ext = np.percentile(P0, 99, axis=0) - np.percentile(P0, 1, axis=0)
-        mm_per_unit = 250.0 / float(np.max(ext))
-        messages.append(f"cloud units unknown: assumed 1 unit ~ {mm_per_unit:.4g} mm from the cloud's extent")
+        g = 250.0 / float(np.max(ext))
+        errors = []
+        for f in (1.0, 0.6, 1.6, 0.4, 2.5):
+            try:
+                a = align_to_pot(P0, camera_centres=camera_centres, camera_up=camera_up, mm_per_unit=g * f,
+                                 slice_mm=slice_mm, tol_mm=tol_mm, radius_range_mm=radius_range_mm,
+                                 max_offset_mm=max_offset_mm)
+            except PotNotFound as e:
+                errors.append(f"1 unit ~ {g * f:.4g} mm: {e}")
+                continue
+            a.messages.insert(0, f"cloud units unknown: assumed 1 unit ~ {g * f:.4g} mm from the cloud's extent")
+            return a
+        raise PotNotFound("no pot found at any assumed cloud unit: " + "; ".join(errors))
     k = float(mm_per_unit)
     P = P0 * k
     Ps = P[:: max(1, len(P) // 50_000)]  # the wall search needs no more; the rim fit uses all
@@ -370,14 +382,18 @@ def align_to_pot(points: np.ndarray, *, camera_centres=None, camera_up=None, mm_
         candidates, up_source = [u0], "cameras"
     else:
         c = np.median(P, axis=0)
-        _, _, vt = np.linalg.svd(P[:: max(1, len(P) // 20000)] - c, full_matrices=False)
-        candidates, up_source, sign_known, axis_pt = list(vt), "principal_axes", False, None
+        _, _, vt = np.linalg.svd(Ps - c, full_matrices=False)
+        candidates = list(vt) + _normal_axes(Ps)
+        up_source, sign_known, axis_pt = "principal_axes", False, None
     best = None
+    Pc = Ps if len(candidates) == 1 else P[:: max(1, len(P) // 15_000)]  # scoring candidates
     for u in candidates:
-        ap = axis_pt if axis_pt is not None else _median_axis_point(Ps, u)
-        wall = _find_wall(Ps, u, ap, slice_mm, tol_mm, radius_range_mm, max_offset_mm)
+        ap = axis_pt if axis_pt is not None else _median_axis_point(Pc, u)
+        wall = _find_wall(Pc, u, ap, slice_mm, tol_mm, radius_range_mm, max_offset_mm)
         if wall is not None and (best is None or wall.score > best.score):
             best = wall
+    if best is not None and Pc is not Ps:
+        best = _find_wall(Ps, best.u, best.origin, slice_mm, tol_mm, radius_range_mm, max_offset_mm) or best
     if best is None:
         raise PotNotFound("no pot found: no run of at least 6 slices with a full circle of radius "
                           f"{radius_range_mm[0]:g}-{radius_range_mm[1]:g} mm across the "
@@ -416,6 +432,20 @@ def align_to_pot(points: np.ndarray, *, camera_centres=None, camera_up=None, mm_
             "span_mm": [min(heights), max(heights)]}
     rim = Rim(c_in, r / k, n, inl, ns, rms / k)
     return Alignment(T, rim, theta, alpha, up_source, info, messages)
+
+
+def _normal_axes(P: np.ndarray) -> list[np.ndarray]:
+    """Candidate up directions from the surface normals: the pot wall's normals are all
+    square to its axis, so the axis is an eigenvector of their scatter matrix (the wall,
+    the soil and the block's faces agree; leaves and needles blur it)."""
+    import open3d as o3d
+
+    sub = P[:: max(1, len(P) // 20_000)]
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(sub)))
+    pc.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn=16))
+    n = np.asarray(pc.normals)
+    _, vec = np.linalg.eigh(n.T @ n)
+    return [vec[:, k] for k in range(3)]
 
 
 def _median_axis_point(P: np.ndarray, u: np.ndarray) -> np.ndarray:
