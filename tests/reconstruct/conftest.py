@@ -1,0 +1,7 @@
+"""The reconstruction tests' helpers (phenoarch_data.py, sim_views.py) are importable by
+the test modules under any --import-mode: this folder goes on sys.path first."""
+
+import sys
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
