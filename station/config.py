@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Literal
 
 from station.camera_model import Intrinsics, Pose
-from station.schema import ConfigError, load_yaml, to_plain
+from station.schema import ConfigError, compose_file, load_node, load_yaml, root_keys, to_plain
 
 __all__ = ["ConfigError", "StationConfig", "Profile", "load_station", "load_profile",
            "load_any", "to_plain"]
@@ -186,20 +186,13 @@ def load_profile(path: str | Path) -> Profile:
 
 
 def load_any(path: str | Path) -> StationConfig | Profile:
-    """Load a station file or a profile, told apart by its top-level key."""
-    import yaml
-
-    try:
-        with open(path, encoding="utf-8") as f:
-            head = yaml.safe_load(f)
-    except OSError as e:
-        raise ConfigError([f"{path}: cannot read: {e.strerror}"]) from None
-    except yaml.YAMLError:
-        head = None  # let load_yaml report the exact position
-    if isinstance(head, dict) and "profile" in head:
-        return load_profile(path)
-    if isinstance(head, dict) and "station" in head:
-        return load_station(path)
-    if head is None:
-        return load_station(path)
-    raise ConfigError([f"{path}:1: expected a top-level key 'station' or 'profile', got {sorted(head) if isinstance(head, dict) else type(head).__name__}"])
+    """Load a station file or a profile, told apart by its top-level key (parsed once)."""
+    node = compose_file(path)
+    keys = root_keys(path, node)
+    if "profile" in keys:
+        return load_node(path, node, Profile, root_key="profile")
+    if "station" in keys:
+        return load_node(path, node, StationConfig, root_key="station")
+    got = ", ".join(repr(k)[:40] for k in sorted(keys)[:5])
+    raise ConfigError([f"{path}:{node.start_mark.line + 1}: expected a top-level key 'station' or "
+                       f"'profile', got {got}"])

@@ -10,12 +10,21 @@ errors, not silently ignored: a typo in a threshold must not pass for the defaul
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from pathlib import Path
 from typing import Any, Literal, get_args, get_origin
 
 import yaml
+
+# A station file or profile is a few KiB; anything this big is a mistake (a wrong file,
+# a runaway generator), and refusing it at once beats minutes of parsing.
+MAX_CONFIG_BYTES = 1 << 20
+# Aliases let a small file stand for a huge tree ("billion laughs"); the walk is capped.
+MAX_NODES = 200_000
+# libyaml's parser when present (fast, limits nesting itself), else the pure-Python one.
+_YAML_LOADER = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 
 
 class ConfigError(ValueError):
@@ -54,16 +63,44 @@ def _describe(tp: Any) -> str:
     return getattr(tp, "__name__", str(tp))
 
 
+class _TooBig(Exception):
+    """The node walk hit MAX_NODES (aliases expanding beyond any real config)."""
+
+
 class _Loader:
     def __init__(self, source: str):
         self.source = source
         self.problems: list[str] = []
+        self.nodes = 0
+
+    def keys(self, node: yaml.MappingNode, path: str) -> list[tuple[str, yaml.Node, yaml.Node]]:
+        """(key, key node, value node) of a mapping; non-scalar and repeated keys are
+        problems (YAML would keep only the last of a repeated key, silently)."""
+        out, seen = [], {}
+        for kn, vn in node.value:
+            if not isinstance(kn, yaml.ScalarNode):
+                self.err(kn, path, f"expected a plain key, got {_got(kn)}")
+                continue
+            key = str(kn.value)
+            sub = f"{path}.{key}" if path else key
+            if key in seen:
+                self.err(kn, sub, f"duplicate key (first at line {seen[key]}); keep only one")
+                continue
+            seen[key] = kn.start_mark.line + 1
+            out.append((key, kn, vn))
+        return out
 
     def err(self, node: yaml.Node | None, path: str, msg: str) -> None:
         line = f":{node.start_mark.line + 1}" if node is not None else ""
-        self.problems.append(f"{self.source}{line}: {path or '<top>'}: {msg}")
+        text = f"{path or '<top>'}: {msg}"
+        # one problem, one line: a key or value with a newline must not forge another
+        text = "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+        self.problems.append(f"{self.source}{line}: {text}")
 
     def convert(self, node: yaml.Node, tp: Any, path: str, meta: dict) -> Any:
+        self.nodes += 1
+        if self.nodes > MAX_NODES:
+            raise _TooBig()
         origin = get_origin(tp)
         if origin in (typing.Union, types.UnionType):
             args = [a for a in get_args(tp) if a is not type(None)]
@@ -94,8 +131,8 @@ class _Loader:
                 return None
             kt, vt = get_args(tp)
             out = {}
-            for kn, vn in node.value:
-                out[self.convert(kn, kt, path, {})] = self.convert(vn, vt, f"{path}.{kn.value}", meta)
+            for key, kn, vn in self.keys(node, path):
+                out[self.convert(kn, kt, path, {})] = self.convert(vn, vt, f"{path}.{key}", meta)
             return out
         return self.scalar(node, tp, path, meta)
 
@@ -103,7 +140,13 @@ class _Loader:
         if not isinstance(node, yaml.ScalarNode):
             self.err(node, path, f"expected {_describe(tp)}, got {_got(node)}")
             return None
-        value = yaml.safe_load(yaml.serialize(node)) if node.tag != "tag:yaml.org,2002:str" else node.value
+        try:
+            value = _scalar_value(node)
+        except (yaml.YAMLError, ValueError, TypeError, OverflowError) as e:
+            why = getattr(e, "problem", None) or str(e)
+            self.err(node, path, f"expected {_describe(tp)}, got {_short(node.value)} with tag "
+                                 f"{_short(node.tag, 40)} ({_short(str(why), 80)})")
+            return None
         ok = True
         if get_origin(tp) is Literal:
             ok = value in get_args(tp)
@@ -113,12 +156,16 @@ class _Loader:
             ok = isinstance(value, int) and not isinstance(value, bool)
         elif tp is float:
             ok = isinstance(value, (int, float)) and not isinstance(value, bool)
-            value = float(value) if ok else value
+            try:
+                value = float(value) if ok else value
+            except OverflowError:  # an integer beyond any float
+                ok = False
+            ok = ok and math.isfinite(value)
         elif tp in (str, Path):
             ok = isinstance(value, str) and value != ""
             value = Path(value) if ok and tp is Path else value
         if not ok:
-            self.err(node, path, f"expected {_describe(tp)}, got {value!r}")
+            self.err(node, path, f"expected {_describe(tp)}, got {_short(value)}")
             return None
         if "min" in meta and value < meta["min"]:
             self.err(node, path, f"expected at least {meta['min']}, got {value!r}")
@@ -137,11 +184,10 @@ class _Loader:
         hints = typing.get_type_hints(cls)
         fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
         given: dict[str, Any] = {}
-        for kn, vn in node.value:
-            key = kn.value
+        for key, kn, vn in self.keys(node, path):
             sub = f"{path}.{key}" if path else key
             if key not in fields:
-                self.err(kn, sub, "unknown key (expected one of: " + ", ".join(fields) + ")")
+                self.err(kn, _short(sub, 80).strip("'"), "unknown key (expected one of: " + ", ".join(fields) + ")")
                 continue
             given[key] = self.convert(vn, hints[key], sub, dict(fields[key].metadata))
         missing = False
@@ -158,6 +204,14 @@ class _Loader:
             return None
 
 
+def _scalar_value(node: yaml.ScalarNode) -> Any:
+    """The value of one scalar as YAML's safe schema reads it (no re-serialising);
+    an unknown or unsafe tag (`!!python/...`, `!foo`) raises ConstructorError."""
+    if node.tag == "tag:yaml.org,2002:str":
+        return node.value
+    return yaml.constructor.SafeConstructor().construct_object(node, deep=True)
+
+
 def _optional(tp: Any) -> bool:
     return get_origin(tp) in (typing.Union, types.UnionType) and type(None) in get_args(tp)
 
@@ -167,7 +221,13 @@ def _got(node: yaml.Node) -> str:
         return "a mapping"
     if isinstance(node, yaml.SequenceNode):
         return "a list"
-    return repr(node.value)
+    return _short(node.value)
+
+
+def _short(value: Any, limit: int = 60) -> str:
+    """repr() cut to `limit` characters: a message must not carry a megabyte of value."""
+    r = repr(value)
+    return r if len(r) <= limit else r[: limit - 5] + "...'" if isinstance(value, str) else r[:limit] + "..."
 
 
 def url_problem(url: str) -> str | None:
@@ -187,35 +247,91 @@ def url_problem(url: str) -> str | None:
     return "a device path such as /dev/ttyUSB0, or socket://HOST:PORT"
 
 
-def load_yaml(path: str | Path, cls: type, root_key: str | None = None):
-    """Load `path` as dataclass `cls` (under top-level `root_key` if given)."""
+def read_config_text(path: str | Path) -> str:
+    """The file as text: at most MAX_CONFIG_BYTES, UTF-8, else a ConfigError naming it."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        with open(path, "rb") as f:
+            data = f.read(MAX_CONFIG_BYTES + 1)
     except OSError as e:
-        raise ConfigError([f"{path}: cannot read: {e.strerror}"]) from None
+        raise ConfigError([f"{path}: cannot read: {e.strerror or e}"]) from None
+    if len(data) > MAX_CONFIG_BYTES:
+        try:
+            size = f"{path.stat().st_size / 1e6:.1f} MB"
+        except OSError:
+            size = f"over {MAX_CONFIG_BYTES} bytes"
+        raise ConfigError([f"{path}: too large ({size}): a station file or profile is at most "
+                           f"{MAX_CONFIG_BYTES // 1024} KiB"])
     try:
-        node = yaml.compose(text)
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = data.count(b"\n", 0, e.start) + 1
+        col = e.start - (data.rfind(b"\n", 0, e.start) + 1) + 1
+        raise ConfigError([f"{path}:{line}:{col}: not UTF-8 text (byte 0x{data[e.start]:02x}); "
+                           f"save the file as UTF-8"]) from None
+
+
+def compose_file(path: str | Path) -> yaml.Node | None:
+    """Read and parse `path` once into YAML nodes (None for an empty document)."""
+    text = read_config_text(path)
+    try:
+        return yaml.compose(text, Loader=_YAML_LOADER)
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
-        where = f":{mark.line + 1}:{mark.column + 1}" if mark else ""
-        raise ConfigError([f"{path}{where}: not valid YAML: {getattr(e, 'problem', e)}"]) from None
+        if mark is not None:
+            where = f":{mark.line + 1}:{mark.column + 1}"
+        elif isinstance(getattr(e, "position", None), int):  # ReaderError: a character YAML refuses
+            where = f":{text.count(chr(10), 0, e.position) + 1}"
+        else:
+            where = ""
+        problem = getattr(e, "problem", None) or getattr(e, "reason", None) or str(e).splitlines()[0]
+        raise ConfigError([f"{path}{where}: not valid YAML: {problem}"]) from None
+    except RecursionError:
+        raise ConfigError([f"{path}: not valid YAML: nested too deeply"]) from None
+
+
+def root_keys(path: str | Path, node: yaml.Node | None) -> dict[str, yaml.Node]:
+    """The top-level mapping's {key: value node}; a ConfigError if it is not a mapping
+    of plain, unique keys."""
+    if node is None:
+        raise ConfigError([f"{path}: empty file"])
+    if not isinstance(node, yaml.MappingNode):
+        raise ConfigError([f"{path}:{node.start_mark.line + 1}: expected a mapping with a top-level key, "
+                           f"got {_got(node)[:40]}"])
+    loader = _Loader(str(path))
+    keys = loader.keys(node, "")
+    if loader.problems:
+        raise ConfigError(loader.problems)
+    return {k: vn for k, _, vn in keys}
+
+
+def load_node(path: str | Path, node: yaml.Node | None, cls: type, root_key: str | None = None):
+    """Convert composed nodes of `path` into dataclass `cls` (under `root_key` if given)."""
     loader = _Loader(str(path))
     if node is None:
         raise ConfigError([f"{path}: empty file"])
-    if root_key is not None:
-        if not isinstance(node, yaml.MappingNode):
-            raise ConfigError([f"{path}:1: expected a mapping with top-level key {root_key!r}"])
-        keys = {k.value: v for k, v in node.value}
-        if set(keys) != {root_key}:
-            raise ConfigError([f"{path}:1: expected exactly one top-level key {root_key!r}, got {sorted(keys)}"])
-        node = keys[root_key]
-        result = loader.dataclass(node, cls, root_key)
-    else:
-        result = loader.dataclass(node, cls, "")
+    try:
+        if root_key is not None:
+            keys = root_keys(path, node)
+            if set(keys) != {root_key}:
+                raise ConfigError([f"{path}:1: expected exactly one top-level key {root_key!r}, "
+                                   f"got {sorted(keys)[:10]}"])
+            result = loader.dataclass(keys[root_key], cls, root_key)
+        else:
+            result = loader.dataclass(node, cls, "")
+    except _TooBig:
+        raise ConfigError([f"{path}: more than {MAX_NODES} YAML nodes (aliases expanding?): "
+                           f"not a station file or profile"]) from None
+    except RecursionError:
+        raise ConfigError([f"{path}: nested too deeply: not a station file or profile"]) from None
     if loader.problems:
         raise ConfigError(loader.problems)
     return result
+
+
+def load_yaml(path: str | Path, cls: type, root_key: str | None = None):
+    """Load `path` as dataclass `cls` (under top-level `root_key` if given)."""
+    return load_node(path, compose_file(path), cls, root_key)
 
 
 def to_plain(obj: Any) -> Any:
