@@ -52,10 +52,12 @@ class ScanWriteError(OSError):
 
 
 def sanitize_plant_id(plant_id: str) -> str:
-    """Trim, turn inner spaces into '-', then refuse anything that is not a safe name."""
-    if not isinstance(plant_id, str) or not plant_id.strip():
+    """Trim spaces, turn inner runs of spaces into '-', then refuse anything that is not a
+    safe name. Only the ASCII space is tidied: a newline, tab or other control or
+    Unicode space character is refused like any other unsafe character, never hidden."""
+    if not isinstance(plant_id, str) or not plant_id.strip(" "):
         raise ValueError("plant id is empty: enter the plant's label before starting a scan")
-    return check_name("plant id", "-".join(plant_id.split()))
+    return check_name("plant id", "-".join(w for w in plant_id.split(" ") if w))
 
 
 def _calibration_summary(calibration: dict) -> dict:
@@ -189,7 +191,7 @@ class ScanFolder:
         missing = [k for k in _SCAN_KEYS if k not in doc]
         if missing:
             raise ScanFolderError(f"{f}: missing field(s): {', '.join(missing)}")
-        if doc["format"] != FORMAT:
+        if type(doc["format"]) is not int or doc["format"] != FORMAT:  # true and 1.0 equal 1
             raise ScanFolderError(f"{f}: format {doc['format']!r} is not supported (expected {FORMAT})")
         if doc["status"] not in STATUSES:
             raise ScanFolderError(f"{f}: status {doc['status']!r} is not one of {', '.join(STATUSES)}")

@@ -26,7 +26,7 @@ class ManifestError(ValueError):
 
 def check_name(kind: str, name: str) -> str:
     """A plant id or camera name that is safe as one path component, or a ValueError."""
-    if not isinstance(name, str) or not _SAFE_NAME.match(name):
+    if not isinstance(name, str) or not _SAFE_NAME.fullmatch(name):  # `$` would allow a final \n
         raise ValueError(f"{kind} {name!r} is not usable in a folder name: use 1-64 letters, digits, "
                          f"'.', '_' or '-', starting with a letter or digit")
     return name

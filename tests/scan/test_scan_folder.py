@@ -58,6 +58,26 @@ def test_unsafe_plant_ids_are_refused(bad, make_scan):
 
 def test_sanitize_keeps_safe_ids():
     assert sanitize_plant_id("A-12_b.3") == "A-12_b.3"
+    assert sanitize_plant_id("  bed 4  row 2 ") == "bed-4-row-2"  # runs of spaces become one '-'
+
+
+@pytest.mark.parametrize("bad", ["P1\nP2", "P1\n", "\nP1", "P1\tP2", "P1\rP2", "P1\x0bP2", "P1\x0cP2",
+                                 "P1\x1cP2", "P1\x85P2", "P1\u2028P2", "P1\xa0P2"])
+def test_control_and_unicode_space_characters_are_refused_not_turned_into_dashes(bad):
+    # issue 13 defect 9: a newline became '-' (str.split() splits on every kind of space)
+    with pytest.raises(ValueError, match="plant id"):
+        sanitize_plant_id(bad)
+
+
+@pytest.mark.parametrize("fmt", [True, 1.0, "1", None, 2])
+def test_only_the_integer_format_1_is_read(make_scan, fmt):
+    # issue 13 defect 7: true and 1.0 compare equal to 1 in Python and were accepted
+    f = make_scan()
+    doc = json.loads((f.path / "scan.json").read_text())
+    doc["format"] = fmt
+    (f.path / "scan.json").write_text(json.dumps(doc))
+    with pytest.raises(ScanFolderError, match=r"scan\.json: format .* is not supported"):
+        ScanFolder.open(f.path)
 
 
 def test_write_view_is_lossless_and_listed_with_its_hash(make_scan, view_image):
