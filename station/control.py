@@ -22,6 +22,9 @@ from typing import Callable
 log = logging.getLogger(__name__)
 SOCKET_NAME = "station.sock"
 MAX_REQUEST = 4096
+# Clients served at once, each in its own thread with its own timeout: idle or slow
+# clients cannot keep the owner's `station status` waiting, nor pile up threads.
+MAX_CLIENTS = 8
 _MAX_PATH = 107  # sun_path is 108 bytes with the terminating NUL
 
 
@@ -69,8 +72,12 @@ class StatusServer:
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self._slots = threading.BoundedSemaphore(MAX_CLIENTS)
+        self._count_lock = threading.Lock()
         self.requests = 0
         self.refused = 0
+        self.busy = 0  # connections turned away because MAX_CLIENTS were being served
+        self.clients = 0  # being served now
 
     def start(self) -> "StatusServer":
         p = self.socket_path
@@ -147,11 +154,41 @@ class StatusServer:
                     return
                 log.warning("status socket accept failed: %s", e)
                 continue
+            if not self._slots.acquire(blocking=False):
+                self._turn_away(conn)
+                continue
+            self._count(clients=1)
+            threading.Thread(target=self._client, args=(conn,), name="status-client", daemon=True).start()
+
+    def _client(self, conn: socket.socket) -> None:
+        try:
             with conn:
+                self._answer(conn)
+        except OSError as e:  # a client that hung up early or timed out must not stop the server
+            log.debug("status client: %s", e)
+        finally:
+            self._count(clients=-1)
+            self._slots.release()
+
+    def _turn_away(self, conn: socket.socket) -> None:
+        """Every slot is taken: say so at once instead of leaving the client to time out."""
+        self._count(busy=1)
+        with conn:
+            try:
+                conn.settimeout(0.05)
                 try:
-                    self._answer(conn)
-                except OSError as e:  # a client that hung up early must not stop the server
-                    log.debug("status client: %s", e)
+                    conn.recv(MAX_REQUEST)  # unread data would turn the close into a reset
+                except socket.timeout:
+                    pass
+                conn.sendall(json.dumps({"ok": False, "error": f"busy: {MAX_CLIENTS} connections are "
+                                         f"being served; try again"}).encode("utf-8") + b"\n")
+            except OSError as e:
+                log.debug("status client turned away: %s", e)
+
+    def _count(self, **deltas: int) -> None:
+        with self._count_lock:
+            for k, d in deltas.items():
+                setattr(self, k, getattr(self, k) + d)
 
     def _answer(self, conn: socket.socket) -> None:
         conn.settimeout(self.timeout_s)
@@ -162,11 +199,11 @@ class StatusServer:
                 break
             buf += chunk
         if _peer_uid(conn) not in (os.getuid(), 0):
-            self.refused += 1
+            self._count(refused=1)
             conn.sendall(b'{"ok": false, "error": "permission denied"}\n')
             return
         cmd = buf.split(b"\n", 1)[0].decode("utf-8", "replace").strip()
-        self.requests += 1
+        self._count(requests=1)
         if cmd == "status":
             try:
                 reply = {"ok": True, "status": self.get_status()}
@@ -211,8 +248,11 @@ def request(socket_path: Path, command: str = "status", timeout_s: float = 2.0) 
                     break
                 buf += chunk
         except socket.timeout:
+            # the socket has its own threads: a late reply says nothing about the main loop
+            # (the daemon's status reports that: loop_age_s)
             raise ControlError(f"the station daemon did not answer on {p} within {timeout_s} s "
-                               f"(its main loop may be stalled)") from None
+                               f"(its status server is busy or the process is stuck; "
+                               f"see journalctl -u station)") from None
         except OSError as e:
             if e.errno in (errno.ECONNRESET, errno.EPIPE):
                 raise ControlError(f"the station daemon closed {p} without answering") from None

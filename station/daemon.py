@@ -107,6 +107,7 @@ class Daemon:
         self._terminate = threading.Event()
         self._lock = threading.Lock()
         self._status: dict = {}
+        self._last_tick = time.monotonic()  # the main loop's last sign of life (the watchdog's view)
         self._commanded_deg = 0.0
         self.current: ScanFolder | None = None
         self.current_view = 0
@@ -150,7 +151,9 @@ class Daemon:
 
     def status(self) -> dict:
         with self._lock:
-            return dict(self._status)
+            st = dict(self._status)
+        st["loop_age_s"] = round(time.monotonic() - self._last_tick, 3)  # a stall shows here, not as a slow reply
+        return st
 
     def _update_status(self) -> None:
         folder = self.current
@@ -175,6 +178,7 @@ class Daemon:
         self._update_status()
 
     def _tick(self) -> None:
+        self._last_tick = time.monotonic()
         if self.watchdog is not None:
             self.watchdog.tick()
 
