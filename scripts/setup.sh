@@ -1,13 +1,16 @@
 #!/usr/bin/env bash
 # Installs what the station needs on a fresh Debian/Ubuntu machine, idempotently:
-# the system libraries that wheels load (open3d: libusb-1.0), a virtual environment in
-# .venv, and the package with its test extras. Safe to run again; fast when nothing changed.
+# the system libraries that wheels load (open3d: libusb-1.0), systemd-analyze for the
+# unit-file tests, a virtual environment in .venv, and the package with its test extras.
+# Safe to run again; fast when nothing changed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
 need_apt=()
 ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0' || need_apt+=(libusb-1.0-0)
 ldconfig -p 2>/dev/null | grep -q 'libgomp.so.1' || need_apt+=(libgomp1)
+# systemd-analyze verifies the unit files in the tests (tests/test_systemd_units.py)
+command -v systemd-analyze >/dev/null 2>&1 || need_apt+=(systemd)
 if [ ${#need_apt[@]} -gt 0 ]; then
     echo "setup: installing system packages: ${need_apt[*]}" >&2
     SUDO=""

@@ -1,8 +1,8 @@
 """The systemd unit files: the keys that make the services safe and supervised.
 
 The units are parsed as systemd reads them (repeated keys accumulate), and checked with
-`systemd-analyze verify` as well where systemd is installed (it is on the project's
-machines).
+`systemd-analyze verify` (scripts/setup.sh installs it; where it is missing that test
+is skipped with the reason in the summary, never passed unverified).
 """
 
 from __future__ import annotations
@@ -74,9 +74,19 @@ def test_sysusers_creates_the_user_in_dialout():
 @pytest.mark.parametrize("unit", ["station.service", "station-worker.service"])
 def test_systemd_analyze_verify(unit, tmp_path):
     tool = shutil.which("systemd-analyze")
-    # parse always; verify with systemd itself where it is installed
-    parse_unit(UNITS / unit)
-    if tool:
-        shutil.copy(UNITS / unit, tmp_path / unit)
-        r = subprocess.run([tool, "verify", str(tmp_path / unit)], capture_output=True, text=True, timeout=60)
-        assert r.returncode == 0 and not r.stderr.strip(), r.stderr
+    if tool is None:  # scripts/setup.sh installs it (Debian package systemd); say so when it is not there
+        pytest.skip("systemd-analyze is not installed (apt-get install systemd): the unit was not verified")
+    shutil.copy(UNITS / unit, tmp_path / unit)
+    r = subprocess.run([tool, "verify", str(tmp_path / unit)], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and not r.stderr.strip(), r.stderr
+
+
+def test_systemd_analyze_verify_can_fail(tmp_path):
+    """Positive control: the verifier the test above relies on refuses a broken unit."""
+    tool = shutil.which("systemd-analyze")
+    if tool is None:
+        pytest.skip("systemd-analyze is not installed (apt-get install systemd)")
+    bad = tmp_path / "broken.service"
+    bad.write_text("[Service]\nType=notify\nExecStart=relative/path\nRestart=sometimes\n")
+    r = subprocess.run([tool, "verify", str(bad)], capture_output=True, text=True, timeout=60)
+    assert r.returncode != 0 or r.stderr.strip()
