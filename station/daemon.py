@@ -10,11 +10,13 @@ What the daemon never does: reconstruct. A finished scan is registered and queue
 (SQLite); `station worker` does the rest. A scan that is interrupted (fault, e-stop,
 crash, SIGTERM) keeps status "scanning" so that start-up (or the operator after
 acknowledging) finds it and resumes from the first missing view after re-homing, or
-closes it as incomplete. An operator's stop closes it as incomplete.
+closes it as incomplete. An operator's stop closes it as incomplete; a file that cannot
+be written (disk full) ends it as failed.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
 import math
 import queue
@@ -285,7 +287,7 @@ class Daemon:
             self.ui.show_idle(f"closed {len(interrupted)} unfinished")
             return None
         doc = folder.status()
-        nxt = folder.first_missing_view(verify_hash=False)
+        nxt = folder.first_missing_view()  # by hash: a corrupt image is not a captured view
         self.ui.show_resume(folder.path.name, doc["plant_id"], nxt if nxt is not None else doc["views"], doc["views"])
         return None
 
@@ -441,7 +443,8 @@ class Daemon:
             if set_motion is not None:
                 set_motion(self.profile.scan.speed_dps, self.profile.scan.accel_dps2)
             self._lights(True)
-            have = folder.captured(verify_hash=False) if start_view > 0 else set()
+            # only images whose bytes match their manifest line are kept (recovery set the others aside)
+            have = folder.captured()
             for view in range(start_view, views):
                 self.current_view = view
                 done = frozenset(c for c, v in have if v == view)
@@ -469,19 +472,25 @@ class Daemon:
         except ScanInterrupted as e:
             return self._interrupted(folder, e)
         except ScanWriteError as e:
-            msg = f"disk full? {e}" if "disk full" in str(e) else str(e)
-            # the folder's state is made durable before the operator is told: whoever
-            # reads the panel's FAULT finds the scan already closed
-            try:
-                folder.set_status("incomplete", message=str(e), reason="write failed")
-            except (ScanWriteError, ScanFolderError) as e2:
-                log.error("cannot mark %s incomplete: %s", folder.path.name, e2)
-            self._fault(msg)
-            self._register(folder)
-            return self._ended(ScanOutcome(folder, "incomplete", str(e), views_done=self.current_view))
+            return self._write_failed(folder, e)
         except HardwareError as e:
             self._fault(str(e))
             return self._ended(ScanOutcome(folder, "interrupted", str(e), views_done=self.current_view))
+
+    def _write_failed(self, folder: ScanFolder, e: ScanWriteError) -> ScanOutcome:
+        """A scan file could not be written (disk full, I/O error): the scan ends "failed"
+        (docs/scan-format.md), what was written stays valid. The folder's state is made
+        durable before the operator is told: whoever reads the panel's FAULT finds the
+        scan already closed (the reserve released by the failing write leaves room)."""
+        full = e.errno in (errno.ENOSPC, errno.EDQUOT)
+        reason = "disk full" if full else "write failed"
+        try:
+            folder.set_status("failed", message=str(e), reason=reason)
+        except (ScanWriteError, ScanFolderError) as e2:
+            log.error("cannot mark %s failed: %s", folder.path.name, e2)
+        self._fault(f"{reason}: scan failed: {e}")
+        self._register(folder)
+        return self._ended(ScanOutcome(folder, "failed", str(e), views_done=self.current_view))
 
     def _calibration_warnings(self, folder: ScanFolder) -> list[str]:
         cal = folder.status().get("calibration") or {}
@@ -565,7 +574,7 @@ class Daemon:
     def _hand_over(self, folder: ScanFolder, views: int) -> ScanOutcome:
         self.machine.fire("hand_over", f"{folder.path.name}: all {views} views captured")
         self._lights(False)
-        missing = folder.missing(verify_hash=False)
+        missing = folder.missing()  # complete means every image matches its hash
         status = "complete" if not missing else "incomplete"
         folder.set_status(status, message=None if not missing else f"{len(missing)} images missing")
         self._register(folder)

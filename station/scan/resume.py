@@ -5,11 +5,14 @@ At start-up the daemon calls `find_interrupted`, then for each scan either
 `close_incomplete`. Both first `recover` the folder: temporary files from a write that
 never finished are removed, a torn manifest line is cut off, and an image that was
 renamed into place but whose manifest line was lost is listed again (so no written
-image is ever lost).
+image is ever lost). An image whose bytes no longer match its manifest line, or an
+unlisted file that is not a readable PNG, is moved aside under `rejected/` (evidence is
+never deleted) and recorded, so the view counts as missing and is captured again.
 """
 
 from __future__ import annotations
 
+import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -32,17 +35,41 @@ class Recovery:
     removed_temp: list[str] = field(default_factory=list)
     torn_manifest_line: bool = False
     relisted: list[str] = field(default_factory=list)
+    # images set aside: {"image", "moved_to", "problem"}; each view is captured again
+    rejected: list[dict] = field(default_factory=list)
+    lost: list[str] = field(default_factory=list)  # listed images whose file is gone
     first_missing_view: int | None = None
     captured: int = 0
 
     def as_dict(self) -> dict:
         return {"scan_id": self.scan_id, "removed_temp": self.removed_temp,
                 "torn_manifest_line": self.torn_manifest_line, "relisted": self.relisted,
+                "rejected": self.rejected, "lost": self.lost,
                 "first_missing_view": self.first_missing_view, "captured": self.captured}
 
 
 def _is_temp(p: Path) -> bool:
     return p.name.startswith(".") and ".tmp-" in p.name
+
+
+def _set_aside(folder: ScanFolder, rel: str, problem: str) -> dict:
+    """Move a bad image to rejected/<rel> (numbered if one is there already): it is
+    evidence, and out of images/ it can neither be read as the view nor overwritten."""
+    src = folder.path / rel
+    dest = folder.path / "rejected" / rel
+    n = 1
+    while dest.exists():
+        n += 1
+        dest = folder.path / "rejected" / Path(rel).with_name(f"{Path(rel).stem}.{n}{Path(rel).suffix}")
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    os.rename(src, dest)
+    for d in {src.parent, dest.parent}:
+        fd = os.open(d, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    return {"image": rel, "moved_to": dest.relative_to(folder.path).as_posix(), "problem": problem}
 
 
 def recover(folder: ScanFolder) -> Recovery:
@@ -54,6 +81,16 @@ def recover(folder: ScanFolder) -> Recovery:
             rep.removed_temp.append(str(p.relative_to(folder.path)))
     rep.torn_manifest_line = repair_tail(folder.path / "manifest.jsonl")
     listed = latest(folder.manifest())
+    # a listed image counts only if its bytes are the ones listed (docs/scan-format.md)
+    for (cam, view), rec in sorted(listed.items()):
+        f = folder.path / rec["image"]
+        if not f.is_file():
+            rep.lost.append(rec["image"])
+            continue
+        digest = sha256_file(f)
+        if digest != rec["sha256"]:
+            rep.rejected.append(_set_aside(folder, rec["image"], f"sha256 {digest[:12]}... does not match "
+                                           f"the manifest's {str(rec['sha256'])[:12]}..."))
     step = float(doc.get("step_deg") or 0.0)
     for cam in doc["cameras"]:
         for view in range(doc["views"]):
@@ -63,8 +100,9 @@ def recover(folder: ScanFolder) -> Recovery:
             if not f.is_file() or (rec is not None and rec["image"] == rel):
                 continue
             img = cv2.imread(str(f), cv2.IMREAD_UNCHANGED)
-            if img is None:
-                continue  # not a complete PNG: leave it to be overwritten by the re-capture
+            if img is None:  # unlisted and not a readable PNG: set aside, captured again
+                rep.rejected.append(_set_aside(folder, rel, "not listed and not a readable PNG"))
+                continue
             append_record(folder.path / "manifest.jsonl", {
                 "camera": cam, "view": view, "angle_deg": view * step, "image": rel,
                 "sha256": sha256_file(f), "width": int(img.shape[1]), "height": int(img.shape[0]),

@@ -150,7 +150,7 @@ def test_disk_filling_up_stops_the_scan_clearly(rig_factory, tiny_disk):
     scan = _only_scan(tiny_disk / "data")
     folder = ScanFolder.open(scan)
     doc = folder.status()
-    assert doc["status"] == "incomplete" and "disk full" in doc["message"]
+    assert doc["status"] == "failed" and doc["reason"] == "disk full" and "disk full" in doc["message"]
     listed = _listed(folder)
     assert 2 <= len(listed) < 144
     assert not any(rig.sim.turntable.lights)

@@ -1,82 +1,43 @@
-"""The disk filling up mid-scan: a real full file system (a 1 MiB tmpfs).
+"""The disk filling up mid-scan: a real full file system (a small tmpfs, mounted as root).
 
-Mounting needs root (the test machines run as root). Where mounting is refused, the
-same test runs with the low-level writes failing with ENOSPC once a byte budget is
-spent, which exercises the same error paths but not the kernel's.
+Where mounting is refused the tests are skipped with the reason in the summary; a
+simulated ENOSPC would test our error paths but not the kernel's, so it is not offered
+as a substitute.
 """
 
 from __future__ import annotations
 
-import builtins
 import errno
 import os
-import subprocess
 
+import cv2
 import numpy as np
 import pytest
 
-from station.scan.folder import ScanWriteError
-from station.scan.manifest import sha256_file
+from station.queue import JobQueue
+from station.registry import Registry
+from station.scan.folder import RESERVE_NAME, ScanWriteError, find_interrupted
+from station.scan.manifest import latest, sha256_file
 from station.scan.resume import recover
 
 
-@pytest.fixture
-def small_disk(tmp_path, monkeypatch):
-    mnt = tmp_path / "small"
-    mnt.mkdir()
-    try:
-        r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=1m", "tmpfs", str(mnt)],
-                           capture_output=True, text=True)
-        mounted = r.returncode == 0
-    except OSError:  # no mount binary
-        mounted = False
-    if mounted:
-        yield mnt, "tmpfs"
-        subprocess.run(["umount", str(mnt)], check=True)
-        return
-    # fallback: a byte budget on the writes that station.atomic and the manifest make
-    budget = {"left": 1 << 20}
-    real_write, real_open = os.write, builtins.open
-
-    def spend(n):
-        if budget["left"] < n:
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        budget["left"] -= n
-
-    def write(fd, data):
-        spend(len(data))
-        return real_write(fd, data)
-
-    class File:
-        def __init__(self, f):
-            self._f = f
-
-        def write(self, data):
-            spend(len(data))
-            return self._f.write(data)
-
-        def __getattr__(self, k):
-            return getattr(self._f, k)
-
-        def __enter__(self):
-            return self
-
-        def __exit__(self, *exc):
-            self._f.close()
-
-    def opener(*a, **k):
-        return File(real_open(*a, **k))
-
-    import station.atomic
-    import station.scan.manifest
-
-    monkeypatch.setattr(station.scan.manifest.os, "write", write)
-    monkeypatch.setattr(station.atomic, "open", opener, raising=False)
-    yield mnt, "simulated ENOSPC"
+def _intact(folder) -> set[tuple[str, int]]:
+    """(camera, view) of every listed image, asserting each is whole: hash and decode."""
+    out = set()
+    for key, rec in latest(folder.manifest()).items():
+        f = folder.path / rec["image"]
+        assert sha256_file(f) == rec["sha256"], rec["image"]
+        assert cv2.imread(str(f)) is not None, rec["image"]
+        out.add(key)
+    return out
 
 
-def test_disk_full_stops_with_a_clear_error_and_keeps_what_was_written(small_disk, make_scan):
-    mnt, how = small_disk
+def _temps(folder) -> list:
+    return [p for p in folder.path.rglob(".*") if ".tmp-" in p.name]
+
+
+def test_write_view_on_a_full_disk_raises_and_keeps_what_was_written(tmpfs, make_scan, tmp_path):
+    mnt = tmpfs(tmp_path / "small", "1m")
     f = make_scan(views=72, cameras=("front",), data_dir=mnt)
     rng = np.random.default_rng(7)
     written = []
@@ -86,17 +47,57 @@ def test_disk_full_stops_with_a_clear_error_and_keeps_what_was_written(small_dis
             f.write_view("front", v, v * 5.0, rng.integers(0, 256, (100, 100, 3), dtype=np.uint8), {})
             written.append(v)
     err = ei.value
-    assert err.errno == errno.ENOSPC, how
+    assert err.errno == errno.ENOSPC
     msg = str(err)
     assert "disk full" in msg and f.path.name in msg and "intact" in msg, msg
     assert f"view_{len(written):03d}.png" in msg or "manifest.jsonl" in msg, msg
     assert 5 <= len(written) < 72
     # every image written before is intact, listed and hash-matches; no temp files remain
-    assert f.captured() == {("front", v) for v in written}
-    assert {r["view"] for r in f.manifest()} == set(written)
-    assert all(sha256_file(f.path / r["image"]) == r["sha256"] for r in f.manifest())
-    assert not [p for p in f.path.rglob(".*") if ".tmp-" in p.name]
-    # the reserve was released, so the final status can still be written on the full disk
-    f.set_status("failed", message=msg, reason="disk full")
-    assert f.status()["status"] == "failed" and f.status()["captured"] == len(written)
+    assert _intact(f) == {("front", v) for v in written} == f.captured()
+    assert not _temps(f)
+    assert not (f.path / RESERVE_NAME).exists()  # released by the failing write, for the final status
     assert recover(f).first_missing_view == len(written)
+
+
+def test_daemon_on_a_full_disk_ends_the_scan_failed(tmpfs, sim_daemon, tmp_path):
+    """issue 13 defect 2: the daemon closed the scan "incomplete" (reason "write failed");
+    docs/scan-format.md says a disk-full scan ends "failed". The daemon runs a real scan
+    into a tmpfs; once the scan folder (and its reserve) exists, the test fills the disk
+    but for room for about one view."""
+    data = tmp_path / "data"
+    scans = tmpfs(data / "scans", "2m")  # the registry and queue stay on the big disk
+    daemon = sim_daemon(data, views=8)
+    daemon.start_up()
+    ballast = scans / ".ballast"
+
+    def fill(done, views, phase):
+        if done == 0 and phase == "rotating" and not ballast.exists():
+            st = os.statvfs(scans)
+            keep = 40 * 1024
+            fd = os.open(ballast, os.O_WRONLY | os.O_CREAT, 0o600)
+            try:
+                os.posix_fallocate(fd, 0, st.f_bavail * st.f_frsize - keep)
+            finally:
+                os.close(fd)
+
+    daemon.on_progress = fill
+    outcome = daemon.scan("P31")
+    folder = outcome.folder
+    assert ballast.exists(), "the disk was never filled"
+    doc = folder.status()
+    assert outcome.status == "failed" and doc["status"] == "failed", doc
+    assert doc["reason"] == "disk full" and "disk full" in doc["message"] and doc["ended_at"], doc
+    have = _intact(folder)
+    assert 1 <= len(have) < 16 and doc["captured"] == len(have)
+    assert have == {(c, v) for c, v in have if v < max(v for _, v in have) + 1}
+    assert all((c, v) in have for c in ("front", "oblique") for v in range(max(v for _, v in have)))
+    assert not _temps(folder) and not (folder.path / RESERVE_NAME).exists()
+    # the operator is told after the folder says so; the registry says so too; nothing is queued
+    assert daemon.machine.state == "fault"
+    lcd = " ".join(daemon.ui.render()).lower()
+    assert "fault" in lcd and "disk full" in lcd and "failed" in lcd, lcd
+    assert Registry(data).scan(folder.path.name)["status"] == "failed"
+    assert JobQueue(data).jobs() == []
+    # a failed scan is closed: nobody offers to resume it, even with room again
+    ballast.unlink()
+    assert find_interrupted(data) == []

@@ -62,11 +62,21 @@ def test_image_renamed_but_not_listed_is_relisted(make_scan, view_image):
 
 
 def test_killed_writer_loses_nothing_and_the_scan_resumes(make_scan, view_image, tmp_path):
+    """A real writer process SIGKILLed at a point the test picks: view 8's front image is
+    in its temp file, fsynced, not yet renamed (the writer stops there and says so)."""
     views = 30
     f = make_scan(views=views)
     script = textwrap.dedent(f"""
-        import sys, numpy as np
+        import os, sys, time, numpy as np
+        import station.atomic
         from station.scan.folder import ScanFolder
+        real_replace = os.replace
+        def replace(src, dst):
+            if str(dst).endswith("front/view_008.png"):
+                print("TEMP", src, flush=True)
+                time.sleep(120)  # killed here
+            return real_replace(src, dst)
+        station.atomic.os.replace = replace
         f = ScanFolder.open({str(f.path)!r})
         for v in range({views}):
             for c in ("front", "oblique"):
@@ -75,35 +85,47 @@ def test_killed_writer_loses_nothing_and_the_scan_resumes(make_scan, view_image,
             print(v, flush=True)
     """)
     proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, text=True)
-    for _ in range(8):  # let it write a few views, then pull the plug mid-stream
-        assert proc.stdout.readline()
-    os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
-    proc.stdout.close()
+    try:
+        lines = []
+        while not (lines and lines[-1].startswith("TEMP ")):
+            line = proc.stdout.readline()
+            assert line, f"the writer ended before view 8: {lines}"
+            lines.append(line.strip())
+        temp = lines[-1].split(" ", 1)[1]
+        assert os.path.isfile(temp) and lines[:-1] == [str(v) for v in range(8)]
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        proc.stdout.close()
     assert proc.returncode == -signal.SIGKILL
+    before = {p.relative_to(f.path).as_posix(): p.read_bytes() for p in f.path.glob("images/*/*.png")}
+    assert len(before) == 16  # views 0-7, both cameras
 
     (found,) = find_interrupted(tmp_path)
     assert found.path == f.path
     rep = begin_resume(found)
-    assert rep.removed_temp == [] or all(".tmp-" in p for p in rep.removed_temp)
+    assert rep.removed_temp == [os.path.relpath(temp, f.path)] and not os.path.exists(temp)
     # every image on disk is listed and matches its hash; nothing written is lost
     on_disk = {p.relative_to(f.path).as_posix() for p in f.path.glob("images/*/*.png")}
     listed = {r["image"]: r for r in f.manifest()}
-    assert on_disk == set(listed) and len(on_disk) >= 16
+    assert on_disk == set(listed) == set(before)
     assert all(sha256_file(f.path / k) == r["sha256"] for k, r in listed.items())
-    first = rep.first_missing_view
-    assert first is not None and first >= 8 and first == min(v for _, v in f.missing())
+    assert rep.first_missing_view == 8 == min(v for _, v in f.missing())
     assert found.status()["status"] == "scanning" and found.status()["resumes"] == 1
     assert found.events()[-1]["event"] == "resume"
 
     # the daemon continues from the first missing view and closes the scan
-    for v in range(first, views):
+    for v in range(rep.first_missing_view, views):
         for c in ("front", "oblique"):
-            if (c, v) not in f.captured(verify_hash=False):
+            if (c, v) not in f.captured():
                 f.write_view(c, v, v * 5.0, view_image(c, v), {})
     f.set_status("complete")
     assert f.first_missing_view() is None and find_interrupted(tmp_path) == []
     assert f.status()["captured"] == 2 * views
+    assert all((f.path / k).read_bytes() == data for k, data in before.items())
 
 
 def test_close_incomplete_or_complete(make_scan, view_image):
