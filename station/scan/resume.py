@@ -12,6 +12,7 @@ never deleted) and recorded, so the view counts as missing and is captured again
 
 from __future__ import annotations
 
+import errno
 import os
 import shutil
 from dataclasses import dataclass, field
@@ -19,7 +20,7 @@ from pathlib import Path
 
 import cv2
 
-from station.scan.folder import ScanFolder, ScanFolderError, find_interrupted
+from station.scan.folder import ScanFolder, ScanFolderError, ScanWriteError, find_interrupted
 from station.scan.manifest import (append_record, image_relpath, latest, repair_tail,
                                    sha256_file)
 
@@ -61,14 +62,18 @@ def _set_aside(folder: ScanFolder, rel: str, problem: str) -> dict:
     while dest.exists():
         n += 1
         dest = folder.path / "rejected" / Path(rel).with_name(f"{Path(rel).stem}.{n}{Path(rel).suffix}")
-    dest.parent.mkdir(parents=True, exist_ok=True)
-    os.rename(src, dest)
-    for d in {src.parent, dest.parent}:
-        fd = os.open(d, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+    try:
+        dest.parent.mkdir(parents=True, exist_ok=True)
+        os.rename(src, dest)
+        for d in {src.parent, dest.parent}:
+            fd = os.open(d, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+    except OSError as e:  # never re-capture over evidence that could not be kept
+        raise ScanWriteError(e.errno or errno.EIO, f"scan {folder.path.name}: cannot move the bad image "
+                             f"{rel} to rejected/: {e.strerror or e}", str(src)) from e
     return {"image": rel, "moved_to": dest.relative_to(folder.path).as_posix(), "problem": problem}
 
 
