@@ -8,6 +8,7 @@ settle thresholds, exposure, calibration age). Both are YAML; see docs/config.md
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -120,8 +121,8 @@ class StationConfig:
     def __post_init__(self) -> None:
         if not self.cameras:
             raise ValueError("cameras: expected at least one camera")
-        names = [c.name for c in self.cameras]
-        dupes = sorted({n for n in names if names.count(n) > 1})
+        names = Counter(c.name for c in self.cameras)
+        dupes = sorted(n for n, k in names.items() if k > 1)
         if dupes:
             raise ValueError(f"cameras: names must be unique, repeated: {', '.join(dupes)}")
 

@@ -10,6 +10,7 @@ errors, not silently ignored: a typo in a threshold must not pass for the defaul
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import types
 import typing
@@ -181,8 +182,7 @@ class _Loader:
         if not isinstance(node, yaml.MappingNode):
             self.err(node, path, f"expected {_describe(cls)}, got {_got(node)}")
             return None
-        hints = typing.get_type_hints(cls)
-        fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
+        hints, fields = _fields(cls)
         given: dict[str, Any] = {}
         for key, kn, vn in self.keys(node, path):
             sub = f"{path}.{key}" if path else key
@@ -202,6 +202,13 @@ class _Loader:
         except (TypeError, ValueError) as e:
             self.err(node, path, str(e))
             return None
+
+
+@functools.lru_cache(maxsize=None)
+def _fields(cls: type) -> tuple[dict[str, Any], dict[str, dataclasses.Field]]:
+    """Type hints and init fields of a config class, resolved once (get_type_hints
+    evaluates string annotations: far too slow to repeat for every list item)."""
+    return typing.get_type_hints(cls), {f.name: f for f in dataclasses.fields(cls) if f.init}
 
 
 def _scalar_value(node: yaml.ScalarNode) -> Any:
