@@ -187,7 +187,8 @@ class _Loader:
         for key, kn, vn in self.keys(node, path):
             sub = f"{path}.{key}" if path else key
             if key not in fields:
-                self.err(kn, _short(sub, 80).strip("'"), "unknown key (expected one of: " + ", ".join(fields) + ")")
+                where = sub if len(sub) <= 80 else sub[:77] + "..."
+                self.err(kn, where, "unknown key (expected one of: " + ", ".join(fields) + ")")
                 continue
             given[key] = self.convert(vn, hints[key], sub, dict(fields[key].metadata))
         missing = False
