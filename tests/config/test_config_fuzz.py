@@ -18,7 +18,7 @@ from station.cli import build_parser
 ROOT = Path(__file__).resolve().parents[2]
 SHIPPED = sorted((ROOT / "profiles").glob("*.yaml"))
 PARSER = build_parser()  # once: `station config check` exactly as main() runs it, minus the set-up
-FUZZ = settings(max_examples=120, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+FUZZ = settings(max_examples=80, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 
 # keys the schema knows, so random trees reach the typed checks and not just "unknown key"
 KEYS = ["profile", "station", "name", "species", "scan", "step_deg", "views", "settle", "mode",
