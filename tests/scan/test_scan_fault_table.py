@@ -252,8 +252,8 @@ def test_sigkill_at_each_write_step(step, make_scan):
             said = pipe.readline().decode().strip() if ready else ""
         assert said and said != "NOT STOPPED", f"the writer never reached {step!r}"
         on_disk = {p.relative_to(f.path).as_posix() for p in f.path.rglob("*") if p.is_file()}
-        os.kill(pid, signal.SIGKILL)
     finally:
+        os.kill(pid, signal.SIGKILL)  # pull the plug (also on a child that never got there)
         _, status = os.waitpid(pid, 0)
     assert os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGKILL
     temps = sorted(p for p in on_disk if ".tmp-" in p)
