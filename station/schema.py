@@ -265,9 +265,10 @@ def read_config_text(path: str | Path) -> str:
         raise ConfigError([f"{path}: cannot read: {e.strerror or e}"]) from None
     if len(data) > MAX_CONFIG_BYTES:
         try:
-            size = f"{path.stat().st_size / 1e6:.1f} MB"
+            st_size = path.stat().st_size
         except OSError:
-            size = f"over {MAX_CONFIG_BYTES} bytes"
+            st_size = 0
+        size = f"{st_size / 1e6:.1f} MB" if st_size > MAX_CONFIG_BYTES else f"over {MAX_CONFIG_BYTES} bytes"
         raise ConfigError([f"{path}: too large ({size}): a station file or profile is at most "
                            f"{MAX_CONFIG_BYTES // 1024} KiB"])
     try:
