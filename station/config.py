@@ -8,12 +8,13 @@ settle thresholds, exposure, calibration age). Both are YAML; see docs/config.md
 
 from __future__ import annotations
 
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
 from station.camera_model import Intrinsics, Pose
-from station.schema import ConfigError, load_yaml, to_plain
+from station.schema import ConfigError, compose_file, load_node, load_yaml, root_keys, to_plain
 
 __all__ = ["ConfigError", "StationConfig", "Profile", "load_station", "load_profile",
            "load_any", "to_plain"]
@@ -123,8 +124,8 @@ class StationConfig:
     def __post_init__(self) -> None:
         if not self.cameras:
             raise ValueError("cameras: expected at least one camera")
-        names = [c.name for c in self.cameras]
-        dupes = sorted({n for n in names if names.count(n) > 1})
+        names = Counter(c.name for c in self.cameras)
+        dupes = sorted(n for n, k in names.items() if k > 1)
         if dupes:
             raise ValueError(f"cameras: names must be unique, repeated: {', '.join(dupes)}")
 
@@ -217,20 +218,13 @@ def load_profile(path: str | Path) -> Profile:
 
 
 def load_any(path: str | Path) -> StationConfig | Profile:
-    """Load a station file or a profile, told apart by its top-level key."""
-    import yaml
-
-    try:
-        with open(path, encoding="utf-8") as f:
-            head = yaml.safe_load(f)
-    except OSError as e:
-        raise ConfigError([f"{path}: cannot read: {e.strerror}"]) from None
-    except yaml.YAMLError:
-        head = None  # let load_yaml report the exact position
-    if isinstance(head, dict) and "profile" in head:
-        return load_profile(path)
-    if isinstance(head, dict) and "station" in head:
-        return load_station(path)
-    if head is None:
-        return load_station(path)
-    raise ConfigError([f"{path}:1: expected a top-level key 'station' or 'profile', got {sorted(head) if isinstance(head, dict) else type(head).__name__}"])
+    """Load a station file or a profile, told apart by its top-level key (parsed once)."""
+    node = compose_file(path)
+    keys = root_keys(path, node)
+    if "profile" in keys:
+        return load_node(path, node, Profile, root_key="profile")
+    if "station" in keys:
+        return load_node(path, node, StationConfig, root_key="station")
+    got = ", ".join(repr(k)[:40] for k in sorted(keys)[:5])
+    raise ConfigError([f"{path}:{node.start_mark.line + 1}: expected a top-level key 'station' or "
+                       f"'profile', got {got}"])
