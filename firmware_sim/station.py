@@ -196,7 +196,14 @@ class SimulatedStation:
 
     def scan_files(self) -> dict[str, bytes]:
         """What the daemon puts into every new scan folder (Devices.scan_files)."""
-        return {"ground_truth.json": (json.dumps(self.ground_truth(), indent=2, sort_keys=True) + "\n").encode()}
+        from firmware_sim.world.ground_truth import truth_mesh_npz
+
+        # the seedling (pot, soil, stem, needles or leaves) and the block: what the cloud holds
+        surfaces = list(self.seedling.parts)
+        if self.world.block is not None:
+            surfaces.append(self.world.block.mesh_part())
+        return {"ground_truth.json": (json.dumps(self.ground_truth(), indent=2, sort_keys=True) + "\n").encode(),
+                "ground_truth_mesh.npz": truth_mesh_npz(surfaces)}
 
     def write_ground_truth(self, scan_path: Path) -> dict:
         from station.atomic import write_json_atomic

@@ -80,6 +80,32 @@ def station_truth(cameras: dict, sizes: dict[str, tuple[int, int]], block=None, 
     return out
 
 
+def truth_mesh_npz(parts) -> bytes:
+    """ground_truth_mesh.npz: the true surfaces a reconstruction is scored against.
+
+    Why a mesh and not samples: distances to the true surface are then exact (a cloud
+    of samples biases them by about half the sample spacing, as large as the 0.5 mm the
+    stem is held to). One triangle soup of the rest-pose `parts` (plant frame at encoder
+    0, mm): `vertices` (V,3) float32, `triangles` (T,3) int32, `labels` (T,) uint8 with
+    firmware_sim.world.mesh's LABEL_* values (0 pot, 1 stem, 2 leaf, 3 soil, 5 block),
+    `names` (P,) the parts' names and `part` (T,) uint16 each triangle's part index."""
+    import io
+
+    verts, tris, labels, owner, names = [], [], [], [], []
+    base = 0
+    for i, p in enumerate(parts):
+        verts.append(np.asarray(p.vertices, np.float32))
+        tris.append(np.asarray(p.triangles, np.int64) + base)
+        labels.append(np.full(len(p.triangles), int(p.label), np.uint8))
+        owner.append(np.full(len(p.triangles), i, np.uint16))
+        names.append(p.name)
+        base += len(p.vertices)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, vertices=np.concatenate(verts), triangles=np.concatenate(tris).astype(np.int32),
+                        labels=np.concatenate(labels), part=np.concatenate(owner), names=np.array(names))
+    return buf.getvalue()
+
+
 def write_ground_truth(path: str | Path, seedling) -> dict:
     """Write the trait dict as JSON atomically; returns it."""
     gt = ground_truth(seedling)
