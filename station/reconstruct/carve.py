@@ -79,7 +79,13 @@ class Silhouette:
             r0, r1, c0, c1 = self.roi
             self._crop = np.ascontiguousarray(m[r0:r1, c0:c1]).view(np.uint8)
         self.foreground_px = int(self._crop.sum())
-        self.mask = m
+        self.mask = None  # only the crop is kept: one full-size mask per view would not fit at 3840 x 2748
+
+    def full_mask(self) -> np.ndarray:
+        m = np.zeros((self.height, self.width), bool)
+        r0, r1, c0, c1 = self.roi
+        m[r0:r1, c0:c1] = self._crop.view(bool)
+        return m
 
     @classmethod
     def from_camera(cls, camera, mask: np.ndarray, name: str = "", outside: str = "carve") -> "Silhouette":
@@ -249,7 +255,13 @@ def _test_view(sil: Silhouette, sat: np.ndarray, centres: np.ndarray, half: floa
                tol: float) -> tuple[np.ndarray, np.ndarray]:
     """(hit, full) of cells of half-edge `half` in one view."""
     n = len(centres)
-    if rule == "centre":
+    if rule == "centre" and sil.P is not None:
+        hc = centres @ sil.P[:, :3].T + sil.P[:, 3]
+        front = hc[:, 2] > 1e-6
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uc, vc = hc[:, 0] / hc[:, 2], hc[:, 1] / hc[:, 2]
+        u0, u1, v0, v1 = uc - tol, uc + tol, vc - tol, vc + tol
+    elif rule == "centre":
         uv = sil.project(centres)
         u0, u1 = uv[:, 0] - tol, uv[:, 0] + tol
         v0, v1 = uv[:, 1] - tol, uv[:, 1] + tol
@@ -315,15 +327,19 @@ def _test_view(sil: Silhouette, sat: np.ndarray, centres: np.ndarray, half: floa
 
 
 def carve(silhouettes: Sequence[Silhouette], grid: GridSpec, *, rule: Literal["footprint", "centre"] = "footprint",
-          tolerance_px: float = 0.0, coarse_cells: int = 8, progress: Callable[[str, float], None] | None = None
-          ) -> CarveResult:
+          tolerance_px: float = 0.0, allowed_misses: int = 0, coarse_cells: int = 8,
+          progress: Callable[[str, float], None] | None = None) -> CarveResult:
     """Carve `grid` with every silhouette; `rule` is the finest level's test (coarser
     levels always use the footprint, which bounds every finer test, so nothing that the
-    finest test keeps is lost on the way down)."""
+    finest test keeps is lost on the way down). A cell survives up to `allowed_misses`
+    views that see no foreground there (a hole in one mask then does not cut the plant;
+    Phenomenal's `error_tolerance`)."""
     if not silhouettes:
         raise CarveError("carve: no silhouettes")
     if rule not in ("footprint", "centre"):
         raise CarveError(f"carve: rule must be 'footprint' or 'centre', got {rule!r}")
+    if allowed_misses < 0 or allowed_misses >= len(silhouettes):
+        raise CarveError(f"carve: allowed_misses must be in 0..{len(silhouettes) - 1}, got {allowed_misses}")
     if not (tolerance_px >= 0):
         raise CarveError(f"carve: tolerance_px must be >= 0, got {tolerance_px}")
     t_start = time.perf_counter()
@@ -341,6 +357,9 @@ def carve(silhouettes: Sequence[Silhouette], grid: GridSpec, *, rule: Literal["f
     # inside[c, view]: the cell's footprint is wholly foreground in that view (bit-packed);
     # its children inherit it and are not tested in that view again
     inside = np.zeros((len(cells), (n_views + 7) // 8), np.uint8)
+    # decided[c, view]: inside, or a miss already counted in `misses` (children inherit both)
+    decided = np.zeros_like(inside)
+    misses = np.zeros(len(cells), np.int16)
     # order views so the emptiest silhouettes come first: they drop the most cells early
     order = sorted(range(n_views), key=lambda i: silhouettes[i].foreground_px)
     tests = 0
@@ -350,14 +369,14 @@ def carve(silhouettes: Sequence[Silhouette], grid: GridSpec, *, rule: Literal["f
         if lv == 0:
             # the finest level holds only cells whose centres lie in the box
             keep = np.all((cells >= k0) & (cells < k1), axis=1)
-            cells, inside = cells[keep], inside[keep]
+            cells, inside, decided, misses = cells[keep], inside[keep], decided[keep], misses[keep]
         n_in = len(cells)
-        alive = np.ones(n_in, bool)
+        alive = misses <= allowed_misses
         final_rule = rule if lv == 0 else "footprint"
         for vi in order:
             sil = silhouettes[vi]
             byte, bit = vi >> 3, np.uint8(1 << (vi & 7))
-            idx = np.flatnonzero(alive & ((inside[:, byte] & bit) == 0))
+            idx = np.flatnonzero(alive & ((decided[:, byte] & bit) == 0))
             if len(idx) == 0:
                 continue
             tests += len(idx)
@@ -366,17 +385,22 @@ def carve(silhouettes: Sequence[Silhouette], grid: GridSpec, *, rule: Literal["f
                 sub = idx[a:a + _CHUNK]
                 centres = (cells[sub].astype(np.float64) + 0.5) * size
                 hit, f = _test_view(sil, sat, centres, size / 2, final_rule, tolerance_px)
-                alive[sub] = hit
+                miss = sub[~hit]
+                misses[miss] += 1
+                alive[miss] = misses[miss] <= allowed_misses
                 inside[sub[f], byte] |= bit
+                decided[sub[f | ~hit], byte] |= bit
             del sat
         kept = int(alive.sum())
-        full = np.unpackbits(inside, axis=1, count=n_views, bitorder="little").all(axis=1)
+        full = np.unpackbits(decided, axis=1, count=n_views, bitorder="little").all(axis=1)
         if lv > 0:
             inner = alive & full
             interior[lv] = cells[inner]
             split = alive & ~full
             cells = _children(cells[split])
             inside = np.repeat(inside[split], 8, axis=0)
+            decided = np.repeat(decided[split], 8, axis=0)
+            misses = np.repeat(misses[split], 8)
         else:
             cells = cells[alive]
         per_level.append({"level": lv, "edge_mm": size, "tested": n_in, "kept": kept,
@@ -386,6 +410,7 @@ def carve(silhouettes: Sequence[Silhouette], grid: GridSpec, *, rule: Literal["f
     interior = {lv: c for lv, c in interior.items() if len(c)}
     res = CarveResult(grid, cells, interior)
     res.info = {"levels": per_level, "views": len(silhouettes), "rule": rule, "tolerance_px": tolerance_px,
+                "allowed_misses": allowed_misses,
                 "voxel_mm": v, "finest_cells": int(len(cells)), "voxels": res.count(), "view_tests": int(tests),
                 "s": round(time.perf_counter() - t_start, 3)}
     return res
