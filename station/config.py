@@ -166,6 +166,21 @@ class TraitsConfig:
 
 
 @dataclass(frozen=True)
+class ReconstructConfig:
+    """Dense reconstruction (docs/reconstruction.md): background colour range, voxel size."""
+
+    background_min_rgb: tuple[int, int, int] = (0, 0, 0)  # the seed's black-box range
+    background_max_rgb: tuple[int, int, int] = (40, 45, 50)
+    voxel_mm: float = field(default=1.0, metadata={"min": 0.05, "max": 50.0})
+    mask_tolerance_px: float = field(default=0.4, metadata={"min": 0.0, "max": 5.0})
+    allowed_misses: int = field(default=1, metadata={"min": 0, "max": 10})
+
+    @property
+    def tolerance_px(self) -> float:  # the name station.reconstruct.dense.DenseParams uses
+        return self.mask_tolerance_px
+
+
+@dataclass(frozen=True)
 class Profile:
     name: str
     species: Literal["massoniana", "millet"]
@@ -173,6 +188,7 @@ class Profile:
     settle: SettleConfig = field(default_factory=SettleConfig)
     capture: CaptureConfig = field(default_factory=CaptureConfig)
     traits: TraitsConfig = field(default_factory=TraitsConfig)
+    reconstruct: ReconstructConfig = field(default_factory=ReconstructConfig)
     calibration_max_age_days: float = field(default=90.0, metadata=_pos(0.0))
     description: str | None = None
 

@@ -49,7 +49,7 @@ class DenseError(ValueError):
 class DenseParams:
     background_min_rgb: tuple[int, int, int] = SEED_BACKGROUND_MIN
     background_max_rgb: tuple[int, int, int] = SEED_BACKGROUND_MAX
-    voxel_mm: float = 0.5
+    voxel_mm: float = 1.0
     tolerance_px: float = 0.4
     allowed_misses: int = 1
     box_lo_mm: tuple[float, float, float] = (-160.0, 0.0, -160.0)  # the platter's cylinder and above
@@ -234,7 +234,6 @@ def colour_points(pts: np.ndarray, normals: np.ndarray, views: list[_View], p: D
         flat = cv_ * wb + cu
         zbuf = np.full(hb * wb, np.inf, np.float32)
         np.minimum.at(zbuf, flat, z[idx].astype(np.float32))
-        zbuf = cv2.erode(zbuf.reshape(hb, wb), np.ones((3, 3), np.uint8)).reshape(-1)
         vis = z[idx] <= zbuf[flat] + 2.5 * p.voxel_mm
         idx = idx[vis]
         # weight: how squarely the surface faces this camera
