@@ -56,6 +56,7 @@ class DenseParams:
     box_hi_mm: tuple[float, float, float] = (160.0, 700.0, 160.0)
     min_views: int = 8
     snap: bool = True
+    drop_unseen: bool = True
     keep_images_mb: float = 1024.0  # above this the images are read a second time for colour
 
 
@@ -82,6 +83,7 @@ class DenseResult:
     info: dict = field(default_factory=dict)
     colour_spread: np.ndarray | None = None  # (N,) float32: std of the seeing views' grey levels (0..255)
     views_seen: np.ndarray | None = None  # (N,) int16: views that saw the point
+    colour_jump: np.ndarray | None = None  # (N,) float32: rms grey change between neighbouring views (NaN: none)
 
 
 @dataclass
@@ -210,7 +212,13 @@ def colour_points(pts: np.ndarray, normals: np.ndarray, views: list[_View], p: D
     g1 = np.zeros(n, np.float64)
     g2 = np.zeros(n, np.float64)
     seen = np.zeros(n, np.int16)
+    # colour change between consecutive views of one camera (5 degrees apart): small on a
+    # real surface, large on the hull's lid over a concavity (each view sees other soil)
+    jump2 = np.zeros(n, np.float64)
+    jumps = np.zeros(n, np.int16)
+    last: dict[str, tuple[int, np.ndarray]] = {}
     reread = 0
+    views = sorted(views, key=lambda vw: (str(getattr(vw.src, "camera", "")), int(getattr(vw.src, "view", 0))))
     for k, vw in enumerate(views):
         img = vw.image
         if img is None:
@@ -250,13 +258,23 @@ def colour_points(pts: np.ndarray, normals: np.ndarray, views: list[_View], p: D
         g1[idx] += grey
         g2[idx] += grey * grey
         seen[idx] += 1
+        cam, view_no = str(getattr(vw.src, "camera", "")), int(getattr(vw.src, "view", 0))
+        now = np.full(n, np.nan, np.float32)
+        now[idx] = grey
+        prev = last.get(cam)
+        if prev is not None and view_no - prev[0] == 1:
+            both = np.isfinite(prev[1]) & np.isfinite(now)
+            jump2[both] += (now[both] - prev[1][both]) ** 2
+            jumps[both] += 1
+        last[cam] = (view_no, now)
         _progress(progress, f"colour {k + 1}/{len(views)}", 0.7 + 0.3 * (k + 1) / len(views))
     has = wsum > 0
     colors = np.zeros((n, 3), np.uint8)
     colors[has] = np.clip(np.round(csum[has] / wsum[has, None]), 0, 255).astype(np.uint8)
     cnt = np.maximum(seen, 1).astype(np.float64)
     spread = np.sqrt(np.maximum(g2 / cnt - (g1 / cnt) ** 2, 0.0)).astype(np.float32)
-    return colors, spread, seen, {"uncoloured": int((~has).sum()), "images_read_again": reread}
+    jump = np.where(jumps > 0, np.sqrt(jump2 / np.maximum(jumps, 1)), np.nan).astype(np.float32)
+    return colors, spread, seen, jump, {"uncoloured": int((~has).sum()), "images_read_again": reread}
 
 
 def dense_cloud(views, profile_or_params=None, *, voxel_mm: float | None = None,
@@ -272,6 +290,9 @@ def dense_cloud(views, profile_or_params=None, *, voxel_mm: float | None = None,
     times["masks"] = time.perf_counter() - t0
     info = {"params": dataclasses.asdict(p), "views_total": len(views), "views_used": len(prepared),
             "views_left_out": problems, "stages_s": times}
+    if views and not prepared and all("no foreground" in q["reason"] for q in problems):
+        raise DenseError(f"empty scene: none of the {len(views)} views shows anything but background "
+                         f"(RGB {tuple(p.background_min_rgb)}..{tuple(p.background_max_rgb)})")
     if len(prepared) < p.min_views:
         reasons = "; ".join(q["reason"] for q in problems[:5])
         raise DenseError(f"only {len(prepared)} of {len(views)} views usable (need {p.min_views})"
@@ -301,10 +322,16 @@ def dense_cloud(views, profile_or_params=None, *, voxel_mm: float | None = None,
         times["snap"] = time.perf_counter() - t
         info["counts"]["snapped"] = int(moved.sum())
     t = time.perf_counter()
-    colors, spread, seen, cinfo = colour_points(pts, normals, prepared, p, progress)
+    colors, spread, seen, jump, cinfo = colour_points(pts, normals, prepared, p, progress)
     times["colour"] = time.perf_counter() - t
     info["counts"].update(cinfo)
+    if p.drop_unseen:
+        # a surface no camera sees is inside the object (a cavity carved by a mask's hole)
+        keep = seen > 0
+        info["counts"]["dropped_unseen"] = int((~keep).sum())
+        pts, colors, normals, spread, seen, jump = (a[keep] for a in (pts, colors, normals, spread, seen, jump))
     times["total"] = time.perf_counter() - t0
     for k in times:
         times[k] = round(times[k], 3)
-    return DenseResult(pts, colors, normals.astype(np.float32), info, spread, seen)
+    info["counts"]["points"] = int(len(pts))
+    return DenseResult(pts, colors, normals.astype(np.float32), info, spread, seen, jump)
