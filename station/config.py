@@ -192,8 +192,24 @@ class QcConfig:
 
 @dataclass(frozen=True)
 class ReconstructConfig:
+    """Reconstruction (docs/reconstruction.md, docs/config.md): masks and carving, poses
+    (SfM), cleaning, quality check."""
+
+    background_min_rgb: tuple[int, int, int] = (0, 0, 0)  # the seed's black-box range (masks)
+    background_max_rgb: tuple[int, int, int] = (40, 45, 50)
+    voxel_mm: float = field(default=1.0, metadata={"min": 0.05, "max": 50.0})
+    mask_tolerance_px: float = field(default=0.4, metadata={"min": 0.0, "max": 5.0})
+    allowed_misses: int = field(default=1, metadata={"min": 0, "max": 10})
+    # SfM: "auto" only when a camera has no turntable calibration, "check" also cross-checks
+    # calibrated encoder poses (costs about a minute per 72 views), "never" refuses uncalibrated scans
+    sfm: Literal["auto", "check", "never"] = "auto"
+    sfm_neighbours: int = field(default=8, metadata={"min": 1, "max": 36})
     clean: CleanConfig = field(default_factory=CleanConfig)
     qc: QcConfig = field(default_factory=QcConfig)
+
+    @property
+    def tolerance_px(self) -> float:  # the name station.reconstruct.dense.DenseParams uses
+        return self.mask_tolerance_px
 
 
 @dataclass(frozen=True)
