@@ -310,16 +310,40 @@ def _fit_rim(P: np.ndarray, u: np.ndarray, centre: np.ndarray, radius: float, to
         pc, n = fit_plane(S[inl])
         if n @ u < 0:
             n = -n
+    # the circle: the outer wall just below the rim plane, not the top-most points (on a
+    # filled top, as a visual hull makes it, those drift inwards)
     f1, f2 = _frame(n)
-    xy = np.stack([(S - pc) @ f1, (S - pc) @ f2], axis=1)
-    cc, r = fit_circle_2d(xy[inl])
-    res = np.abs(np.hypot(*(xy - cc).T) - r)
-    inl2 = inl & (res < 3 * tol_mm)
-    cc, r = fit_circle_2d(xy[inl2])
-    res = np.hypot(*(xy[inl2] - cc).T) - r
-    c3 = pc + cc[0] * f1 + cc[1] * f2
+    relp = P - pc
+    hp = relp @ n
+    xy_all = np.stack([relp @ f1, relp @ f2], axis=1)
+    c0 = np.array([(centre - pc) @ f1, (centre - pc) @ f2])
+    rad0 = np.hypot(*(xy_all - c0).T)
+    r_lo, r_hi = 0.7 * radius, 1.3 * radius + 3.0
+    W = xy_all[(hp > -5.0) & (hp < -0.7) & (rad0 > r_lo) & (rad0 < r_hi)]
+    if len(W) < 30:
+        raise PotNotFound(f"rim: only {len(W)} wall points just below the rim plane")
+    sub = W[:: max(1, len(W) // 3000)]
+    found = _ransac_circles(sub, np.random.default_rng(1), 200, 0.8, (r_lo, r_hi), c0, 10.0, prior=(c0, radius))
+    c, r, _ = found
+    inw = np.abs(np.hypot(*(W - c).T) - r) < 0.8
+    c, r = fit_circle_2d(W[inw], iterations=8)
+    inw = np.abs(np.hypot(*(W - c).T) - r) < 0.8
+    for _ in range(3):  # a pot has an inner and an outer wall: the rim radius is the outer one
+        dr = np.hypot(*(W - c).T) - r
+        outer = (dr > 0.8) & (dr < 3.5)
+        if outer.sum() < 0.4 * inw.sum():
+            break
+        c2, r2 = fit_circle_2d(W[outer], iterations=8)
+        in2 = np.abs(np.hypot(*(W - c2).T) - r2) < 0.8
+        if in2.sum() < 0.4 * inw.sum() or r2 < r + 0.5:
+            break
+        c, r, inw = c2, r2, in2
+    res = np.hypot(*(W[inw] - c).T) - r
+    xyS = np.stack([(S - pc) @ f1, (S - pc) @ f2], axis=1)
+    on_rim = inl & (np.abs(np.hypot(*(xyS - c).T) - r) < 4.5)  # the top lies between r - wall and r
+    c3 = pc + c[0] * f1 + c[1] * f2
     c3 = c3 + _top_face_offset(P, c3, n, r) * n
-    return c3, n, r, int(inl2.sum()), len(S), float(np.sqrt(np.mean(res ** 2)))
+    return c3, n, float(r), int(on_rim.sum()), len(S), float(np.sqrt(np.mean(res ** 2)))
 
 
 def _top_face_offset(P: np.ndarray, c3: np.ndarray, n: np.ndarray, r: float) -> float:
@@ -453,3 +477,22 @@ def _median_axis_point(P: np.ndarray, u: np.ndarray) -> np.ndarray:
     round about the axis; the block shifts it by a few mm, the circle fits correct it)."""
     e1, e2 = _frame(u)
     return np.median(P @ e1) * e1 + np.median(P @ e2) * e2
+
+
+def rough_mm_per_unit(camera_centres, nominal_radii_mm) -> float:
+    """How many mm one unit of an SfM cloud is, roughly: each camera's nominal distance
+    from the turntable axis (the station file) over its ring's radius in the cloud."""
+    rings = camera_centres if isinstance(camera_centres, (list, tuple)) else [camera_centres]
+    ratios = []
+    for ring, nominal in zip(rings, nominal_radii_mm):
+        ring = np.asarray(ring, dtype=np.float64)
+        if len(ring) < 3:
+            continue
+        c, n = fit_plane(ring)
+        e1, e2 = _frame(n)
+        _, r = fit_circle_2d(np.stack([(ring - c) @ e1, (ring - c) @ e2], axis=1))
+        if r > 0:
+            ratios.append(float(nominal) / r)
+    if not ratios:
+        raise PotNotFound("camera centres: no ring of at least 3 cameras to size the cloud by")
+    return float(np.median(ratios))

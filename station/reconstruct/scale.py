@@ -196,3 +196,44 @@ def scale_matrix(s: float) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] *= s
     return T
+
+
+def calibrate_frame(points: np.ndarray, block, *, metric: bool, camera_centres=None, camera_up=None,
+                    mm_per_unit: float | None = None) -> tuple[np.ndarray, dict]:
+    """Items 7 and 8 together: (4x4 similarity from the cloud's frame to the pot frame in
+    mm, record). `block` is the station file's calibration_block (size_mm, position_mm,
+    rotation_deg).
+
+    Metric poses: the alignment only; the block is measured at scale 1 as the scan's
+    calibration check (its absence is reported, not fatal). Other poses (SfM): the block
+    gives the scale (median of true / measured) and the azimuth; no block raises
+    BlockNotFound, since the cloud then has no metric scale. The record holds `scale`,
+    `scale_source` ("calibration" | "block"), `alignment`, `block`, `block_check`,
+    `block_error`, `azimuth_deg`, `messages`."""
+    from station.reconstruct.align import align_to_pot
+
+    unit = 1.0 if metric else mm_per_unit
+    al = align_to_pot(points, camera_centres=camera_centres, camera_up=camera_up, mm_per_unit=unit)
+    aligned = al.apply(points)
+    rec = {"alignment": al.to_dict(), "messages": list(al.messages), "block": None, "block_check": None,
+           "block_error": None, "azimuth_deg": 0.0}
+    guess = al.wall.get("mm_per_unit", 1.0)
+    try:
+        fit = find_block(aligned, al.rim.radius, block.size_mm, mm_per_unit=guess)
+    except BlockNotFound as e:
+        if not metric:
+            raise BlockNotFound(f"{e}; poses are not metric (SfM), so the cloud has no scale") from None
+        rec.update(block_error=str(e), scale=1.0, scale_source="calibration")
+        return al.transform, rec
+    rec["block"] = fit.to_dict()
+    rec["messages"] += fit.messages
+    phi, msgs = azimuth_correction(fit, block.position_mm, block.rotation_deg)
+    if metric:
+        rec.update(scale=1.0, scale_source="calibration", block_check=fit.check(1.0),
+                   block_azimuth_err_deg=float(-phi))
+        return al.transform, rec
+    rec["messages"] += msgs
+    s = fit.scale
+    T = scale_matrix(s) @ yaw_matrix(phi) @ al.transform
+    rec.update(scale=float(s), scale_source="block", block_check=fit.check(s), azimuth_deg=float(phi))
+    return T, rec

@@ -108,3 +108,21 @@ def test_no_pot_is_a_clear_error(scene):
         align_to_pot(plant, camera_centres=camera_rings())
     with pytest.raises(PotNotFound, match="at least 200 points"):
         align_to_pot(np.zeros((10, 3)))
+
+
+def test_filled_top_as_a_visual_hull_makes_it(scene):
+    """Carving cannot see into the pot: its cloud has a cap at rim height instead of the
+    soil and the inner wall. The rim must not drift inwards on that cap."""
+    from firmware_sim.world.pot import outer_radius
+
+    pts, _, lab, s = scene
+    r = np.hypot(pts[:, 0], pts[:, 2])
+    inside = (lab == 0) & (pts[:, 1] > s.soil_y_mm - 0.5) & (r < outer_radius(s.spec.pot, pts[:, 1]) - 0.3)
+    rng = np.random.default_rng(3)
+    R = s.spec.pot.top_diameter_mm / 2
+    rr, aa = R * np.sqrt(rng.uniform(0, 1, 5000)), rng.uniform(0, 2 * np.pi, 5000)
+    cap = np.stack([rr * np.cos(aa), np.full(5000, s.rim_y_mm), rr * np.sin(aa)], 1) + rng.normal(0, 0.2, (5000, 3))
+    a = align_to_pot(np.concatenate([pts[~inside], cap]), camera_centres=camera_rings())
+    assert np.linalg.norm(a.rim.centre - [0, s.rim_y_mm, 0]) < 0.5
+    assert R - 1.0 < a.rim.radius < R + 0.5
+    assert math.degrees(math.acos(min(1.0, a.rim.normal[1]))) < 0.2

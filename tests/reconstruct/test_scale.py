@@ -74,3 +74,31 @@ def test_no_block_is_a_clear_error():
     pot = np.stack([45 * np.cos(ang), rng.uniform(-80, 0, 5000), 45 * np.sin(ang)], 1)
     with pytest.raises(BlockNotFound, match="calibration block not found"):
         find_block(pot, 45.0, (40, 60, 30))
+
+
+def test_calibrate_frame_metric_and_sfm():
+    from synth_clouds import camera_rings, random_rotation
+
+    from station.config import load_station
+    from station.reconstruct.align import apply_transform, rough_mm_per_unit
+    from station.reconstruct.scale import calibrate_frame
+
+    blk = load_station("profiles/station-sim.yaml").calibration_block
+    pts, _, lab, s = scene_cloud(seed=4, n_plant=40_000, n_block=8_000, outliers=200)
+    truth = (pts - [0.0, s.rim_y_mm, 0.0])[lab != 9]
+    T, rec = calibrate_frame(pts, blk, metric=True, camera_centres=camera_rings(),
+                             camera_up=np.tile([0.0, 1.0, 0.0], (2, 1)))
+    assert rec["scale"] == 1.0 and rec["scale_source"] == "calibration"
+    assert rec["block_check"]["max_abs_rel_err"] < 0.015 and abs(rec["block_azimuth_err_deg"]) < 0.5
+    assert np.median(np.linalg.norm(apply_transform(T, pts)[lab != 9] - truth, axis=1)) < 0.5
+    R, sc = random_rotation(np.random.default_rng(2)), 0.021
+    P = sc * pts @ R.T + [1.0, 2.0, 3.0]
+    rings = [sc * r @ R.T + [1.0, 2.0, 3.0] for r in camera_rings()]
+    unit = rough_mm_per_unit(rings, [1150.0, 880.0])
+    assert abs(unit * sc - 1) < 1e-6
+    T, rec = calibrate_frame(P, blk, metric=False, camera_centres=rings, camera_up=np.tile(R @ [0, 1.0, 0], (2, 1)),
+                             mm_per_unit=unit * 1.05)
+    assert rec["scale_source"] == "block" and abs(rec["scale"] * sc - 1) < 0.005
+    assert np.median(np.linalg.norm(apply_transform(T, P)[lab != 9] - truth, axis=1)) < 0.6
+    with pytest.raises(BlockNotFound, match="no scale"):
+        calibrate_frame(P[lab != 3], blk, metric=False, camera_centres=rings, mm_per_unit=unit)
