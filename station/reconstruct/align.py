@@ -330,14 +330,20 @@ def _fit_rim(P: np.ndarray, u: np.ndarray, centre: np.ndarray, radius: float, to
     inw = np.abs(np.hypot(*(W - c).T) - r) < 0.8
     for _ in range(3):  # a pot has an inner and an outer wall: the rim radius is the outer one
         dr = np.hypot(*(W - c).T) - r
-        outer = (dr > 0.8) & (dr < 3.5)
-        if outer.sum() < 0.4 * inw.sum():
+        hist, edges = np.histogram(dr, bins=120, range=(-3.0, 3.0))
+        k = np.exp(-0.5 * (np.arange(-4, 5) / 2.0) ** 2)
+        sm = np.convolve(hist, k / k.sum(), mode="same")
+        peaks = [i for i in range(1, 119) if sm[i] >= sm[i - 1] and sm[i] > sm[i + 1] and sm[i] >= 0.3 * sm.max()]
+        if not peaks:
             break
-        c2, r2 = fit_circle_2d(W[outer], iterations=8)
-        in2 = np.abs(np.hypot(*(W - c2).T) - r2) < 0.8
-        if in2.sum() < 0.4 * inw.sum() or r2 < r + 0.5:
+        shift = float(edges[peaks[-1]] + 0.025)  # the outermost ring
+        inw = np.abs(dr - shift) < 0.35
+        if inw.sum() < 10:
             break
-        c, r, inw = c2, r2, in2
+        c, r = fit_circle_2d(W[inw], iterations=8)
+        if abs(shift) < 0.05:
+            break
+    inw = np.abs(np.hypot(*(W - c).T) - r) < 0.5
     res = np.hypot(*(W[inw] - c).T) - r
     xyS = np.stack([(S - pc) @ f1, (S - pc) @ f2], axis=1)
     on_rim = inl & (np.abs(np.hypot(*(xyS - c).T) - r) < 4.5)  # the top lies between r - wall and r
@@ -347,26 +353,39 @@ def _fit_rim(P: np.ndarray, u: np.ndarray, centre: np.ndarray, radius: float, to
 
 
 def _top_face_offset(P: np.ndarray, c3: np.ndarray, n: np.ndarray, r: float) -> float:
-    """The plane through the top-most points lies ~2 noise sigmas above the rim; the rim's
-    flat top face is a peak in the heights of the points near the rim circle: move the
-    plane onto that peak (0 when no clear peak, e.g. a rounded rim)."""
+    """Where the rim's top really is, relative to the plane through the top-most points
+    (which lies ~2-3 noise sigmas above it, more the denser the cloud).
+
+    The heights of the points near the rim circle are a plateau (the walls) that ends at
+    the top H, plus a peak at H (the flat top face, absent on a rounded rim), both
+    blurred by the noise, on a low floor (needles): fitted as
+    A * Phi((H - h) / s) + B * N(h; H, s) + C. Returns H (0 when the fit fails)."""
+    from scipy.optimize import curve_fit
+    from scipy.special import erf
+
     rel = P - c3
     h = rel @ n
     rad = np.linalg.norm(rel - np.outer(h, n), axis=1)
-    sel = (h > -3.0) & (h < 2.0) & (rad > r - 3.0) & (rad < r + 1.5)
+    sel = (h > -4.0) & (h < 2.0) & (rad > r - 3.0) & (rad < r + 1.0)
     if sel.sum() < 200:
         return 0.0
-    hist, edges = np.histogram(h[sel], bins=100, range=(-3.0, 2.0))
-    k = np.exp(-0.5 * (np.arange(-6, 7) * 0.05 / 0.15) ** 2)
-    sm = np.convolve(hist, k / k.sum(), mode="same")
-    peak = int(np.argmax(sm))
-    base = np.median(sm[:40])  # the wall below, -3..-1 mm
-    if sm[peak] < 1.5 * max(base, 1e-9) or peak < 2 or peak > 97:
+    bw = 0.05
+    hist, edges = np.histogram(h[sel], bins=120, range=(-4.0, 2.0))
+    x = edges[:-1] + bw / 2
+
+    def model(x, A, B, C, H, sg):
+        return (A * 0.5 * (1 + erf((H - x) / (np.sqrt(2) * sg)))
+                + B * np.exp(-0.5 * ((x - H) / sg) ** 2) + C)
+
+    plateau = float(np.median(hist[:30]))
+    p0 = [max(plateau, 1.0), max(float(hist.max()) - plateau, 0.0), 0.0, -0.5, 0.3]
+    try:
+        popt, _ = curve_fit(model, x, hist.astype(float), p0=p0,
+                            bounds=([0, 0, 0, -4.0, 0.02], [np.inf, np.inf, np.inf, 2.0, 3.0]), maxfev=4000)
+    except (RuntimeError, ValueError):
         return 0.0
-    y0, y1, y2 = sm[peak - 1], sm[peak], sm[peak + 1]
-    den = y0 - 2 * y1 + y2
-    frac = 0.5 * (y0 - y2) / den if abs(den) > 1e-12 else 0.0
-    return float(edges[peak] + 0.025 + 0.05 * float(np.clip(frac, -1, 1)))
+    H = float(popt[3])
+    return H if -3.5 < H < 1.5 else 0.0
 
 
 def align_to_pot(points: np.ndarray, *, camera_centres=None, camera_up=None, mm_per_unit: float | None = 1.0,
@@ -430,8 +449,12 @@ def align_to_pot(points: np.ndarray, *, camera_centres=None, camera_up=None, mm_
         centre = (wall.origin + top[2][0] * wall.e1 + top[2][1] * wall.e2
                   + (top[1] if end > 0 else top[0]) * wall.u)
         r = top[3]
+        rel = P - centre
+        hh = rel @ u
+        near = (np.abs(hh) < 30.0) & (np.linalg.norm(rel - np.outer(hh, u), axis=1) < 1.5 * r + 10.0)
+        Pr = P[near]  # the rim's neighbourhood: the iterations need no more of a dense cloud
         for _ in range(12):  # the band and the top-most points follow the normal: iterate
-            centre, n, r, inl, ns, rms = _fit_rim(P, u, centre, r, tol_mm)
+            centre, n, r, inl, ns, rms = _fit_rim(Pr, u, centre, r, tol_mm)
             step = math.degrees(math.acos(min(1.0, float(n @ u))))
             u = n
             if step < 0.002:
