@@ -133,35 +133,28 @@ def find_block(points: np.ndarray, rim_radius: float, block_size_mm, *, mm_per_u
         ext = lambda w: np.quantile(w, 0.995, axis=1) - np.quantile(w, 0.005, axis=1)  # noqa: E731
         return ext(u) * ext(v)
 
-    sub = xz[:: max(1, len(xz) // 4000)]
-    xz_full, xz = xz, sub
+    xz = xz[:: max(1, len(xz) // 4000)]  # enough for the rectangle's orientation
     coarse = np.arange(0.0, 90.0, 1.0)
     a0 = coarse[int(np.argmin(area(coarse)))]
     fine = a0 + np.arange(-1.0, 1.0001, 0.05)
     yaw = float(fine[int(np.argmin(area(fine)))]) % 90.0
-    xz = xz_full
     # block axes: e_u = (cos, -sin) in (x, z) is the block's x axis at yaw (rotation_y convention)
     R = rotation_y(yaw)
-    local = (B - np.array([0.0, 0.0, 0.0])) @ R  # world -> block-aligned coordinates
+    local = B @ R  # cloud -> block-aligned axes (R's columns are the block's axes)
     bw = 0.1
     x_lo, x_hi = _peak(local[:, 0], bw, "lo"), _peak(local[:, 0], bw, "hi")
     z_lo, z_hi = _peak(local[:, 2], bw, "lo"), _peak(local[:, 2], bw, "hi")
     y_top = _peak(local[:, 1], bw, "hi")
     y_bot = _bottom_edge(local[:, 1])
     size = np.array([x_hi - x_lo, y_top - y_bot, z_hi - z_lo])
+    yaw0 = yaw
     msgs = []
     w_true, d_true = true[0], true[2]
     swap = abs(size[2] / size[0] - w_true / d_true) < abs(size[0] / size[2] - w_true / d_true)
     if abs(w_true - d_true) / max(w_true, d_true) > 0.05 and swap:
         size = size[[2, 1, 0]]
         yaw = (yaw + 90.0) % 180.0
-        R = rotation_y(yaw)
-    centre_local = np.array([(x_lo + x_hi) / 2, y_bot, (z_lo + z_hi) / 2])
-    if swap and abs(w_true - d_true) / max(w_true, d_true) > 0.05:
-        centre_local = np.array([-(z_lo + z_hi) / 2, y_bot, (x_lo + x_hi) / 2])  # same point, new axes
-        centre = rotation_y(yaw) @ centre_local
-    else:
-        centre = rotation_y(yaw) @ centre_local
+    centre = rotation_y(yaw0) @ np.array([(x_lo + x_hi) / 2, y_bot, (z_lo + z_hi) / 2])
     ratio = np.asarray(true) / size
     if ratio.max() / ratio.min() > 1.15:
         msgs.append(f"block shape differs from {true}: measured {np.round(size, 2).tolist()} (mm-ish units); "

@@ -70,7 +70,8 @@ def test_thick_or_missing_stem_shows(truth):
             continue
         c = C[m][:, [0, 2]].mean(axis=0)
         d = C[m][:, [0, 2]] - c
-        fat[np.flatnonzero(m)[:, None], [0, 2]] = c + d * (1 + 0.3 / np.maximum(np.linalg.norm(d, axis=1), 0.3))[:, None]
+        grow = 1 + 0.3 / np.maximum(np.linalg.norm(d, axis=1), 0.3)
+        fat[np.flatnonzero(m)[:, None], [0, 2]] = c + d * grow[:, None]
     a = accuracy(fat, T, L, soil_y_mm=soil)
     assert a["stem_width_rel_err"] > 0.1
     low = stem & (C[:, 1] < soil + 60)
