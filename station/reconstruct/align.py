@@ -310,39 +310,82 @@ def _fit_rim(P: np.ndarray, u: np.ndarray, centre: np.ndarray, radius: float, to
         pc, n = fit_plane(S[inl])
         if n @ u < 0:
             n = -n
+    # the circle: the outer wall just below the rim plane, not the top-most points (on a
+    # filled top, as a visual hull makes it, those drift inwards)
     f1, f2 = _frame(n)
-    xy = np.stack([(S - pc) @ f1, (S - pc) @ f2], axis=1)
-    cc, r = fit_circle_2d(xy[inl])
-    res = np.abs(np.hypot(*(xy - cc).T) - r)
-    inl2 = inl & (res < 3 * tol_mm)
-    cc, r = fit_circle_2d(xy[inl2])
-    res = np.hypot(*(xy[inl2] - cc).T) - r
-    c3 = pc + cc[0] * f1 + cc[1] * f2
+    relp = P - pc
+    hp = relp @ n
+    xy_all = np.stack([relp @ f1, relp @ f2], axis=1)
+    c0 = np.array([(centre - pc) @ f1, (centre - pc) @ f2])
+    rad0 = np.hypot(*(xy_all - c0).T)
+    r_lo, r_hi = 0.7 * radius, 1.3 * radius + 3.0
+    W = xy_all[(hp > -5.0) & (hp < -0.7) & (rad0 > r_lo) & (rad0 < r_hi)]
+    if len(W) < 30:
+        raise PotNotFound(f"rim: only {len(W)} wall points just below the rim plane")
+    sub = W[:: max(1, len(W) // 3000)]
+    found = _ransac_circles(sub, np.random.default_rng(1), 200, 0.8, (r_lo, r_hi), c0, 10.0, prior=(c0, radius))
+    c, r, _ = found
+    inw = np.abs(np.hypot(*(W - c).T) - r) < 0.8
+    c, r = fit_circle_2d(W[inw], iterations=8)
+    inw = np.abs(np.hypot(*(W - c).T) - r) < 0.8
+    for _ in range(3):  # a pot has an inner and an outer wall: the rim radius is the outer one
+        dr = np.hypot(*(W - c).T) - r
+        hist, edges = np.histogram(dr, bins=120, range=(-3.0, 3.0))
+        k = np.exp(-0.5 * (np.arange(-4, 5) / 2.0) ** 2)
+        sm = np.convolve(hist, k / k.sum(), mode="same")
+        peaks = [i for i in range(1, 119) if sm[i] >= sm[i - 1] and sm[i] > sm[i + 1] and sm[i] >= 0.3 * sm.max()]
+        if not peaks:
+            break
+        shift = float(edges[peaks[-1]] + 0.025)  # the outermost ring
+        inw = np.abs(dr - shift) < 0.35
+        if inw.sum() < 10:
+            break
+        c, r = fit_circle_2d(W[inw], iterations=8)
+        if abs(shift) < 0.05:
+            break
+    inw = np.abs(np.hypot(*(W - c).T) - r) < 0.5
+    res = np.hypot(*(W[inw] - c).T) - r
+    xyS = np.stack([(S - pc) @ f1, (S - pc) @ f2], axis=1)
+    on_rim = inl & (np.abs(np.hypot(*(xyS - c).T) - r) < 4.5)  # the top lies between r - wall and r
+    c3 = pc + c[0] * f1 + c[1] * f2
     c3 = c3 + _top_face_offset(P, c3, n, r) * n
-    return c3, n, r, int(inl2.sum()), len(S), float(np.sqrt(np.mean(res ** 2)))
+    return c3, n, float(r), int(on_rim.sum()), len(S), float(np.sqrt(np.mean(res ** 2)))
 
 
 def _top_face_offset(P: np.ndarray, c3: np.ndarray, n: np.ndarray, r: float) -> float:
-    """The plane through the top-most points lies ~2 noise sigmas above the rim; the rim's
-    flat top face is a peak in the heights of the points near the rim circle: move the
-    plane onto that peak (0 when no clear peak, e.g. a rounded rim)."""
+    """Where the rim's top really is, relative to the plane through the top-most points
+    (which lies ~2-3 noise sigmas above it, more the denser the cloud).
+
+    The heights of the points near the rim circle are a plateau (the walls) that ends at
+    the top H, plus a peak at H (the flat top face, absent on a rounded rim), both
+    blurred by the noise, on a low floor (needles): fitted as
+    A * Phi((H - h) / s) + B * N(h; H, s) + C. Returns H (0 when the fit fails)."""
+    from scipy.optimize import curve_fit
+    from scipy.special import erf
+
     rel = P - c3
     h = rel @ n
     rad = np.linalg.norm(rel - np.outer(h, n), axis=1)
-    sel = (h > -3.0) & (h < 2.0) & (rad > r - 3.0) & (rad < r + 1.5)
+    sel = (h > -4.0) & (h < 2.0) & (rad > r - 3.0) & (rad < r + 1.0)
     if sel.sum() < 200:
         return 0.0
-    hist, edges = np.histogram(h[sel], bins=100, range=(-3.0, 2.0))
-    k = np.exp(-0.5 * (np.arange(-6, 7) * 0.05 / 0.15) ** 2)
-    sm = np.convolve(hist, k / k.sum(), mode="same")
-    peak = int(np.argmax(sm))
-    base = np.median(sm[:40])  # the wall below, -3..-1 mm
-    if sm[peak] < 1.5 * max(base, 1e-9) or peak < 2 or peak > 97:
+    bw = 0.05
+    hist, edges = np.histogram(h[sel], bins=120, range=(-4.0, 2.0))
+    x = edges[:-1] + bw / 2
+
+    def model(x, A, B, C, H, sg):
+        return (A * 0.5 * (1 + erf((H - x) / (np.sqrt(2) * sg)))
+                + B * np.exp(-0.5 * ((x - H) / sg) ** 2) + C)
+
+    plateau = float(np.median(hist[:30]))
+    p0 = [max(plateau, 1.0), max(float(hist.max()) - plateau, 0.0), 0.0, -0.5, 0.3]
+    try:
+        popt, _ = curve_fit(model, x, hist.astype(float), p0=p0,
+                            bounds=([0, 0, 0, -4.0, 0.02], [np.inf, np.inf, np.inf, 2.0, 3.0]), maxfev=4000)
+    except (RuntimeError, ValueError):
         return 0.0
-    y0, y1, y2 = sm[peak - 1], sm[peak], sm[peak + 1]
-    den = y0 - 2 * y1 + y2
-    frac = 0.5 * (y0 - y2) / den if abs(den) > 1e-12 else 0.0
-    return float(edges[peak] + 0.025 + 0.05 * float(np.clip(frac, -1, 1)))
+    H = float(popt[3])
+    return H if -3.5 < H < 1.5 else 0.0
 
 
 def align_to_pot(points: np.ndarray, *, camera_centres=None, camera_up=None, mm_per_unit: float | None = 1.0,
@@ -406,8 +449,12 @@ def align_to_pot(points: np.ndarray, *, camera_centres=None, camera_up=None, mm_
         centre = (wall.origin + top[2][0] * wall.e1 + top[2][1] * wall.e2
                   + (top[1] if end > 0 else top[0]) * wall.u)
         r = top[3]
+        rel = P - centre
+        hh = rel @ u
+        near = (np.abs(hh) < 30.0) & (np.linalg.norm(rel - np.outer(hh, u), axis=1) < 1.5 * r + 10.0)
+        Pr = P[near]  # the rim's neighbourhood: the iterations need no more of a dense cloud
         for _ in range(12):  # the band and the top-most points follow the normal: iterate
-            centre, n, r, inl, ns, rms = _fit_rim(P, u, centre, r, tol_mm)
+            centre, n, r, inl, ns, rms = _fit_rim(Pr, u, centre, r, tol_mm)
             step = math.degrees(math.acos(min(1.0, float(n @ u))))
             u = n
             if step < 0.002:
@@ -453,3 +500,22 @@ def _median_axis_point(P: np.ndarray, u: np.ndarray) -> np.ndarray:
     round about the axis; the block shifts it by a few mm, the circle fits correct it)."""
     e1, e2 = _frame(u)
     return np.median(P @ e1) * e1 + np.median(P @ e2) * e2
+
+
+def rough_mm_per_unit(camera_centres, nominal_radii_mm) -> float:
+    """How many mm one unit of an SfM cloud is, roughly: each camera's nominal distance
+    from the turntable axis (the station file) over its ring's radius in the cloud."""
+    rings = camera_centres if isinstance(camera_centres, (list, tuple)) else [camera_centres]
+    ratios = []
+    for ring, nominal in zip(rings, nominal_radii_mm):
+        ring = np.asarray(ring, dtype=np.float64)
+        if len(ring) < 3:
+            continue
+        c, n = fit_plane(ring)
+        e1, e2 = _frame(n)
+        _, r = fit_circle_2d(np.stack([(ring - c) @ e1, (ring - c) @ e2], axis=1))
+        if r > 0:
+            ratios.append(float(nominal) / r)
+    if not ratios:
+        raise PotNotFound("camera centres: no ring of at least 3 cameras to size the cloud by")
+    return float(np.median(ratios))

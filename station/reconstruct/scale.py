@@ -133,35 +133,28 @@ def find_block(points: np.ndarray, rim_radius: float, block_size_mm, *, mm_per_u
         ext = lambda w: np.quantile(w, 0.995, axis=1) - np.quantile(w, 0.005, axis=1)  # noqa: E731
         return ext(u) * ext(v)
 
-    sub = xz[:: max(1, len(xz) // 4000)]
-    xz_full, xz = xz, sub
+    xz = xz[:: max(1, len(xz) // 4000)]  # enough for the rectangle's orientation
     coarse = np.arange(0.0, 90.0, 1.0)
     a0 = coarse[int(np.argmin(area(coarse)))]
     fine = a0 + np.arange(-1.0, 1.0001, 0.05)
     yaw = float(fine[int(np.argmin(area(fine)))]) % 90.0
-    xz = xz_full
     # block axes: e_u = (cos, -sin) in (x, z) is the block's x axis at yaw (rotation_y convention)
     R = rotation_y(yaw)
-    local = (B - np.array([0.0, 0.0, 0.0])) @ R  # world -> block-aligned coordinates
+    local = B @ R  # cloud -> block-aligned axes (R's columns are the block's axes)
     bw = 0.1
     x_lo, x_hi = _peak(local[:, 0], bw, "lo"), _peak(local[:, 0], bw, "hi")
     z_lo, z_hi = _peak(local[:, 2], bw, "lo"), _peak(local[:, 2], bw, "hi")
     y_top = _peak(local[:, 1], bw, "hi")
     y_bot = _bottom_edge(local[:, 1])
     size = np.array([x_hi - x_lo, y_top - y_bot, z_hi - z_lo])
+    yaw0 = yaw
     msgs = []
     w_true, d_true = true[0], true[2]
     swap = abs(size[2] / size[0] - w_true / d_true) < abs(size[0] / size[2] - w_true / d_true)
     if abs(w_true - d_true) / max(w_true, d_true) > 0.05 and swap:
         size = size[[2, 1, 0]]
         yaw = (yaw + 90.0) % 180.0
-        R = rotation_y(yaw)
-    centre_local = np.array([(x_lo + x_hi) / 2, y_bot, (z_lo + z_hi) / 2])
-    if swap and abs(w_true - d_true) / max(w_true, d_true) > 0.05:
-        centre_local = np.array([-(z_lo + z_hi) / 2, y_bot, (x_lo + x_hi) / 2])  # same point, new axes
-        centre = rotation_y(yaw) @ centre_local
-    else:
-        centre = rotation_y(yaw) @ centre_local
+    centre = rotation_y(yaw0) @ np.array([(x_lo + x_hi) / 2, y_bot, (z_lo + z_hi) / 2])
     ratio = np.asarray(true) / size
     if ratio.max() / ratio.min() > 1.15:
         msgs.append(f"block shape differs from {true}: measured {np.round(size, 2).tolist()} (mm-ish units); "
@@ -196,3 +189,44 @@ def scale_matrix(s: float) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] *= s
     return T
+
+
+def calibrate_frame(points: np.ndarray, block, *, metric: bool, camera_centres=None, camera_up=None,
+                    mm_per_unit: float | None = None) -> tuple[np.ndarray, dict]:
+    """Items 7 and 8 together: (4x4 similarity from the cloud's frame to the pot frame in
+    mm, record). `block` is the station file's calibration_block (size_mm, position_mm,
+    rotation_deg).
+
+    Metric poses: the alignment only; the block is measured at scale 1 as the scan's
+    calibration check (its absence is reported, not fatal). Other poses (SfM): the block
+    gives the scale (median of true / measured) and the azimuth; no block raises
+    BlockNotFound, since the cloud then has no metric scale. The record holds `scale`,
+    `scale_source` ("calibration" | "block"), `alignment`, `block`, `block_check`,
+    `block_error`, `azimuth_deg`, `messages`."""
+    from station.reconstruct.align import align_to_pot
+
+    unit = 1.0 if metric else mm_per_unit
+    al = align_to_pot(points, camera_centres=camera_centres, camera_up=camera_up, mm_per_unit=unit)
+    aligned = al.apply(points)
+    rec = {"alignment": al.to_dict(), "messages": list(al.messages), "block": None, "block_check": None,
+           "block_error": None, "azimuth_deg": 0.0}
+    guess = al.wall.get("mm_per_unit", 1.0)
+    try:
+        fit = find_block(aligned, al.rim.radius, block.size_mm, mm_per_unit=guess)
+    except BlockNotFound as e:
+        if not metric:
+            raise BlockNotFound(f"{e}; poses are not metric (SfM), so the cloud has no scale") from None
+        rec.update(block_error=str(e), scale=1.0, scale_source="calibration")
+        return al.transform, rec
+    rec["block"] = fit.to_dict()
+    rec["messages"] += fit.messages
+    phi, msgs = azimuth_correction(fit, block.position_mm, block.rotation_deg)
+    if metric:
+        rec.update(scale=1.0, scale_source="calibration", block_check=fit.check(1.0),
+                   block_azimuth_err_deg=float(-phi))
+        return al.transform, rec
+    rec["messages"] += msgs
+    s = fit.scale
+    T = scale_matrix(s) @ yaw_matrix(phi) @ al.transform
+    rec.update(scale=float(s), scale_source="block", block_check=fit.check(s), azimuth_deg=float(phi))
+    return T, rec
