@@ -15,11 +15,15 @@ VIEWS = {"front": (np.array([-1.0, 0.0, 0.0]), np.array([0.0, 0.0, 1.0])),
 
 
 def render_view(points: np.ndarray, colours: np.ndarray | None, view: str = "front", size: int = 800,
-                point_px: int = 2, background=(24, 24, 28), margin: float = 0.05) -> np.ndarray:
-    """(size, size, 3) uint8 RGB image of the cloud seen orthographically from `view`."""
+                point_px: int = 2, background=(24, 24, 28), margin: float = 0.05,
+                max_points: int = 400_000) -> np.ndarray:
+    """(size, size, 3) uint8 RGB image of the cloud seen orthographically from `view`
+    (every k-th point beyond `max_points`: a picture needs no more)."""
     if view not in VIEWS:
         raise ValueError(f"view: expected one of {', '.join(VIEWS)}, got {view!r}")
-    P = np.asarray(points, dtype=np.float64)
+    step = max(1, -(-len(points) // max_points))
+    P = np.asarray(points, dtype=np.float64)[::step]
+    colours = None if colours is None else np.asarray(colours)[::step]
     img = np.empty((size, size, 3), np.uint8)
     img[:] = background
     if len(P) == 0:

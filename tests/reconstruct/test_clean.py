@@ -76,3 +76,17 @@ def test_bad_inputs_name_the_problem():
         clean_cloud(np.zeros((5, 2)))
     with pytest.raises(ValueError, match="colours: expected uint8"):
         clean_cloud(np.zeros((5, 3)), np.zeros((5, 3), float))
+
+
+def test_a_bad_profile_value_names_file_line_and_key(tmp_path):
+    from station.config import ConfigError
+
+    text = open("profiles/massoniana-1y.yaml", encoding="utf-8").read()
+    text += "  reconstruct:\n    clean:\n      background_rgb_max: [40, 45]\n      sor_neighbours: 0\n"
+    p = tmp_path / "bad.yaml"
+    p.write_text(text, encoding="utf-8")
+    with pytest.raises(ConfigError) as e:
+        load_profile(p)
+    msg = str(e.value)
+    assert "profile.reconstruct.clean.background_rgb_max" in msg or "reconstruct.clean.background_rgb_max" in msg
+    assert "sor_neighbours: expected at least 1" in msg and "bad.yaml:" in msg
