@@ -38,6 +38,8 @@ class TurntableConfig:
     max_accel_dps2: float = field(default=240.0, metadata=_pos(0.1))
     axis_position_mm: tuple[float, float] = (0.0, 0.0)  # expected axis (x, z) in the station frame
     axis_tolerance_mm: float = field(default=15.0, metadata=_pos(0.0))
+    # How the platter turns, seen from above, as the encoder angle grows (calibrate turntable).
+    direction: Literal["ccw", "cw"] = "ccw"
 
 
 @dataclass(frozen=True)
@@ -104,6 +106,16 @@ class CalibrationConfig:
     min_images: int = field(default=15, metadata=_pos(4))
     max_rms_px: float = field(default=0.5, metadata=_pos(0.01))
     max_age_days: float = field(default=180.0, metadata=_pos(0.0))
+    # "auto" (chosen from the views) or forced, e.g. "focal", "focal+k1+centre" (docs/calibration-format.md)
+    intrinsics_model: str = "auto"
+
+    def __post_init__(self) -> None:
+        parts = self.intrinsics_model.strip().lower().split("+")
+        ok = {"k1", "centre", "tangential", "k2"}
+        if self.intrinsics_model.strip().lower() != "auto" and (
+                parts[0] != "focal" or not set(parts[1:]) <= ok or len(set(parts)) != len(parts)):
+            raise ValueError(f"intrinsics_model: expected 'auto' or 'focal' followed by any of +k1, +centre, "
+                             f"+tangential, +k2, got {self.intrinsics_model!r}")
 
 
 @dataclass(frozen=True)

@@ -60,11 +60,39 @@ def test_axis_and_origin_recovered():
     assert np.abs(uv_est - uv_true).max() < 0.3
 
 
-def test_camera_moved_during_the_run():
+@pytest.mark.parametrize("turn_deg, shift_mm, limits", [
+    (1.0, 5.0, AxisLimits()),  # a knock a technician must hear about, default limits
+    (0.3, 2.0, AxisLimits(moved_px=0.2)),  # a small one, with limits set to this camera's 0.05 px noise
+])
+def test_camera_moved_during_the_run(turn_deg, shift_mm, limits):
     true = _true_pose(203)
-    bumped = Pose(rot([0, 1, 0], 0.3) @ true.R, true.t + np.array([2.0, 0, 0]))
+    bumped = Pose(rot([0, 1, 0], turn_deg) @ true.R, true.t + np.array([shift_mm, 0, 0]))
     with pytest.raises(CameraMoved, match="one circle"):
-        fit_axis("front", INTR, OBJ, _views(true, ANGLES, 204, moved_after=5, moved=bumped), BODY, NOMINAL)
+        fit_axis("front", INTR, OBJ, _views(true, ANGLES, 204, moved_after=5, moved=bumped), BODY, NOMINAL, limits)
+
+
+def test_one_bad_view_is_dropped_and_reported_and_order_does_not_matter():
+    true = _true_pose(211)
+    views = _views(true, ANGLES, 212)
+    a, uv = views[3]
+    views[3] = (a, uv + np.array([1.5, -1.0]) * np.linspace(0, 1, len(uv))[:, None])  # a smeared detection
+    fit = fit_axis("front", INTR, OBJ, views, BODY, NOMINAL)
+    assert list(fit.dropped) == [f"{a:g}"] and "one circle" in fit.dropped[f"{a:g}"]
+    assert a not in fit.angles_deg and len(fit.angles_deg) == len(ANGLES) - 1
+    err = axis_error(fit, true)
+    assert err["axis_angle_err_deg"] < 0.2 and err["axis_pos_err_mm"] < 1.0
+    shuffled = [views[i] for i in np.random.default_rng(5).permutation(len(views))]
+    again = fit_axis("front", INTR, OBJ, shuffled, BODY, NOMINAL)
+    assert np.array_equal(again.axis_dir, fit.axis_dir) and np.array_equal(again.axis_point, fit.axis_point)
+
+
+def test_a_clockwise_table_is_a_setting():
+    true = _true_pose(213)
+    views = [(-a, uv) for a, uv in _views(true, ANGLES, 214)]  # the encoder counts up as the table turns cw
+    fit = fit_axis("front", INTR, OBJ, views, BODY, NOMINAL, AxisLimits(direction="cw"))
+    err = axis_error(fit, true)
+    assert err["axis_angle_err_deg"] < 0.2 and err["axis_pos_err_mm"] < 1.0
+    assert fit.to_dict()["direction"] == "cw" and fit.to_dict()["angle_sign"] == -1.0
 
 
 def test_axis_far_from_config_is_refused():
@@ -77,7 +105,7 @@ def test_axis_far_from_config_is_refused():
 def test_table_turning_the_wrong_way_is_refused():
     true = _true_pose(207)
     views = [(-a, uv) for a, uv in _views(true, ANGLES, 208)]  # encoder counts the other way
-    with pytest.raises(CalibrationRejected, match="turned clockwise"):
+    with pytest.raises(CalibrationRejected, match="turned clockwise .* set turntable.direction to cw"):
         fit_axis("front", INTR, OBJ, views, BODY, NOMINAL)
 
 
