@@ -326,3 +326,109 @@ class CoverageTracker:
         if self.rejected:
             out.append(self.rejected[-1][1])
         return [s[:width] for s in out[:lines]]
+
+
+# --- detections made elsewhere: the corners file (docs/calibration-format.md) -------------
+
+class CornersFileError(ValueError):
+    """A corners file that cannot be used; the message names the file and the field."""
+
+
+def load_corners_file(path, need_angles: bool = False) -> dict:
+    """Read `{"pattern": [cols, rows], "square_mm": s, "image_size": [w, h], "views": {name:
+    [[u, v], ...]}, "angles_deg": {name: a}}` (inner corners in OpenCV's order). Returns
+    {"pattern", "square_mm", "image_size", "detections": [Detection], "angles": {name: a}}."""
+    import json
+    from pathlib import Path
+
+    p = Path(path)
+    try:
+        doc = json.loads(p.read_text(encoding="utf-8"))
+    except OSError as e:
+        raise CornersFileError(f"{p}: cannot read: {e.strerror or e}") from e
+    except (UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise CornersFileError(f"{p}: not a JSON corners file: {e}") from e
+    if not isinstance(doc, dict):
+        raise CornersFileError(f"{p}: expected a JSON object with pattern, square_mm, image_size, views")
+
+    def pair(key, typ):
+        v = doc.get(key)
+        if not (isinstance(v, list) and len(v) == 2 and all(isinstance(x, (int, float)) for x in v)):
+            raise CornersFileError(f"{p}: {key}: expected [{'cols, rows' if key == 'pattern' else 'width, height'}]"
+                                   f", got {v!r}")
+        return tuple(typ(x) for x in v)
+
+    pattern = pair("pattern", int)
+    size = pair("image_size", int)
+    sq = doc.get("square_mm")
+    if not isinstance(sq, (int, float)) or not sq > 0:
+        raise CornersFileError(f"{p}: square_mm: expected a positive number, got {sq!r}")
+    views = doc.get("views")
+    if not isinstance(views, dict) or not views:
+        raise CornersFileError(f"{p}: views: expected an object {{view name: [[u, v], ...]}}, got {type(views).__name__}")
+    n = pattern[0] * pattern[1]
+    dets = []
+    for name, pts in views.items():
+        try:
+            uv = np.asarray(pts, float).reshape(-1, 2)
+        except (ValueError, TypeError):
+            raise CornersFileError(f"{p}: views.{name}: expected [[u, v], ...] numbers") from None
+        if len(uv) != n or not np.all(np.isfinite(uv)):
+            raise CornersFileError(f"{p}: views.{name}: expected {n} corners ({pattern[0]} x {pattern[1]}), "
+                                   f"got {len(uv)}")
+        dets.append(Detection(uv, pattern, size, 1.0, str(name)))
+    angles = {}
+    if need_angles:
+        ang = doc.get("angles_deg")
+        if not isinstance(ang, dict):
+            raise CornersFileError(f"{p}: angles_deg: expected an object {{view name: encoder angle deg}} for the "
+                                   f"turntable")
+        for name in views:
+            a = ang.get(name)
+            if not isinstance(a, (int, float)):
+                raise CornersFileError(f"{p}: angles_deg.{name}: expected the encoder angle in degrees, got {a!r}")
+            angles[str(name)] = float(a)
+    return {"pattern": pattern, "square_mm": float(sq), "image_size": size, "detections": dets, "angles": angles}
+
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm")
+
+
+def detect_in_files(folder, pattern: tuple[int, int]) -> tuple[list[Detection], list[str], dict]:
+    """Every image file in `folder` (sorted by name): (detections, ["file: why not"],
+    {file: image} of the first few kept, for the report)."""
+    from pathlib import Path
+
+    import cv2
+
+    d = Path(folder)
+    if not d.is_dir():
+        raise CornersFileError(f"{d}: not a folder of images")
+    files = sorted(f for f in d.iterdir() if f.suffix.lower() in IMAGE_SUFFIXES)
+    if not files:
+        raise CornersFileError(f"{d}: no image files ({', '.join(IMAGE_SUFFIXES)})")
+    dets, rejected, shown = [], [], {}
+    for f in files:
+        img = cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)
+        if img is None:
+            rejected.append(f"{f.name}: not a readable image")
+            continue
+        det, why = find_board(img, pattern, source=f.name)
+        if det is None:
+            rejected.append(f"{f.name}: {why}")
+            continue
+        dets.append(det)
+        if len(shown) < 1:
+            shown[f.name] = img
+    return dets, rejected, shown
+
+
+def angle_from_name(name: str) -> float | None:
+    """The encoder angle in an image file name: the last number of its stem ('side_042.png'
+    -> 42.0, 'side_-15.5.jpg' -> -15.5; a minus is a sign only at the start or after '_',
+    '@' or '='), None if there is none."""
+    import re
+    from pathlib import Path
+
+    nums = re.findall(r"(?:(?<=^)|(?<=[_@=]))-?\d+(?:\.\d+)?|\d+(?:\.\d+)?", Path(name).stem)
+    return float(nums[-1]) if nums else None

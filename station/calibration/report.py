@@ -60,6 +60,54 @@ def residual_picture(size: tuple[int, int], corners: list[np.ndarray], residuals
     return png(img)
 
 
+def per_view_picture(title: str, subtitle: str, rows: list[tuple[str, float, float | None, str]],
+                     limit_px: float | None = None, width: int = 900) -> bytes:
+    """One bar per view: its residual (px, grey = used, red = dropped), a tick for its
+    held-out residual when known, the limit as a line; `rows` = (name, px, held-out px or
+    None, "" or why dropped). Lets a reviewer see at a glance which views did not fit."""
+    n = max(len(rows), 1)
+    bar_h = 14 if n <= 60 else 9
+    top, left = 62, 150
+    h = top + n * bar_h + 30
+    img = np.full((h, width, 3), 30, np.uint8)
+    vmax = max([r[1] for r in rows] + [r[2] or 0.0 for r in rows] + [limit_px or 0.0, 1e-6]) * 1.1
+    sx = (width - left - 20) / vmax
+    for k, (name, px, held, dropped) in enumerate(rows):
+        y = top + k * bar_h
+        col = (60, 60, 230) if dropped else (170, 170, 170)
+        cv2.rectangle(img, (left, y + 2), (left + int(px * sx), y + bar_h - 2), col, -1)
+        if held is not None:
+            x = left + int(held * sx)
+            cv2.line(img, (x, y + 1), (x, y + bar_h - 1), (0, 220, 220), 2)
+        cv2.putText(img, name[:22], (6, y + bar_h - 3), cv2.FONT_HERSHEY_SIMPLEX, 0.36,
+                    (120, 120, 255) if dropped else (220, 220, 220), 1, cv2.LINE_AA)
+    if limit_px:
+        x = left + int(limit_px * sx)
+        cv2.line(img, (x, top - 4), (x, top + n * bar_h), (0, 0, 255), 1)
+        cv2.putText(img, f"limit {limit_px:.2f}", (x + 3, top - 6), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 255), 1,
+                    cv2.LINE_AA)
+    for i in range(6):
+        v = vmax * i / 5
+        x = left + int(v * sx)
+        cv2.putText(img, f"{v:.2f}", (x - 10, h - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (180, 180, 180), 1, cv2.LINE_AA)
+    cv2.putText(img, title[:110], (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(img, subtitle[:130], (8, 40), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 255, 255), 1, cv2.LINE_AA)
+    cv2.putText(img, "bar: residual px (red: dropped)   yellow tick: held-out residual px", (8, 56),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.38, (180, 180, 180), 1, cv2.LINE_AA)
+    return png(img)
+
+
+def blank_view(size: tuple[int, int], corners: list[np.ndarray] = ()) -> np.ndarray:
+    """A dark frame of the camera's size with detected corners as dots, for calibrations
+    made from corner files (no image to draw on)."""
+    w, h = size
+    img = np.zeros((h, w, 3), np.uint8)
+    for c in corners:
+        for u, v in np.asarray(c):
+            cv2.circle(img, (int(round(u)), int(round(v))), max(1, w // 600), (200, 200, 200), -1)
+    return img
+
+
 def axis_picture(image: np.ndarray, model: CameraModel, centres_world: np.ndarray | None,
                  title: str, height_mm: float = 250.0, radius_mm: float = 150.0) -> bytes:
     """The fitted axis (plant y) and the platter rim circle drawn over a view."""

@@ -17,7 +17,7 @@ from station.calibration import report
 from station.calibration.corners import CoverageTracker, find_board
 from station.calibration.errors import BoardNotFound, CalibrationRejected, CameraMoved, NotEnoughPoses
 from station.calibration.guided import Technician, guided_capture
-from station.calibration.intrinsics import IntrinsicsLimits, solve_intrinsics
+from station.calibration.intrinsics import IntrinsicsLimits, corner_effect_px, solve_intrinsics
 from station.calibration.store import latest_calibration, save_calibration
 from station.calibration.turntable_axis import (AxisFit, AxisLimits, board_body_corners,
                                                 board_corners_object, fit_axis)
@@ -67,6 +67,13 @@ def intrinsics_error(est: Intrinsics, true: Intrinsics) -> dict:
 
 # --- camera ---------------------------------------------------------------------------
 
+def intrinsics_limits(station, name: str, min_images: int) -> IntrinsicsLimits:
+    cal = station.calibration
+    return IntrinsicsLimits(focal_tolerance_rel=station.camera(name).focal_tolerance_rel,
+                            max_rms_px=cal.max_rms_px, min_images=min_images,
+                            model=getattr(cal, "intrinsics_model", "auto"))
+
+
 def calibrate_camera(camera, name: str, station, technician: Technician, data_dir, *,
                      nominal: Intrinsics, board: BoardGeometry, max_frames: int = 120,
                      show: Callable[[str], None] | None = None, panel=None,
@@ -75,7 +82,6 @@ def calibrate_camera(camera, name: str, station, technician: Technician, data_di
     """Guided capture + Zhang solve for one camera; stores a new version and returns its
     summary (the `--out` figures). Raises a CalibrationError subclass, storing nothing."""
     cal = station.calibration
-    cam_cfg = station.camera(name)
     obj = board.object_points()
     need = int(min_images if min_images is not None else cal.min_images)
     tracker = CoverageTracker((nominal.width, nominal.height), obj, nominal, min_images=need)
@@ -98,35 +104,64 @@ def calibrate_camera(camera, name: str, station, technician: Technician, data_di
     if not tracker.sufficient():
         raise NotEnoughPoses(f"camera {name}: capture stopped with coverage incomplete: "
                              f"{'; '.join(tracker.missing())}. Run again and follow the hints")
-    limits = IntrinsicsLimits(focal_tolerance_rel=cam_cfg.focal_tolerance_rel, max_rms_px=cal.max_rms_px,
-                              min_images=min(need, len(log_.kept)))
-    res = solve_intrinsics(log_.kept, obj, nominal, limits, camera=name)
+    return solve_and_store_camera(name, station, data_dir, log_.kept, nominal=nominal, board=board,
+                                  min_images=min(need, len(log_.kept)), frames=log_.frames,
+                                  rejected=[f"{s}: {r}" for s, r in tracker.rejected],
+                                  coverage=tracker.coverage(), images=log_.images,
+                                  true_intrinsics=true_intrinsics, now=now, source="guided capture")
+
+
+def solve_and_store_camera(name: str, station, data_dir, dets: list, *, nominal: Intrinsics,
+                           board: BoardGeometry, min_images: int, frames: int | None = None,
+                           rejected: list[str] = (), coverage: dict | None = None, images: dict | None = None,
+                           true_intrinsics: Intrinsics | None = None, now=None, source: str = "") -> dict:
+    """The part every camera calibration shares, live or from files: solve with model
+    selection and checks, report (pictures, text), store; returns the summary."""
+    obj = board.object_points()
+    res = solve_intrinsics(dets, obj, nominal, intrinsics_limits(station, name, min_images), camera=name)
     I = res.intrinsics
+    frames = len(dets) if frames is None else frames
+    m = res.model
     summary = {"rms_px": res.rms_px, "fx": I.fx, "fy": I.fy, "cx": I.cx, "cy": I.cy, "dist": list(I.dist),
-               "images": len(res.kept), "frames": log_.frames, "per_image_rms_px": res.per_image_rms,
-               "outliers": res.outliers,
-               "rejected": [f"{s}: {r}" for s, r in tracker.rejected]}
+               "model": m["name"], "model_why": m["why"], "images": len(res.kept), "frames": frames,
+               "per_image_rms_px": res.per_image_rms, "outliers": res.outliers,
+               "outliers_why": m.get("dropped_why", {}), "rejected": list(rejected)}
     sections = {"intrinsics": I.to_dict(),
-                "camera_calibration": {**res.to_dict(), "board": board.to_dict(), "frames": log_.frames,
-                                       "rejected": summary["rejected"], "coverage": tracker.coverage(),
-                                       "nominal": nominal.to_dict()},
+                "camera_calibration": {**res.to_dict(), "board": board.to_dict(), "frames": frames,
+                                       "rejected": list(rejected), "coverage": coverage,
+                                       "nominal": nominal.to_dict(), "source": source},
                 "turntable": None, "scale": None}  # new intrinsics invalidate the old axis
     if true_intrinsics is not None:
         err = intrinsics_error(I, true_intrinsics)
         summary["error"] = err
         sections["sim"] = {"true_intrinsics": true_intrinsics.to_dict(), "intrinsics_error": err}
+    dropped = m.get("dropped_why", {})
+    rows = [(d.source, res.per_image_rms[d.source], res.heldout_per_image.get(d.source), "") for d in res.kept]
+    rows += [(k, v, v, dropped.get(k, "dropped")) for k, v in sorted(res.outliers.items())]
     files = {"residuals.png": report.residual_picture(
         (I.width, I.height), [d.corners for d in res.kept], res.residuals,
-        f"{name}: RMS {res.rms_px:.3f} px, {len(res.kept)} images")}
-    shown = next((d for d in res.kept if d.source in log_.images), None)
+        f"{name}: model {m['name']}, RMS {res.rms_px:.3f} px, {len(res.kept)} images"),
+        "views.png": report.per_view_picture(
+            f"{name}: per-view residuals, model {m['name']} ({'forced' if m.get('forced') else 'chosen'})",
+            f"freed {', '.join(m['freed'])}; dropped {len(res.outliers)}: {', '.join(sorted(res.outliers)) or 'none'}",
+            rows)}
+    shown = next((d for d in res.kept if d.source in (images or {})), None)
     if shown is not None:
-        files["corners.png"] = report.corners_picture(log_.images[shown.source], shown.corners, board.pattern,
+        files["corners.png"] = report.corners_picture(images[shown.source], shown.corners, board.pattern,
                                                       f"{name}: {shown.source}")
-    lines = [f"camera {name}: {len(res.kept)} images kept of {log_.frames} frames",
+    lines = [f"camera {name}: {len(res.kept)} images kept of {frames} ({source or 'capture'})",
+             f"model {m['name']}{' (forced by the station file)' if m.get('forced') else ''}: {m['why']}",
              f"fx {I.fx:.2f} fy {I.fy:.2f} cx {I.cx:.2f} cy {I.cy:.2f} px; dist {np.round(I.dist, 5).tolist()}",
-             f"RMS reprojection {res.rms_px:.3f} px (first solve {res.first_rms_px:.3f})",
-             *[f"  {k}: {v:.3f} px" for k, v in res.per_image_rms.items()],
-             f"outliers dropped: {res.outliers or 'none'}"]
+             f"1-sigma at the image corner (px): "
+             f"{ {k: round(v, 3) for k, v in corner_effect_px(res.model.get('std', {}), I).items()} }",
+             f"RMS reprojection {res.rms_px:.3f} px (first screening solve {res.first_rms_px:.3f}), held-out RMS "
+             f"{m.get('heldout_rms_px', float('nan')):.3f} px",
+             *[f"  {k}: {v:.3f} px (held-out {res.heldout_per_image.get(k, float('nan')):.3f})"
+               for k, v in res.per_image_rms.items()],
+             f"views dropped: {dropped or 'none'}"]
+    for c in m.get("candidates", []):
+        lines.append(f"  candidate {c['model']}: {'taken' if c['taken'] else 'not taken'}, RMS {c['rms_px']:.4f}, "
+                     f"fx {c['fx']:.1f} fy {c['fy']:.1f} cx {c['cx']:.1f} cy {c['cy']:.1f}: {c['why']}")
     if "error" in summary:
         lines.append(f"sim error: {summary['error']}")
     files["report.txt"] = report.text_report(f"Camera calibration: {name}", lines)
@@ -182,42 +217,62 @@ def capture_turntable_views(turntable, cameras: dict, pattern: tuple[int, int], 
     return views, images
 
 
-def calibrate_turntable(turntable, cameras: dict, station, data_dir, *, board: BoardGeometry,
-                        angles: list[float], clock, intrinsics: dict[str, Intrinsics] | None = None,
-                        true_poses: dict[str, Pose] | None = None, now=None,
-                        limits: AxisLimits | None = None) -> dict:
-    """Axis + pose at encoder 0 for every camera; stores a new version per camera (all or
-    none) and returns {"cameras": {name: summary}}."""
+def axis_limits(station) -> AxisLimits:
+    tt = station.turntable
+    return AxisLimits(axis_tolerance_mm=tt.axis_tolerance_mm, axis_position_mm=tuple(tt.axis_position_mm),
+                      max_rms_px=max(station.calibration.max_rms_px, 0.5),
+                      direction=getattr(tt, "direction", "ccw"))
+
+
+def latest_intrinsics(data_dir, names, given: dict | None = None) -> dict[str, Intrinsics]:
     intr = {}
-    for n in cameras:
-        if intrinsics and n in intrinsics:
-            intr[n] = intrinsics[n]
+    for n in names:
+        if given and n in given:
+            intr[n] = given[n]
             continue
         latest = latest_calibration(data_dir, n)
         if latest is None or latest.intrinsics is None:
             raise NotEnoughPoses(f"camera {n}: no camera calibration in {data_dir}: run "
                                  f"`station calibrate camera --camera {n}` first")
         intr[n] = latest.intrinsics
-    tt = station.turntable
-    lim = limits or AxisLimits(axis_tolerance_mm=tt.axis_tolerance_mm,
-                               axis_position_mm=tuple(tt.axis_position_mm),
-                               max_rms_px=max(station.calibration.max_rms_px, 0.5))
+    return intr
+
+
+def calibrate_turntable(turntable, cameras: dict, station, data_dir, *, board: BoardGeometry,
+                        angles: list[float], clock, intrinsics: dict[str, Intrinsics] | None = None,
+                        true_poses: dict[str, Pose] | None = None, now=None,
+                        limits: AxisLimits | None = None) -> dict:
+    """Axis + pose at encoder 0 for every camera; stores a new version per camera (all or
+    none) and returns {"cameras": {name: summary}}."""
+    intr = latest_intrinsics(data_dir, list(cameras), intrinsics)
     from station.calibration.guided import auto_expose
 
     turntable.home()
     for cam in cameras.values():
         auto_expose(cam)
     views, images = capture_turntable_views(turntable, cameras, board.pattern, angles, clock, home=False)
+    return fit_and_store_turntable(station, data_dir, views, images, board=board, intrinsics=intr,
+                                   true_poses=true_poses, now=now, limits=limits, source="capture",
+                                   n_angles=len(angles))
+
+
+def fit_and_store_turntable(station, data_dir, views: dict[str, list], images: dict[str, dict] | None, *,
+                            board: BoardGeometry, intrinsics: dict[str, Intrinsics],
+                            true_poses: dict[str, Pose] | None = None, now=None, limits: AxisLimits | None = None,
+                            source: str = "", n_angles: int | None = None) -> dict:
+    """The part every turntable calibration shares, live or from files: fit each camera's
+    axis (dropping and reporting views off the circle), report, store all or none."""
+    lim = limits or axis_limits(station)
     obj = board.object_points()
     body = board.body()
     fits: dict[str, AxisFit] = {}
-    for n in cameras:
-        if not views[n]:
+    for n, vs in views.items():
+        if not vs:
             raise BoardNotFound(f"camera {n}: no board of {board.pattern[0]} x {board.pattern[1]} inner corners "
-                                f"at any of {len(angles)} table angles: stand the board on the platter facing "
+                                f"at any of {n_angles or 0} table angles: stand the board on the platter facing "
                                 f"the cameras (calibration.board_squares must match it)")
         nominal_pose = station.camera(n).nominal_pose()
-        fits[n] = fit_axis(n, intr[n], obj, views[n], body, nominal_pose, lim)
+        fits[n] = fit_axis(n, intrinsics[n], obj, vs, body, nominal_pose, lim)
         if board.stand_mm:
             f = fits[n]
             f.axis_point = f.axis_point - board.stand_mm * f.axis_dir
@@ -226,18 +281,36 @@ def calibrate_turntable(turntable, cameras: dict, station, data_dir, *, board: B
     staged = []
     for n, f in fits.items():
         summ = {k: v for k, v in f.to_dict().items() if k not in ("pose_at_zero",)}
-        sections = {"turntable": {**f.to_dict(), "board": board.to_dict(), "intrinsics_used": intr[n].to_dict()}}
+        sections = {"turntable": {**f.to_dict(), "board": board.to_dict(), "intrinsics_used": intrinsics[n].to_dict(),
+                                  "source": source}}
         if true_poses is not None and n in true_poses:
             err = axis_error(f, true_poses[n])
             summ["error"] = err
             sections["sim_turntable"] = {"true_pose_at_zero": true_poses[n].to_dict(), "error": err}
-        model = CameraModel(intr[n], f.pose_at_zero)
-        enc0 = next(iter(images[n]))
-        files = {"axis.png": report.axis_picture(images[n][enc0], _model_at(model, enc0), None,
+        model = CameraModel(intrinsics[n], f.pose_at_zero)
+        I = intrinsics[n]
+        if images and images.get(n):
+            enc0 = next(iter(images[n]))
+            img0 = images[n][enc0]
+        else:  # corners from a file: draw on a dark frame with the corners of the view nearest 0
+            enc0, uv0 = min(views[n], key=lambda v: abs(v[0]))
+            img0 = report.blank_view((I.width, I.height), [uv0])
+        sign = lim.sign
+        rows = [(f"{a:g} deg", x, None, "") for a, x in zip(f.angles_deg, f.per_angle_rms_px)]
+        rows += [(f"{k} deg", float("nan") if "circle" not in w else float(w.split("residual ")[1].split(" ")[0]),
+                  None, w) for k, w in f.dropped.items()]
+        rows = [(a, 0.0 if np.isnan(x) else x, h, w) for a, x, h, w in rows]
+        files = {"axis.png": report.axis_picture(img0, _model_at(model, sign * enc0), None,
                                                  f"{n}: axis, table at {enc0:.1f} deg, RMS {f.rms_px:.2f} px"),
+                 "views.png": report.per_view_picture(
+                     f"{n}: turntable, residual per table angle (joint fit of all views)",
+                     f"dropped {len(f.dropped)}: {', '.join(f.dropped) or 'none'}; direction {f.direction}", rows,
+                     max(lim.moved_px, 0.0)),
                  "report.txt": report.text_report(f"Turntable calibration: {n}", [
+                     f"source: {source or 'capture'}; table direction {f.direction} (seen from above, encoder up)",
                      f"angles {np.round(f.angles_deg, 2).tolist()}",
                      f"per-angle RMS px {np.round(f.per_angle_rms_px, 3).tolist()}",
+                     f"views dropped: {f.dropped or 'none'}",
                      f"axis direction (camera) {np.round(f.axis_dir, 5).tolist()}",
                      f"plant origin (camera, mm) {np.round(f.axis_point, 2).tolist()}",
                      f"camera azimuth at encoder 0: {f.azimuth_deg:.2f} deg",
@@ -250,6 +323,7 @@ def calibrate_turntable(turntable, cameras: dict, station, data_dir, *, board: B
         stored = save_calibration(data_dir, n, "turntable", sections, station=station.name, now=now,
                                   extra_files=files)
         out[n]["id"] = stored.id
+        out[n]["path"] = str(stored.path)
     return {"cameras": out}
 
 
@@ -330,9 +404,11 @@ def check_scale(turntable, cameras: dict, station, data_dir, *, angles: list[flo
     place_block(False)
     edges: dict[str, dict[float, np.ndarray]] = {n: {} for n in cameras}
 
+    sign = axis_limits(station).sign  # the plant turns by sign * encoder angle about +y
+
     def outline(n, a, empty_img):
         img = cv2.imdecode(np.frombuffer(with_block[n].pop(a), np.uint8), cv2.IMREAD_UNCHANGED)
-        edges[n][a] = silhouette_edges(img, empty_img)
+        edges[n][sign * a] = silhouette_edges(img, empty_img)
 
     turn_and_grab(turntable, cameras, angles, clock, outline)
     fig = measure_block_edges(edges, models, station.calibration_block, max_scale_error=max_scale_error)
@@ -345,7 +421,7 @@ def check_scale(turntable, cameras: dict, station, data_dir, *, angles: list[flo
     ids = {}
     for n, m in models.items():
         a0, img0 = shown[n]
-        pc = m.pose.compose_turntable(a0).to_camera(corners)
+        pc = m.pose.compose_turntable(sign * a0).to_camera(corners)
         files = {"block.png": report.box_picture(img0, m.intrinsics, pc,
                                                  f"{n}: block {np.round(fig['measured_mm'], 2).tolist()} mm"),
                  "report.txt": report.text_report("Scale check (calibration block)", [

@@ -66,13 +66,20 @@ class StoredCalibration:
         tt = self.data.get("turntable")
         return Pose.from_dict(tt["pose_at_zero"]) if tt else None
 
+    @property
+    def angle_sign(self) -> float:
+        """+1 when the plant turns by +a about +y as the encoder reads a (`turntable.direction`
+        "ccw", the default of files without it), -1 for a clockwise table."""
+        tt = self.data.get("turntable") or {}
+        return -1.0 if tt.get("direction") == "cw" else 1.0
+
     def pose_at(self, encoder_deg: float) -> Pose:
         """The camera's pose in the plant's frame with the table at `encoder_deg`."""
         p = self.pose_at_zero
         if p is None:
             raise CalibrationFileError(f"{self.path}: turntable: camera {self.data.get('camera')} has no "
                                        f"turntable calibration; run `station calibrate turntable`")
-        return Pose(p.R @ rotation_y(encoder_deg), p.t.copy())
+        return Pose(p.R @ rotation_y(self.angle_sign * encoder_deg), p.t.copy())
 
 
 def _require(d: dict, key: str, typ, path: Path, prefix: str = ""):
@@ -119,6 +126,9 @@ def validate(data, path: Path) -> dict:
             raise CalibrationFileError(f"{path}: turntable.pose_at_zero.R: expected 3 x 3 numbers")
         if not (isinstance(t, list) and len(t) == 3):
             raise CalibrationFileError(f"{path}: turntable.pose_at_zero.t: expected 3 numbers")
+        if tt.get("direction", "ccw") not in ("ccw", "cw"):
+            raise CalibrationFileError(f"{path}: turntable.direction: expected 'ccw' or 'cw', "
+                                       f"got {tt.get('direction')!r}")
     return data
 
 

@@ -4,6 +4,10 @@ With `--sim` the routines run unattended in the firmware simulator (the simulate
 technician moves the board, the simulated cameras render it through the configured
 distortion) and record the simulator's truth and each estimate's error; `--out PATH`
 writes the figures as JSON. Without `--sim` they drive the box in the station file.
+With `--images DIR` or `--corners FILE` (camera and turntable) they calibrate one
+camera (`--camera NAME`) from image files or from detections made elsewhere, through the
+same checks, store and report; `--out PATH` then gets a copy of the calibration file.
+Every error reaches the technician as one line saying what to do.
 """
 
 from __future__ import annotations
@@ -15,8 +19,11 @@ from pathlib import Path
 import numpy as np
 
 from station.bench.report import emit
+from station.calibration.corners import CornersFileError
 from station.calibration.errors import CalibrationError
+from station.calibration.store import CalibrationFileError
 from station.config import ConfigError, load_station
+from station.hardware.protocols import HardwareError
 
 DEFAULT_STATION = os.environ.get("STATION_CONFIG", "profiles/station-sim.yaml")
 
@@ -41,13 +48,26 @@ def register(sub) -> None:
         q.add_argument("--station", default=DEFAULT_STATION, help=f"station file (default {DEFAULT_STATION})")
         q.add_argument("--data-dir", help="override the station file's data_dir")
         q.add_argument("--sim", action="store_true", help="run unattended in the simulator")
-        q.add_argument("--out", help="also write the figures as JSON here")
+        q.add_argument("--out", help="also write the figures as JSON here (with --images/--corners: a copy "
+                                     "of the calibration file written)")
         q.add_argument("--width", type=int, help="sim: bin the sensors to this width (with --height)")
         q.add_argument("--height", type=int)
         q.add_argument("--seed", type=int, default=0, help="sim: seed of the truth and the poses")
         q.add_argument("--board-margin-mm", type=float, help="white margin around the squares (default: one square)")
         q.add_argument("--stand-mm", type=float, default=60.0 if what == "turntable" else 0.0,
                        help="turntable: height of the board's lower edge above the platter")
+        if what in ("camera", "turntable"):
+            src = q.add_mutually_exclusive_group()
+            src.add_argument("--images", metavar="DIR", help="calibrate from the image files in DIR"
+                             + (" (encoder angle = last number of each file name, or --angles-csv)"
+                                if what == "turntable" else ""))
+            src.add_argument("--corners", metavar="FILE", help="calibrate from detections made elsewhere "
+                             "(docs/calibration-format.md, 'Corners file')")
+        if what == "turntable":
+            q.add_argument("--camera", help="with --images/--corners: the camera that saw them")
+            q.add_argument("--intrinsics", metavar="FILE", help="with --images/--corners: a calibration file "
+                           "with the camera's intrinsics (default: its latest calibration)")
+            q.add_argument("--angles-csv", metavar="FILE", help="with --images: file,angle_deg lines")
         if what == "camera":
             q.add_argument("--camera", help="only this camera (default: all, one after another)")
             q.add_argument("--poses", type=int, default=30, help="sim: poses the technician offers")
@@ -58,7 +78,12 @@ def register(sub) -> None:
         q.set_defaults(func=_run, what=what)
 
 
+class _UsageError(Exception):
+    """A command line that cannot work; the message says what to give instead."""
+
+
 def _run(args) -> int:
+    what = f"station calibrate {args.what}"
     try:
         st = load_station(args.station)
     except ConfigError as e:
@@ -66,16 +91,145 @@ def _run(args) -> int:
             print(line, file=sys.stderr)
         return 2
     data_dir = Path(args.data_dir) if args.data_dir else Path(st.data_dir)
+    from_files = bool(getattr(args, "images", None) or getattr(args, "corners", None))
     try:
-        if args.sim:
+        if from_files:
+            figures = _run_files(args, st, data_dir)
+        elif args.sim:
             figures = _run_sim(args, st, data_dir)
         else:
             figures = _run_real(args, st, data_dir)
     except CalibrationError as e:
         print(f"calibration refused, nothing stored: {e}", file=sys.stderr)
         return 1
-    emit(f"station calibrate {args.what}{' --sim' if args.sim else ''}", figures, args.out)
+    except (CornersFileError, CalibrationFileError) as e:
+        print(f"{what}: {e}; nothing stored", file=sys.stderr)
+        return 2
+    except _UsageError as e:
+        print(f"{what}: {e}", file=sys.stderr)
+        return 2
+    except HardwareError as e:
+        print(f"{what}: {_one_line(e)}: check the camera's cti and device in {args.station} (`station cameras` "
+              f"lists what the producer sees) and that the camera and turntable are connected and powered; "
+              f"nothing stored", file=sys.stderr)
+        return 3
+    except OSError as e:
+        print(f"{what}: {e.filename or ''}: {e.strerror or e}; nothing stored", file=sys.stderr)
+        return 2
+    if from_files and args.out:
+        _copy_calibration(figures, args.out)
+        print(_summary_line(args.what, figures))
+        return 0
+    emit(f"{what}{' --sim' if args.sim else ''}", figures, args.out)
     return 0
+
+
+def _one_line(e: Exception) -> str:
+    return " ".join(str(e).split()) or type(e).__name__
+
+
+def _summary_line(what: str, figures: dict) -> str:
+    out = []
+    for n, f in figures["cameras"].items():
+        if what == "camera":
+            out.append(f"camera {n}: model {f['model']}, fx {f['fx']:.1f} fy {f['fy']:.1f} cx {f['cx']:.1f} "
+                       f"cy {f['cy']:.1f}, RMS {f['rms_px']:.3f} px, {f['images']} views, dropped "
+                       f"{sorted(f['outliers']) or 'none'}; stored {f['id']}")
+        else:
+            out.append(f"camera {n}: axis RMS {f['rms_px']:.3f} px over {len(f['angles_deg'])} views, dropped "
+                       f"{sorted(f['dropped_views']) or 'none'}; stored {f['id']}")
+    return "\n".join(out)
+
+
+def _copy_calibration(figures: dict, out: str) -> None:
+    """--out with files: the calibration file just stored (one camera), written atomically."""
+    from station.atomic import write_bytes_atomic
+
+    (f,) = figures["cameras"].values()
+    write_bytes_atomic(Path(out), Path(f["path"]).read_bytes())
+
+
+def _run_files(args, st, data_dir: Path) -> dict:
+    """Calibrate one camera from image files or a corners file."""
+    from station.calibration import routines
+    from station.calibration.corners import angle_from_name, detect_in_files, load_corners_file
+    from station.calibration.routines import BoardGeometry
+    from station.calibration.store import load_calibration
+
+    if not args.camera:
+        raise _UsageError("--images/--corners calibrate one camera: give --camera NAME (one of "
+                          f"{', '.join(c.name for c in st.cameras)})")
+    try:
+        st.camera(args.camera)
+    except (KeyError, ValueError):
+        raise _UsageError(f"--camera: no camera {args.camera!r} in {args.station} (cameras: "
+                          f"{', '.join(c.name for c in st.cameras)})") from None
+    n = args.camera
+    turntable = args.what == "turntable"
+    if args.corners:
+        doc = load_corners_file(args.corners, need_angles=turntable)
+        pattern, sq, size, dets = doc["pattern"], doc["square_mm"], doc["image_size"], doc["detections"]
+        board = BoardGeometry((pattern[0] + 1, pattern[1] + 1), sq,
+                              sq if args.board_margin_mm is None else args.board_margin_mm, stand_mm=args.stand_mm)
+        rejected, shown, source = [], {}, f"corners file {Path(args.corners).name}"
+        angles = doc["angles"]
+    else:
+        board = _board(args, st)
+        dets, rejected, shown = detect_in_files(args.images, board.pattern)
+        if not dets:
+            raise CornersFileError(f"{args.images}: no {board.pattern[0]} x {board.pattern[1]} board in any image "
+                                   f"({'; '.join(rejected[:3])}): check calibration.board_squares")
+        size = dets[0].image_size
+        source = f"images in {Path(args.images).name}"
+        angles = _angles_of(args, dets, angle_from_name) if turntable else {}
+    nominal = st.camera(n).nominal_intrinsics()
+    if (nominal.width, nominal.height) != tuple(size):  # a binned or resized sensor
+        nominal = nominal.scaled(*size)
+    if not turntable:
+        return {"cameras": {n: routines.solve_and_store_camera(
+            n, st, data_dir, dets, nominal=nominal, board=board, min_images=st.calibration.min_images,
+            frames=len(dets) + len(rejected), rejected=rejected, images=shown, source=source)}}
+    if args.intrinsics:
+        intr = load_calibration(args.intrinsics).intrinsics
+        if intr is None:
+            raise CalibrationFileError(f"{args.intrinsics}: intrinsics: missing: calibrate the camera first")
+    else:
+        intr = routines.latest_intrinsics(data_dir, [n])[n]
+    if (intr.width, intr.height) != tuple(size):
+        raise _UsageError(f"the intrinsics are for {intr.width}x{intr.height} images, the views are "
+                          f"{size[0]}x{size[1]}: calibrate the camera at this resolution first")
+    views = {n: [(angles[d.source], d.corners) for d in dets]}
+    images = {n: {angles[k]: v for k, v in shown.items() if k in angles}} if shown else None
+    return routines.fit_and_store_turntable(st, data_dir, views, images, board=board, intrinsics={n: intr},
+                                            source=source, n_angles=len(dets))
+
+
+def _angles_of(args, dets, angle_from_name) -> dict[str, float]:
+    if args.angles_csv:
+        import csv
+
+        table = {}
+        with open(args.angles_csv, newline="", encoding="utf-8") as fh:
+            for k, row in enumerate(csv.reader(fh), 1):
+                if not row or row[0].strip().lower() in ("file", "#") or row[0].startswith("#"):
+                    continue
+                try:
+                    table[row[0].strip()] = float(row[1])
+                except (IndexError, ValueError):
+                    raise CornersFileError(f"{args.angles_csv}:{k}: expected 'file,angle_deg', got "
+                                           f"{','.join(row)!r}") from None
+        missing = [d.source for d in dets if d.source not in table]
+        if missing:
+            raise CornersFileError(f"{args.angles_csv}: no angle for {', '.join(missing[:5])}")
+        return {d.source: table[d.source] for d in dets}
+    out = {}
+    for d in dets:
+        a = angle_from_name(d.source)
+        if a is None:
+            raise CornersFileError(f"{args.images}/{d.source}: no encoder angle in the file name: name the files "
+                                   f"by angle (e.g. side_042.png) or give --angles-csv")
+        out[d.source] = a
+    return out
 
 
 def _board(args, st):

@@ -1,0 +1,113 @@
+"""`station calibrate` as the technician runs it without the simulator: from image files,
+from a corners file, and with a camera that cannot be opened. Every error is one line."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+from station.calibration.sim_technician import technician_poses
+from station.calibration.turntable_axis import board_corners_object
+from station.calibration.store import latest_calibration, load_calibration
+from station.cli import main
+from station.config import load_station
+
+ROOT = Path(__file__).resolve().parents[2]
+STATION = ROOT / "profiles" / "station-sim.yaml"  # board 12 x 9 squares of 9 mm
+W, H = 640, 458
+
+
+def _board_texture(px_mm: float = 6.0, margin_mm: float = 9.0) -> tuple[np.ndarray, np.ndarray]:
+    """The printed 12 x 9 board (square (0, 0) black at the board origin) and the
+    board-mm -> texture-px matrix."""
+    sq = 9.0
+    w, h = int((12 * sq + 2 * margin_mm) * px_mm), int((9 * sq + 2 * margin_mm) * px_mm)
+    tex = np.full((h, w), 235, np.uint8)
+    for i in range(12):
+        for j in range(9):
+            if (i + j) % 2 == 0:
+                x0, y0 = (margin_mm + i * sq) * px_mm, (margin_mm + j * sq) * px_mm
+                cv2.rectangle(tex, (int(round(x0)), int(round(y0))),
+                              (int(round(x0 + sq * px_mm)) - 1, int(round(y0 + sq * px_mm)) - 1), 20, -1)
+    A = np.array([[px_mm, 0, margin_mm * px_mm], [0, px_mm, margin_mm * px_mm], [0, 0, 1.0]])
+    return tex, A
+
+
+def _write_views(folder: Path, n: int, seed: int) -> None:
+    """`n` pinhole views of the board (no distortion) as PNG files."""
+    st = load_station(STATION)
+    intr = st.camera("front").nominal_intrinsics().scaled(W, H)
+    obj = board_corners_object((12, 9), 9.0)
+    tex, A = _board_texture()
+    rng = np.random.default_rng(seed)
+    folder.mkdir(parents=True)
+    for k, hp in enumerate(technician_poses(intr, obj, n, rng, board_outline_mm=(126.0, 99.0))):
+        R, t = hp.pose.R, hp.pose.t
+        Hm = intr.K @ np.column_stack([R[:, 0], R[:, 1], t]) @ np.linalg.inv(A)
+        img = cv2.warpPerspective(tex, Hm, (W, H), flags=cv2.INTER_AREA, borderValue=110)
+        img = np.clip(img + rng.normal(0, 1.5, img.shape), 0, 255).astype(np.uint8)
+        cv2.imwrite(str(folder / f"view_{k:02d}.png"), img)
+    (folder / "notes.txt").write_text("not an image: skipped")
+
+
+def test_camera_from_image_files(tmp_path):
+    _write_views(tmp_path / "imgs", 18, seed=31)
+    out = tmp_path / "front.json"
+    rc = main(["calibrate", "camera", "--images", str(tmp_path / "imgs"), "--camera", "front",
+               "--station", str(STATION), "--data-dir", str(tmp_path / "data"), "--out", str(out)])
+    assert rc == 0
+    c = json.loads(out.read_text())
+    stored = latest_calibration(tmp_path / "data", "front")
+    assert c == stored.data  # --out is the calibration file itself
+    nominal = load_station(STATION).camera("front").nominal_intrinsics().scaled(W, H)
+    assert abs(c["intrinsics"]["fx"] / nominal.fx - 1) < 0.01  # the views were made with the nominal lens
+    cc = c["camera_calibration"]
+    assert cc["source"] == "images in imgs" and cc["rms_px"] < 0.3 and cc["model"]["name"].startswith("focal")
+    assert len(cc["images"]) + len(cc["outliers_rms_px"]) == 18
+    for suffix in ("residuals.png", "views.png", "corners.png", "report.txt"):
+        assert stored.path.with_name(f"{stored.path.stem}.{suffix}").stat().st_size > 100
+
+
+def test_a_missing_gentl_producer_is_one_line_and_stores_nothing(tmp_path, capsys):
+    doc = yaml.safe_load(STATION.read_text())
+    for cam in doc["station"]["cameras"]:
+        cam.update(driver="genicam", cti=str(tmp_path / "no-such-producer.cti"))
+    bad = tmp_path / "station.yaml"
+    bad.write_text(yaml.safe_dump(doc))
+    rc = main(["calibrate", "camera", "--station", str(bad), "--camera", "front", "--data-dir", str(tmp_path / "d")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 3 and "\n" not in err and "Traceback" not in err
+    assert "no-such-producer.cti" in err and "does not exist" in err and "cti" in err
+    assert not (tmp_path / "d" / "calibration").exists()
+
+
+@pytest.mark.parametrize("doc, words", [
+    ("{not json", "not a JSON corners file"),
+    (json.dumps({"pattern": [11, 8], "square_mm": 9.0, "image_size": [640, 458], "views": {"a": [[1, 2]]}}),
+     "views.a: expected 88 corners"),
+    (json.dumps({"pattern": [11], "square_mm": 9.0, "image_size": [640, 458], "views": {}}), "pattern"),
+    (json.dumps({"pattern": [11, 8], "square_mm": -1, "image_size": [640, 458], "views": {}}), "square_mm"),
+])
+def test_a_bad_corners_file_is_one_line_naming_the_field(tmp_path, capsys, doc, words):
+    f = tmp_path / "corners.json"
+    f.write_text(doc)
+    rc = main(["calibrate", "camera", "--corners", str(f), "--camera", "front", "--station", str(STATION),
+               "--data-dir", str(tmp_path / "d")])
+    err = capsys.readouterr().err.strip()
+    assert rc == 2 and "\n" not in err and str(f) in err and words in err
+
+
+def test_turntable_corners_need_angles_and_a_camera(tmp_path, capsys):
+    f = tmp_path / "corners.json"
+    f.write_text(json.dumps({"pattern": [11, 8], "square_mm": 9.0, "image_size": [640, 458],
+                             "views": {"a": np.zeros((88, 2)).tolist()}}))
+    assert main(["calibrate", "turntable", "--corners", str(f), "--station", str(STATION)]) == 2
+    assert "--camera NAME" in capsys.readouterr().err
+    assert main(["calibrate", "turntable", "--corners", str(f), "--camera", "front", "--station",
+                 str(STATION), "--data-dir", str(tmp_path / "d")]) == 2
+    assert "angles_deg" in capsys.readouterr().err
