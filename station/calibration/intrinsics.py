@@ -25,7 +25,6 @@ from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
-from scipy.optimize import least_squares
 
 from station.calibration.corners import Detection
 from station.calibration.errors import CameraMoved, CalibrationRejected, NotEnoughPoses
@@ -121,15 +120,12 @@ class Fit:
     def sigma2(self) -> float:
         """The measured residual variance per coordinate (dof-corrected)."""
         m = sum(r.size for r in self.residuals)
-        p = 6 * len(self.residuals) + len(self.std or _free_count(self.groups))
+        p = 6 * len(self.residuals) + len(_freed(self.groups))
         return sum(float(np.sum(r * r)) for r in self.residuals) / max(m - p, 1)
 
     @property
     def heldout_rms(self) -> float:
         return float(np.sqrt(np.mean(self.heldout ** 2))) if self.heldout is not None else float("nan")
-
-
-_STD_NAMES = ("fx", "fy", "cx", "cy", "k1", "k2", "p1", "p2")
 
 
 def _fit(dets: list[Detection], obj: np.ndarray, nominal: Intrinsics, groups: tuple[str, ...],
@@ -144,16 +140,9 @@ def _fit(dets: list[Detection], obj: np.ndarray, nominal: Intrinsics, groups: tu
     if start is not None:
         d0[:4] = [start.dist[0] if "k1" in groups else 0.0, start.dist[1] if "k2" in groups else 0.0,
                   *(start.dist[2:4] if "tangential" in groups else (0.0, 0.0))]
-    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 60, 1e-10)
+    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 30, 1e-9)
     flags = model_flags(groups)
-    std = {}
-    if with_std:
-        r = cv2.calibrateCameraExtended(objs, imgs, size, K0, d0, flags=flags, criteria=crit)
-        rms, K, dist, rvecs, tvecs, sd = r[0], r[1], r[2], r[3], r[4], r[5].ravel()
-        free = set(_freed(groups))
-        std = {n: float(sd[i]) for i, n in enumerate(_STD_NAMES) if n in free}
-    else:
-        rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(objs, imgs, size, K0, d0, flags=flags, criteria=crit)
+    rms, K, dist, rvecs, tvecs = cv2.calibrateCamera(objs, imgs, size, K0, d0, flags=flags, criteria=crit)
     dist = np.asarray(dist, float).ravel()[:5]
     intr = Intrinsics(nominal.width, nominal.height, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]),
                       float(K[1, 2]), tuple(float(x) for x in dist))
@@ -162,7 +151,34 @@ def _fit(dets: list[Detection], obj: np.ndarray, nominal: Intrinsics, groups: tu
         proj, _ = cv2.projectPoints(obj, rv, tv, K, dist)
         res.append(d.corners - proj.reshape(-1, 2))
     per = np.array([float(np.sqrt(np.mean(np.sum(r * r, axis=1)))) for r in res])
-    return Fit(tuple(groups), intr, float(rms), per, list(rvecs), list(tvecs), res, std)
+    fit = Fit(tuple(groups), intr, float(rms), per, list(rvecs), list(tvecs), res)
+    if with_std:
+        fit.std = _std(fit, obj)
+    return fit
+
+
+_JAC_COL = {"fx": 6, "fy": 7, "cx": 8, "cy": 9, "k1": 10, "k2": 11, "p1": 12, "p2": 13}
+
+
+def _std(fit: Fit, obj: np.ndarray) -> dict[str, float]:
+    """1-sigma of the free intrinsics: the covariance sigma^2 (J^T J)^-1 of the full problem
+    (every view's pose too), via the Schur complement over the poses, with sigma^2 the
+    measured residual variance (the same figures as cv2.calibrateCameraExtended)."""
+    names = _freed(fit.groups)
+    cols = [_JAC_COL[n] for n in names]
+    I = fit.intrinsics
+    S = np.zeros((len(cols), len(cols)))
+    for rv, tv in zip(fit.rvecs, fit.tvecs):
+        _, J = cv2.projectPoints(obj, rv, tv, I.K, np.asarray(I.dist, float))
+        Jp, Ji = J[:, :6], J[:, cols]
+        V = Jp.T @ Jp
+        W = Jp.T @ Ji
+        S += Ji.T @ Ji - W.T @ np.linalg.solve(V, W)
+    try:
+        cov = fit.sigma2 * np.linalg.inv(S)
+    except np.linalg.LinAlgError:
+        return {n: float("inf") for n in names}
+    return {n: float(np.sqrt(max(cov[i, i], 0.0))) for i, n in enumerate(names)}
 
 
 def _pnp(obj: np.ndarray, uv: np.ndarray, intr: Intrinsics):
@@ -205,23 +221,21 @@ def heldout_rms(dets: list[Detection], obj: np.ndarray, nominal: Intrinsics, gro
 
 
 def focal_change_chi2(obj: np.ndarray, uv: np.ndarray, intr: Intrinsics, sigma2: float) -> tuple[float, float]:
-    """How much better one view fits if its own focal length may change (a refocused or
-    zoomed lens): (chi-square of the improvement with the measured residual variance
-    `sigma2`, the relative focal change). About 1 for a view of the same camera."""
-    K, dist = intr.K, np.asarray(intr.dist, float)
+    """How much better one view would fit if its own focal length could change (a refocused
+    or zoomed lens): the score test at the view's best pose, i.e. the chi-square of the
+    improvement with the measured residual variance `sigma2` (about 1 for a view of the
+    same camera), and the relative focal change it points to."""
     rv, tv = _pnp(obj, uv, intr)
-
-    def res(x):
-        Kx = K.copy()
-        Kx[0, 0] *= 1.0 + x[6]
-        Kx[1, 1] *= 1.0 + x[6]
-        proj, _ = cv2.projectPoints(obj, x[:3], x[3:6], Kx, dist)
-        return (uv - proj.reshape(-1, 2)).ravel()
-
-    x0 = np.concatenate([np.ravel(rv), np.ravel(tv), [0.0]])
-    ssr0 = float(np.sum(res(x0) ** 2))
-    sol = least_squares(res, x0, x_scale="jac")
-    return max(0.0, ssr0 - 2.0 * float(sol.cost)) / sigma2, float(sol.x[6])
+    dist = np.asarray(intr.dist, float)
+    proj, J = cv2.projectPoints(obj, rv, tv, intr.K, dist)
+    r = (uv - proj.reshape(-1, 2)).ravel()
+    A = np.column_stack([J[:, :6], J[:, 6] * intr.fx + J[:, 7] * intr.fy])  # pose, focal scale
+    g = A.T @ r
+    try:
+        step = np.linalg.solve(A.T @ A, g)
+    except np.linalg.LinAlgError:
+        return 0.0, 0.0
+    return max(0.0, float(g @ step)) / sigma2, float(step[6])
 
 
 def corner_effect_px(std: dict[str, float], intr: Intrinsics) -> dict[str, float]:
@@ -349,10 +363,6 @@ def select_model(dets: list[Detection], obj: np.ndarray, nominal: Intrinsics, li
     return cur, {"name": name, "freed": _freed(cur.groups), "forced": False, "why": summary,
                  "std_px": corner_effect_px(cur.std, cur.intrinsics), "heldout_rms_px": cur.heldout_rms,
                  "candidates": cands}
-
-
-def _free_count(groups) -> list[str]:
-    return _freed(groups)
 
 
 def _freed(groups: tuple[str, ...]) -> list[str]:
