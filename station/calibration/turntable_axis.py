@@ -136,7 +136,7 @@ def unwrap_angles(angles) -> np.ndarray:
     if not len(a):
         return a
     ref = float(np.degrees(np.arctan2(np.mean(np.sin(np.radians(a))), np.mean(np.cos(np.radians(a))))))
-    return (a - ref + 180.0) % 360.0 - 180.0 + ref
+    return a + 360.0 * np.round((ref - a) / 360.0)  # whole turns only: angles in range stay as read
 
 
 def _view_rms(obj, uv, R, t, intr) -> float:

@@ -23,7 +23,7 @@ from station.calibration.corners import CornersFileError
 from station.calibration.errors import CalibrationError
 from station.calibration.store import CalibrationFileError
 from station.config import ConfigError, load_station
-from station.hardware.protocols import HardwareError
+from station.hardware.protocols import CameraError, HardwareError, TurntableError
 
 DEFAULT_STATION = os.environ.get("STATION_CONFIG", "profiles/station-sim.yaml")
 
@@ -109,9 +109,15 @@ def _run(args) -> int:
         print(f"{what}: {e}", file=sys.stderr)
         return 2
     except HardwareError as e:
-        print(f"{what}: {_one_line(e)}: check the camera's cti and device in {args.station} (`station cameras` "
-              f"lists what the producer sees) and that the camera and turntable are connected and powered; "
-              f"nothing stored", file=sys.stderr)
+        if isinstance(e, TurntableError):
+            todo = (f"check turntable.url and unit_id in {args.station}, the cable and that the controller is "
+                    f"powered")
+        elif isinstance(e, CameraError):
+            todo = (f"check the camera's cti and device in {args.station} (`station cameras` lists what the "
+                    f"producer sees) and that the camera is connected and powered")
+        else:
+            todo = f"check the hardware named in {args.station}"
+        print(f"{what}: {_one_line(e)}: {todo}; nothing stored", file=sys.stderr)
         return 3
     except OSError as e:
         print(f"{what}: {e.filename or ''}: {e.strerror or e}; nothing stored", file=sys.stderr)

@@ -111,3 +111,48 @@ def test_turntable_corners_need_angles_and_a_camera(tmp_path, capsys):
     assert main(["calibrate", "turntable", "--corners", str(f), "--camera", "front", "--station",
                  str(STATION), "--data-dir", str(tmp_path / "d")]) == 2
     assert "angles_deg" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name, angle", [("side_042.png", 42.0), ("side_-15.5.jpg", -15.5), ("img-003.png", 3.0),
+                                         ("cam1_042.tif", 42.0), ("a@-7.png", -7.0), ("board.png", None)])
+def test_encoder_angle_from_the_file_name(name, angle):
+    from station.calibration.corners import angle_from_name
+
+    assert angle_from_name(name) == angle
+
+
+def test_turntable_from_image_files_named_by_angle(tmp_path):
+    """A board standing on the platter, 40 mm in front of the axis, seen by the station's
+    front camera at its nominal pose while the table turns: the axis lands where it is."""
+    from station.calibration.store import save_calibration
+    from station.camera_model import rotation_y
+
+    st = load_station(STATION)
+    cam = st.camera("front")
+    intr = cam.nominal_intrinsics().scaled(W, H)
+    pose = cam.nominal_pose()
+    tex, A = _board_texture()
+    Rb, tb = np.eye(3), np.array([-(12 * 9.0) / 2, 9.0, -40.0])  # board -> plant, lower edge on the platter
+    rng = np.random.default_rng(41)
+    (tmp_path / "tt").mkdir()
+    for a in range(-60, 61, 15):
+        M = pose.R @ rotation_y(a) @ Rb
+        t = pose.R @ rotation_y(a) @ tb + pose.t
+        Hm = intr.K @ np.column_stack([M[:, 0], M[:, 1], t]) @ np.linalg.inv(A)
+        img = cv2.warpPerspective(tex, Hm, (W, H), flags=cv2.INTER_AREA, borderValue=110)
+        img = np.clip(img + rng.normal(0, 1.5, img.shape), 0, 255).astype(np.uint8)
+        cv2.imwrite(str(tmp_path / "tt" / f"tt_{a}.png"), img)
+    given = save_calibration(tmp_path / "given", "front", "camera", {"intrinsics": intr.to_dict()})
+    out = tmp_path / "tt.json"
+    rc = main(["calibrate", "turntable", "--images", str(tmp_path / "tt"), "--camera", "front", "--intrinsics",
+               str(given.path), "--stand-mm", "0", "--station", str(STATION), "--data-dir", str(tmp_path / "data"),
+               "--out", str(out)])
+    assert rc == 0
+    c = load_calibration(out)
+    tt = c.data["turntable"]
+    assert sorted(tt["angles_deg"]) == list(range(-60, 61, 15)) and tt["direction"] == "ccw"
+    up = pose.R @ np.array([0.0, 1.0, 0.0])
+    assert np.degrees(np.arccos(np.dot(up, tt["axis_direction_cam"]))) < 0.2
+    d = np.array(tt["axis_point_cam"]) - pose.t  # the plant origin (platter centre) seen from the camera
+    assert np.linalg.norm(d - np.dot(d, up) * up) < 1.0
+    assert c.pose_at(30.0).R.tolist() == (c.pose_at_zero.R @ rotation_y(30.0)).tolist()

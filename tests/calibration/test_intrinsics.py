@@ -40,6 +40,26 @@ def test_recovers_true_camera_from_noisy_corners():
     assert len(res.per_image_rms) == 20
 
 
+def test_the_model_is_chosen_and_named_and_order_does_not_matter():
+    dets = _dets(20, 108)
+    res = solve_intrinsics(dets, OBJ, NOMINAL, IntrinsicsLimits(min_images=10))
+    m = res.model
+    assert m["name"].startswith("focal+k1") and not m["forced"]  # the lens has k1 = -0.28
+    assert "k1 freed" in m["why"] and m["candidates"][0]["model"] == "focal"
+    assert m["std_px"]["k1"] < 1.0 and set(m["freed"]) >= {"fx", "fy", "k1"}
+    shuffled = [dets[i] for i in np.random.default_rng(1).permutation(len(dets))]
+    again = solve_intrinsics(shuffled, OBJ, NOMINAL, IntrinsicsLimits(min_images=10))
+    assert again.intrinsics == res.intrinsics and again.model["name"] == m["name"]
+
+
+def test_the_station_file_can_force_the_model():
+    res = solve_intrinsics(_dets(16, 109), OBJ, NOMINAL, IntrinsicsLimits(min_images=10, model="focal+k1+centre"))
+    assert res.model["name"] == "focal+k1+centre" and res.model["forced"]
+    assert res.intrinsics.dist[1:] == (0.0, 0.0, 0.0, 0.0) and "forced" in res.model["why"]
+    with pytest.raises(ValueError, match="focal"):
+        solve_intrinsics(_dets(16, 109), OBJ, NOMINAL, IntrinsicsLimits(min_images=10, model="k1+centre"))
+
+
 def test_outlier_image_is_dropped_and_the_solve_repeated():
     dets = _dets(20, 102)
     dets[5].corners = dets[5].corners + np.random.default_rng(0).normal(0, 1.5, dets[5].corners.shape)
@@ -50,7 +70,8 @@ def test_outlier_image_is_dropped_and_the_solve_repeated():
 
 
 def test_lens_changed_midway_is_camera_moved():
-    # half the images through a refocused lens (focal +3 %, centre shifted): outliers that do not go away
+    # half the images through a refocused lens (focal +3 %, centre shifted): each such view's
+    # own focal length fits it far better than the camera fitted on the other views allows
     bumped = Intrinsics(W, H, TRUE.fx * 1.03, TRUE.fy * 1.03, TRUE.cx + 15, TRUE.cy - 10, TRUE.dist)
     dets = _dets(10, 103) + _dets(10, 104, intr=bumped)
     with pytest.raises(CameraMoved, match="move"):

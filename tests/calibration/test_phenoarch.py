@@ -116,6 +116,7 @@ def test_turntable_end_to_end_with_the_stations_own_intrinsics(cabin, side_camer
 
 def test_same_views_in_any_order_give_the_same_camera():
     dets, obj = detections(boards=(2,))
+    dets = dets[::2]  # 21 views keep the test short; the order is what is under test
     nominal = Intrinsics(2056, 2454, 4637.7, 4637.7, 1027.5, 1226.5)  # 16 mm, 3.45 um
     lim = IntrinsicsLimits(min_images=15)
     a = solve_intrinsics(list(dets), obj, nominal, lim, camera="side")
