@@ -92,7 +92,9 @@ def per_view_picture(title: str, subtitle: str, rows: list[tuple[str, float, flo
         cv2.putText(img, f"{v:.2f}", (x - 10, h - 10), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (180, 180, 180), 1, cv2.LINE_AA)
     cv2.putText(img, title[:110], (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1, cv2.LINE_AA)
     cv2.putText(img, subtitle[:130], (8, 40), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 255, 255), 1, cv2.LINE_AA)
-    cv2.putText(img, "bar: residual px (red: dropped)   yellow tick: held-out residual px", (8, 56),
+    legend = "bar: residual px (red: dropped)" + ("   yellow tick: held-out residual px"
+                                                   if any(r[2] is not None for r in rows) else "")
+    cv2.putText(img, legend, (8, 56),
                 cv2.FONT_HERSHEY_SIMPLEX, 0.38, (180, 180, 180), 1, cv2.LINE_AA)
     return png(img)
 

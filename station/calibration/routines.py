@@ -137,7 +137,8 @@ def solve_and_store_camera(name: str, station, data_dir, dets: list, *, nominal:
         sections["sim"] = {"true_intrinsics": true_intrinsics.to_dict(), "intrinsics_error": err}
     dropped = m.get("dropped_why", {})
     rows = [(d.source, res.per_image_rms[d.source], res.heldout_per_image.get(d.source), "") for d in res.kept]
-    rows += [(k, v, v, dropped.get(k, "dropped")) for k, v in sorted(res.outliers.items())]
+    rows += [(k, v, v, dropped.get(k, "dropped")) for k, v in res.outliers.items()]
+    rows.sort(key=lambda r: r[0])
     files = {"residuals.png": report.residual_picture(
         (I.width, I.height), [d.corners for d in res.kept], res.residuals,
         f"{name}: model {m['name']}, RMS {res.rms_px:.3f} px, {len(res.kept)} images"),
@@ -305,7 +306,7 @@ def fit_and_store_turntable(station, data_dir, views: dict[str, list], images: d
                  "views.png": report.per_view_picture(
                      f"{n}: turntable, residual per table angle (joint fit of all views)",
                      f"dropped {len(f.dropped)}: {', '.join(f.dropped) or 'none'}; direction {f.direction}", rows,
-                     max(lim.moved_px, 0.0)),
+                     f.moved_limit_px),
                  "report.txt": report.text_report(f"Turntable calibration: {n}", [
                      f"source: {source or 'capture'}; table direction {f.direction} (seen from above, encoder up)",
                      f"angles {np.round(f.angles_deg, 2).tolist()}",

@@ -75,6 +75,7 @@ class AxisFit:
     pose_at_zero: Pose = field(default_factory=Pose)  # plant -> camera at encoder 0
     direction: str = "ccw"
     dropped: dict[str, str] = field(default_factory=dict)  # "angle deg" -> why it was not used
+    moved_limit_px: float = 0.0  # a view's joint-fit residual above this disagreed
 
     @property
     def azimuth_deg(self) -> float:
@@ -91,7 +92,7 @@ class AxisFit:
                 "circle_rms_mm": self.circle_rms_mm, "plane_rms_mm": self.plane_rms_mm,
                 "radius_mm": self.radius_mm, "camera_height_mm": float(self.pose_at_zero.center[1]),
                 "direction": self.direction, "angle_sign": 1.0 if self.direction == "ccw" else -1.0,
-                "dropped_views": dict(self.dropped)}
+                "dropped_views": dict(self.dropped), "moved_limit_px": self.moved_limit_px}
 
 
 def _pnp(obj: np.ndarray, uv: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
@@ -260,7 +261,7 @@ def fit_axis(camera: str, intr: Intrinsics, obj: np.ndarray, views: list[tuple[f
     R_cp = np.stack([xb, a, zb], axis=1)
     fit = AxisFit(camera, a, origin, Rb, tb, angles[idx].tolist(), per.tolist(), rms,
                   float(np.std(radial)), float(np.std(h)), float(np.mean(radial)), Pose(R_cp, origin.copy()),
-                  limits.direction, dropped)
+                  limits.direction, dropped, limit)
     check_axis_bounds(fit, nominal_pose, limits)
     return fit
 
