@@ -166,6 +166,7 @@ class SimulatedStation:
 
     def devices(self, clock: Clock | None = None, frame_interval_s: float = 0.05):
         """The daemon's Devices over this simulator (real drivers on its links)."""
+        from firmware_sim.camera import SimCamera
         from station.hardware.factory import build_devices
 
         if self.station is None:
@@ -173,6 +174,8 @@ class SimulatedStation:
         devices = build_devices(self.station, clock or self.clock, world=self.world, seed=self.seed,
                                 frame_interval_s=frame_interval_s)
         for name, cam in devices.cameras.items():  # the factory's sim cameras stand at the true poses
+            if not isinstance(cam, SimCamera):
+                continue
             true = self.true_cameras[name]
             cc = self.station.camera(name)
             cam.native = true.intrinsics

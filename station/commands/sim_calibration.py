@@ -31,13 +31,14 @@ def calibrate_sim_station(station, data_dir: Path, *, size: tuple[int, int] | No
                           turntable_size: tuple[int, int] | None = None, seed: int = 0, poses: int = 30,
                           max_frames: int = 120, stand_mm: float = 60.0,
                           turntable_angles=tuple(range(-75, 76, 15)), scale_angles=tuple(range(0, 331, 30)),
-                          supersample: int = 3, scale: bool = True,
+                          supersample: int = 3, camera_supersample: int | None = None, scale: bool = True,
                           show: Callable[[str], None] | None = None) -> dict:
     """Calibrate every camera, the turntable and (with `scale`) the scale of the simulated
     `station` into `data_dir`, as a technician would with `station calibrate ... --sim`.
     `size` bins the sensors for the camera routine, `turntable_size` (default `size`) for
     the turntable and scale routines, whose frames then use the stored intrinsics scaled to
-    them (tests use small frames). Returns the routines' figures (with the sim errors).
+    them (tests use small frames); `camera_supersample` (default `supersample`) renders the
+    camera routine's frames cheaper. Returns the routines' figures (with the sim errors).
     Raises CalibrationError when a routine refuses its result."""
     from station.calibration import routines
     from station.calibration.sim_rig import build_sim_rig, nominal_for, place_board_upright
@@ -51,11 +52,11 @@ def calibrate_sim_station(station, data_dir: Path, *, size: tuple[int, int] | No
     say = show or (lambda s: None)
     figures: dict = {}
 
-    def rig_at(sz):
+    def rig_at(sz, ss):
         w, h = sz if sz is not None else (None, None)
-        return build_sim_rig(station, w, h, seed=seed, supersample=supersample, board_margin_mm=flat.margin_mm)
+        return build_sim_rig(station, w, h, seed=seed, supersample=ss, board_margin_mm=flat.margin_mm)
 
-    with rig_at(size) as rig:
+    with rig_at(size, camera_supersample or supersample) as rig:
         cams = {}
         for k, cc in enumerate(station.cameras):
             n = cc.name
@@ -68,7 +69,7 @@ def calibrate_sim_station(station, data_dir: Path, *, size: tuple[int, int] | No
                                                 board=flat, max_frames=max_frames, true_intrinsics=true)
             rig.world.clear_board()
         figures["camera"] = {"cameras": cams}
-    with rig_at(turntable_size or size) as rig:
+    with rig_at(turntable_size or size, supersample) as rig:
         intr = {}
         for n, true in rig.true_intrinsics.items():
             got = latest_calibration(data_dir, n).intrinsics

@@ -104,6 +104,9 @@ def _camera_base(folder: ScanFolder, camera: str, record: dict, station) -> _Cam
     nominal_intr, nominal_pose = cfg.nominal_intrinsics(), cfg.nominal_pose()
     cams = record.get("cameras")
     entry = cams.get(camera) if isinstance(cams, dict) else None
+    if entry is None and not isinstance(cams, dict) and isinstance(record.get("ids"), dict) \
+            and camera in record["ids"]:
+        entry = {"id": record["ids"][camera]}  # the older {"ids": {...}} record: ids, no copies
     if entry is not None and not isinstance(entry, dict):
         raise ScanCamerasError(f"{rec}: cameras.{camera}: expected an object, got {type(entry).__name__}")
     cid = entry.get("id") if entry else None

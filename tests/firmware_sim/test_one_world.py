@@ -25,6 +25,7 @@ from station.clock import VirtualClock
 from station.commands.sim_calibration import calibrate_sim_station, needs_calibration
 from station.config import load_profile, load_station
 from station.daemon import Daemon
+from station.panel_ui import Command
 from station.scan.cameras import scan_cameras
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -32,8 +33,8 @@ SCAN_SIZE = (320, 229)
 
 
 def scan_sim(station, data_dir: Path, views: int, size=SCAN_SIZE, step_deg: float = 5.0, seed: int = 3):
-    """A scan through the daemon on the simulated station; returns (outcome, what the
-    folder held when the table first moved)."""
+    """A scan through the daemon on the simulated station, started as the service starts one;
+    returns (outcome, what the folder and the queue held when the table first moved)."""
     prof = load_profile(ROOT / "profiles" / "massoniana-1y.yaml")
     prof = dataclasses.replace(prof, scan=dataclasses.replace(prof.scan, step_deg=step_deg))
     clock = VirtualClock()
@@ -51,7 +52,8 @@ def scan_sim(station, data_dir: Path, views: int, size=SCAN_SIZE, step_deg: floa
 
         daemon.on_progress = progress
         daemon.start_up()
-        outcome = daemon.scan("P-1", views)
+        # the operator's start, as `station run --sim` handles it (issue 13 defect 6)
+        outcome = daemon.handle(Command("start", "P-1"))
     finally:
         devices.close()
         sim.close()

@@ -141,3 +141,14 @@ def test_the_daemon_copies_only_what_it_can_read(tmp_path, station_cfg, profile_
         ScanFolder.create(data, "P-2", profile_cfg, station_cfg, doc, time.time(), 1, ["front"],
                           files={"scan.json": b"{}"})
     assert not (data / "scans").exists() or not any((data / "scans").iterdir())
+
+
+def test_the_older_ids_record_loads_nominal(tmp_path, station_cfg, profile_cfg, view_image):
+    f = ScanFolder.create(tmp_path, "P-3", profile_cfg, station_cfg, {"ids": {"front": "front/20250101T000000.000000Z"}},
+                          time.time(), 1, ["front", "oblique"])
+    f.write_view("front", 0, 0.0, view_image("front", 0), {"encoder_deg": 0.0})
+    f.write_view("oblique", 0, 0.0, view_image("oblique", 0), {"encoder_deg": 0.0})
+    front, obl = scan_cameras(f)
+    assert front.calibration_id == "front/20250101T000000.000000Z" and front.source == "nominal"
+    assert "not copied into this scan" in front.warnings[0]
+    assert obl.calibration_id is None and "no entry for this camera" in obl.warnings[0]
