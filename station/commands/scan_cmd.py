@@ -103,7 +103,8 @@ def _scan(args) -> int:
 
     if not getattr(args, "verbose", False):
         # the progress bar says it; state changes stay in the scan's events.jsonl
-        for name in ("station.machine", "station.daemon", "station.worker", "station.stages"):
+        for name in ("station.machine", "station.daemon", "station.worker", "station.stages",
+                     "station.calibration"):
             logging.getLogger(name).setLevel(logging.WARNING)
     try:
         if getattr(args, "calibrate", False):
@@ -186,7 +187,8 @@ def _calibrate_if_needed(args) -> int:
     try:
         fig = calibrate_sim_station(st, data_dir, show=lambda m: print(f"  {m}", flush=True))
     except CalibrationError as e:
-        print(f"station scan: calibration refused, nothing stored: {e}", file=sys.stderr)
+        print(f"station scan: calibration refused (routines that passed before it are stored): {e}",
+              file=sys.stderr)
         return 1
     for n, c in fig["camera"]["cameras"].items():
         tt = fig["turntable"]["cameras"][n]
@@ -197,12 +199,12 @@ def _calibrate_if_needed(args) -> int:
 
 
 def _print_outputs(scan: Path) -> None:
-    """Where the processing results are: every file the stages wrote."""
+    """Where the processing results are: what the stages wrote (files, and folders such as a model)."""
     stages = scan / "stages"
-    files = sorted(p for p in stages.rglob("*") if p.is_file()) if stages.is_dir() else []
-    if not files:
+    entries = sorted(p for p in stages.iterdir() if not p.name.startswith(".")) if stages.is_dir() else []
+    if not entries:
         print("processed: nothing written")
         return
     print(f"processed: outputs in {stages}/")
-    for f in files:
-        print(f"  {f}")
+    for p in entries:
+        print(f"  {p}{'/' if p.is_dir() else ''}")

@@ -139,3 +139,11 @@ def test_a_calibrated_sim_scan_gives_the_true_cameras(calibrated):
         worst[(c.camera, c.view)] = float(np.max(np.linalg.norm(uv - uv_true, axis=1)[inside]))
     print("max reprojection error vs the true cameras (px at 320 x 229):", worst)
     assert max(worst.values()) < 0.5, worst
+
+
+def test_scan_calibrate_is_for_the_simulator_only(tmp_path, capsys):
+    from station.cli import main
+
+    assert main(["scan", "--calibrate", "--out", str(tmp_path)]) == 2
+    assert "--calibrate needs --sim" in capsys.readouterr().err
+    assert not (tmp_path / "calibration").exists()
