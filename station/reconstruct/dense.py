@@ -84,6 +84,9 @@ class DenseResult:
     colour_spread: np.ndarray | None = None  # (N,) float32: std of the seeing views' grey levels (0..255)
     views_seen: np.ndarray | None = None  # (N,) int16: views that saw the point
     colour_jump: np.ndarray | None = None  # (N,) float32: rms grey change between neighbouring views (NaN: none)
+    # the views used, as (pinhole CameraModel, Silhouette of its undistorted mask): what the
+    # quality check reprojects the cloud into (`Silhouette.full_mask()` one view at a time)
+    silhouettes: list[tuple[object, Silhouette]] = field(default_factory=list)
 
 
 @dataclass
@@ -334,4 +337,5 @@ def dense_cloud(views, profile_or_params=None, *, voxel_mm: float | None = None,
     for k in times:
         times[k] = round(times[k], 3)
     info["counts"]["points"] = int(len(pts))
-    return DenseResult(pts, colors, normals.astype(np.float32), info, spread, seen, jump)
+    return DenseResult(pts, colors, normals.astype(np.float32), info, spread, seen, jump,
+                       [(v.model, v.sil) for v in prepared])

@@ -48,6 +48,7 @@ class _CameraBase:
     calibration_id: str | None
     source: str
     warnings: tuple[str, ...]
+    angle_sign: float = 1.0  # -1 for a clockwise table (the calibration's turntable.direction)
 
 
 def _read_calibration_record(folder: ScanFolder) -> dict:
@@ -131,7 +132,8 @@ def _camera_base(folder: ScanFolder, camera: str, record: dict, station) -> _Cam
     if pose is None:
         warnings.append(f"camera {camera}: calibration {cid} has no turntable axis: nominal pose used")
     source = "calibrated" if intr is not None and pose is not None else "nominal"
-    return _CameraBase(intr or nominal_intr, pose or nominal_pose, cid, source, tuple(warnings))
+    sign = cal.angle_sign if pose is not None else 1.0
+    return _CameraBase(intr or nominal_intr, pose or nominal_pose, cid, source, tuple(warnings), sign)
 
 
 def _at_size(intr: Intrinsics, width: int, height: int, camera: str, warnings: list[str]) -> Intrinsics:
@@ -196,7 +198,7 @@ def scan_cameras(folder) -> list[ViewCamera]:
             warnings.append(f"camera {camera} view {view}: no encoder reading: commanded angle {enc:g} deg used")
         intr = _at_size(base.intrinsics, w, h, camera, warnings)
         p0 = base.pose_at_zero
-        model = CameraModel(intr, Pose(p0.R @ rotation_y(enc), p0.t.copy()))
+        model = CameraModel(intr, Pose(p0.R @ rotation_y(base.angle_sign * enc), p0.t.copy()))
         out.append(ViewCamera(camera, int(view), (folder.path / rec["image"]).resolve(), float(enc), model,
                               base.calibration_id, base.source, tuple(warnings)))
     return out

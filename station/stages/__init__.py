@@ -118,9 +118,9 @@ def run_stages(folder: ScanFolder, from_stage: str | None = None, only: list[str
 
 
 def _registry() -> dict[str, Stage]:
-    from station.stages import contact_sheet, verify
+    from station.stages import contact_sheet, reconstruction, verify
 
-    return {s.name: s for s in (verify.STAGE, contact_sheet.STAGE)}
+    return {s.name: s for s in (verify.STAGE, contact_sheet.STAGE, reconstruction.STAGE)}
 
 
 STAGES: dict[str, Stage] = _registry()

@@ -1,0 +1,264 @@
+"""One scan's reconstruction, in order: poses -> dense cloud -> clean -> pot frame -> metric -> QC.
+
+Why one function over the parts: each part (dense, sfm, clean, align, scale, qc) is a
+pure function of arrays and cameras that its own tests pin down; this module decides
+which poses a scan gets, runs the parts, times them and collects what each found into
+the record the stage writes (`stages/reconstruction.json`, docs/reconstruction.md).
+
+Poses: a scan whose every camera is calibrated (intrinsics + turntable axis) has metric
+poses from the encoder; structure from motion then only checks them when the profile
+asks (`reconstruct.sfm: check`). Without a calibration, SfM gives the poses, the ring
+of camera centres gives the axis and the calibration block in the cloud gives the
+metric scale (the seed's method).
+
+The ground truth of a simulated scan is read only at the end, to report accuracy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+Progress = Callable[[str, float], None]
+
+
+class ReconstructionFailed(Exception):
+    """The scan gives no usable cloud; `record` is what was found on the way."""
+
+    def __init__(self, message: str, record: dict):
+        super().__init__(message)
+        self.record = record
+
+
+@dataclass
+class Reconstruction:
+    """What the stage writes: the raw and the final cloud, the record, the SfM model dir."""
+
+    raw_points: np.ndarray
+    raw_colors: np.ndarray
+    raw_normals: np.ndarray | None
+    points: np.ndarray  # pot frame, mm
+    colors: np.ndarray
+    normals: np.ndarray | None
+    record: dict
+    sfm_dir: Path | None = None
+    messages: list[str] = field(default_factory=list)
+
+
+class _Timer:
+    def __init__(self) -> None:
+        self.s: dict[str, float] = {}
+
+    def __call__(self, name: str):
+        timer = self
+
+        class _T:
+            def __enter__(self):
+                self.t0 = time.perf_counter()
+
+            def __exit__(self, *exc):
+                timer.s[name] = round(timer.s.get(name, 0.0) + time.perf_counter() - self.t0, 3)
+
+        return _T()
+
+
+def _rings(views) -> list[np.ndarray]:
+    by_cam: dict[str, list[np.ndarray]] = {}
+    for v in views:
+        by_cam.setdefault(v.camera, []).append(v.model.pose.center)
+    return [np.array(c) for _, c in sorted(by_cam.items()) if len(c) >= 3]
+
+
+def _rotate_normals(T: np.ndarray, normals: np.ndarray | None) -> np.ndarray | None:
+    if normals is None:
+        return None
+    R = T[:3, :3] / np.cbrt(np.linalg.det(T[:3, :3]))
+    return (np.asarray(normals, np.float64) @ R.T).astype(np.float32)
+
+
+def _sfm_masks(params):
+    """Masks for SfM's features: the same background threshold the carving uses."""
+    from station.reconstruct.masks import foreground_mask
+    from station.reconstruct.views import read_image
+
+    def mask(view):
+        try:
+            return foreground_mask(read_image(view), params.background_min_rgb, params.background_max_rgb)
+        except Exception:  # an unreadable view: SfM reads it too and reports it
+            return None
+
+    return mask
+
+
+def reconstruct(folder, out_dir: Path, *, progress: Progress | None = None) -> Reconstruction:
+    """Reconstruct the scan in `folder` (a ScanFolder); SfM's model goes under `out_dir/sfm`."""
+    from station.config import load_profile, load_station
+    from station.reconstruct import align as align_mod
+    from station.reconstruct import qc as qc_mod
+    from station.reconstruct import scale as scale_mod
+    from station.reconstruct.clean import clean_with_config
+    from station.reconstruct.dense import DenseError, dense_cloud, params_from
+    from station.scan.cameras import scan_cameras
+
+    say = progress or (lambda msg, frac: None)
+    timer = _Timer()
+    profile = load_profile(folder.path / "profile.yaml")
+    station = load_station(folder.path / "station.yaml")
+    rc = profile.reconstruct
+    dense_params = params_from(profile)
+    record: dict = {"stages_s": timer.s, "points": {}, "messages": []}
+    messages: list[str] = record["messages"]
+
+    with timer("cameras"):
+        views = scan_cameras(folder)
+    sources = sorted({v.source for v in views})
+    for w in sorted({w for v in views for w in v.warnings}):
+        messages.append(w)
+    calibrated = bool(views) and all(v.source == "calibrated" for v in views)
+    record["poses"] = {"source": "calibrated" if calibrated else "sfm", "camera_sources": sources,
+                       "views": len(views)}
+
+    # --- poses -------------------------------------------------------------------------
+    sfm_dir = None
+    pose_residuals = None
+    metric = calibrated
+    if not calibrated or rc.sfm == "check":
+        if rc.sfm == "never" and not calibrated:
+            raise ReconstructionFailed("no turntable calibration and SfM is off (reconstruct.sfm: never): "
+                                       "run `station calibrate camera` and `turntable`, or allow SfM", record)
+        from station.reconstruct.sfm import SfmError, compare_with_encoder, run_sfm, to_station_frame
+
+        sfm_dir = Path(out_dir) / "sfm"
+        try:
+            with timer("sfm"):
+                say("sfm", 0.0)
+                res = run_sfm(views, sfm_dir, masks=_sfm_masks(dense_params), neighbours=rc.sfm_neighbours,
+                              progress=lambda step, done, total: say(f"sfm {step} {done}/{total}", 0.0))
+        except SfmError as e:
+            if calibrated:
+                messages.append(f"SfM cross-check skipped: {e}")
+                record["sfm"] = {"error": str(e)}
+                res = None
+            else:
+                raise ReconstructionFailed(f"no calibration and no SfM solution: {e}", record) from None
+        if res is not None:
+            record["sfm"] = res.to_dict()
+            if calibrated:
+                check = compare_with_encoder(res, views)
+                record["sfm"]["encoder_check"] = check.to_dict()
+                pose_residuals = {f"{c}/{v}": r for (c, v), r in check.rotation_deg.items()}
+                if check.flagged:
+                    messages.append(f"{len(check.flagged)} view(s) disagree with the encoder poses (slipped pot "
+                                    f"or missed step?): " + ", ".join(f"{c}/{v}" for c, v in check.flagged[:8]))
+            else:
+                frame = to_station_frame(res, views)
+                record["sfm"]["frame"] = {"axis_tilt_deg": frame.tilt_deg if hasattr(frame, "tilt_deg") else None,
+                                          "warnings": list(getattr(frame, "warnings", []))}
+                registered = []
+                for v in views:
+                    cam = res.cameras.get((v.camera, int(v.view)))
+                    if cam is not None:
+                        registered.append(dataclasses.replace(v, model=frame.axis.apply_camera(cam), source="sfm"))
+                left = len(views) - len(registered)
+                if left:
+                    messages.append(f"{left} view(s) not registered by SfM: left out")
+                views = registered
+                record["poses"]["source"] = "sfm"
+
+    # --- dense cloud -------------------------------------------------------------------
+    try:
+        with timer("dense"):
+            dense = dense_cloud(views, profile, progress=lambda m, f: say(f"dense: {m}", f))
+    except DenseError as e:
+        raise ReconstructionFailed(str(e), record) from None
+    for k, v in dense.info.get("stages_s", {}).items():
+        if k != "total":
+            timer.s[f"dense.{k}"] = v
+    record["dense"] = {k: dense.info[k] for k in ("views_total", "views_used", "views_left_out", "counts", "params")
+                       if k in dense.info}
+    for p in dense.info.get("views_left_out", []):
+        messages.append(f"view left out: {p.get('camera')}/{p.get('view')}: {p.get('reason')}")
+    record["points"]["raw"] = int(len(dense.points))
+
+    # --- cleaning ----------------------------------------------------------------------
+    with timer("clean"):
+        cleaned = clean_with_config(dense.points, dense.colors, rc.clean)
+    record["clean"] = cleaned.report()
+    record["points"]["clean"] = int(len(cleaned.points))
+    normals = dense.normals[cleaned.kept] if dense.normals is not None else None
+    if len(cleaned.points) < 200:
+        raise ReconstructionFailed(f"empty scene: {len(cleaned.points)} points left after cleaning "
+                                   f"(nothing on the platter, or the masks' thresholds are wrong)", record)
+
+    # --- pot frame and metric scale (the block: the scale without calibration, else a check)
+    blk = station.calibration_block
+    try:
+        with timer("align_scale"):
+            T, frame = scale_mod.calibrate_frame(
+                cleaned.points, blk, metric=metric, camera_centres=_rings(views),
+                camera_up=np.array([-v.model.pose.R[1] for v in views]), mm_per_unit=1.0)
+    except align_mod.PotNotFound as e:
+        raise ReconstructionFailed(f"pot not found: {e}", record) from None
+    except scale_mod.BlockNotFound as e:
+        raise ReconstructionFailed(f"no metric scale: {e}", record) from None
+    messages.extend(frame.get("messages", []))
+    block_check, block_error = frame.get("block_check"), frame.get("block_error")
+    if block_error:
+        messages.append(block_error)
+    record["alignment"] = frame["alignment"]
+    record["block"] = {**(frame.get("block") or {}), "check": block_check, "error": block_error}
+    record["scale"] = float(frame["scale"])
+    record["scale_source"] = frame["scale_source"]
+    record["transform"] = np.asarray(T).tolist()
+    P = align_mod.apply_transform(T, cleaned.points)
+
+    # --- quality check -----------------------------------------------------------------
+    with timer("qc"):
+        qc_views = ((model, sil.full_mask()) for model, sil in dense.silhouettes) if dense.silhouettes else None
+        record["qc"] = qc_mod.run_qc(views=qc_views, points_world=cleaned.points, points_aligned=P,
+                                     pose_residuals_px=None, block_check=block_check, block_error=block_error,
+                                     thresholds=qc_mod.QcThresholds.from_config(rc.qc))
+    if pose_residuals is not None:
+        record["qc"]["pose_rotation_deg"] = pose_residuals
+        flagged = record.get("sfm", {}).get("encoder_check", {}).get("flagged", [])
+        if flagged:
+            record["qc"]["passed"] = False
+            record["qc"]["reasons"].append(f"{len(flagged)} view(s) whose SfM pose disagrees with the encoder")
+
+    # --- accuracy against the truth (simulated scans only) -------------------------------
+    with timer("accuracy"):
+        acc = accuracy_if_simulated(folder.path, P, record["scale_source"])
+    if acc is not None:
+        record["accuracy"] = acc
+
+    record["total_s"] = round(sum(v for k, v in timer.s.items() if "." not in k), 3)
+    return Reconstruction(dense.points, dense.colors, dense.normals, P, cleaned.colours,
+                          _rotate_normals(T, normals), record, sfm_dir, messages)
+
+
+def accuracy_if_simulated(scan_path: Path, points_pot_frame: np.ndarray, scale_source: str) -> dict | None:
+    """Issue 8's accuracy figures when the scan carries the simulator's truth, else None."""
+    from station.reconstruct.truth import TruthError, load_truth_mesh, score
+
+    gt_file, mesh_file = scan_path / "ground_truth.json", scan_path / "ground_truth_mesh.npz"
+    if not (gt_file.is_file() and mesh_file.is_file()):
+        return None
+    try:
+        gt = json.loads(gt_file.read_text())
+        rim_y, soil_y = float(gt["rim_y_mm"]), float(gt["soil_y_mm"])
+        mesh = load_truth_mesh(mesh_file).shifted((0.0, -rim_y, 0.0))
+    except (TruthError, KeyError, ValueError, OSError) as e:
+        return {"error": f"ground truth unreadable: {e}"}
+    out = score(points_pot_frame, mesh, soil_y_mm=soil_y - rim_y)
+    out["frame"] = "pot frame; truth moved by -rim_y_mm"
+    out["scale_source"] = scale_source
+    return out
