@@ -26,8 +26,11 @@ weak, and the segmentation downstream keys on the black background, not on shadi
 
 from __future__ import annotations
 
+import dataclasses
+import os
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from collections import OrderedDict
 from dataclasses import dataclass, field
 from typing import Sequence
@@ -76,6 +79,7 @@ class RenderSettings:
     colour_jump: float = 0.04  # neighbouring radiance differing by more -> edge
     tile_rays: int = 1 << 18  # rays cast per batch (bounds the shading temporaries)
     seed: int = 0  # jitter pattern of the anti-aliasing samples (hashed per pixel)
+    threads: int = 0  # threads casting and shading (0: the machine's cores, at most 4; same image)
 
 
 @dataclass
@@ -94,16 +98,19 @@ class RenderResult:
     part: np.ndarray  # (H,W) int16 index into the posed part list, -1 = background
     edge_fraction: float = 0.0  # share of pixels that were supersampled
     timings: dict = field(default_factory=dict)
+    reused: tuple = ()  # part groups ("rigid", "sway") taken from an earlier frame, not cast again
 
 
 class _FrameGeometry:
-    """The posed parts merged into one Embree scene, plus what shading needs per triangle."""
+    """Posed parts (all, or those in `indices`) in one Embree scene, plus what shading needs
+    per triangle; `tri_part` holds indices into the whole posed list."""
 
-    def __init__(self, posed: Sequence[Posed]) -> None:
+    def __init__(self, posed: Sequence[Posed], indices: Sequence[int] | None = None) -> None:
         self.parts = [p.part for p in posed]
         verts, rest, tris, tri_part, tri_local = [], [], [], [], []
         offset = 0
-        for i, p in enumerate(posed):
+        for i in (range(len(posed)) if indices is None else indices):
+            p = posed[i]
             vw = np.asarray(p.vertices_world, dtype=np.float64)
             if vw.shape != p.part.vertices.shape:
                 raise RenderError(f"part {p.part.name!r}: posed vertices {vw.shape} do not match the "
@@ -141,6 +148,10 @@ class _FrameGeometry:
                 vn[:, c] += np.bincount(self.triangles[:, k], weights=fn[:, c], minlength=len(vn))
         self.face_normals = _unit(fn).astype(np.float32)
         self.vertex_normals = _unit(vn).astype(np.float32)
+        # per-triangle corner tables: one gather per hit instead of four
+        self.tri_vn = self.vertex_normals[self.triangles]
+        self.tri_rest = self.rest[self.triangles]
+        self.part_ids = np.unique(self.tri_part)
 
     def normalized_box(self, camera: CameraModel, margin: float) -> tuple[float, float, float, float] | None:
         """(x0, x1, y0, y1) bounding the scene in undistorted normalised image coordinates
@@ -271,8 +282,11 @@ def _sample_xy(grid: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     v0 = np.clip(np.floor(gv).astype(np.int64), 0, H2 - 2)
     fu = (gu - u0).astype(np.float32)[:, None]
     fv = (gv - v0).astype(np.float32)[:, None]
-    a, b = grid[v0, u0], grid[v0, u0 + 1]
-    c, d = grid[v0 + 1, u0], grid[v0 + 1, u0 + 1]
+    flat = grid.reshape(-1, 2)
+    i = v0 * W2 + u0  # one flat index for the four corners (same values, fewer index passes)
+    a, b = flat[i], flat[i + 1]
+    i += W2
+    c, d = flat[i], flat[i + 1]
     return (a * (1 - fu) + b * fu) * (1 - fv) + (c * (1 - fu) + d * fu) * fv
 
 
@@ -289,11 +303,230 @@ def _world_dirs(xy: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return d, inv
 
 
+def _box_of(pc: np.ndarray, margin: float) -> tuple[float, float, float, float]:
+    """(x0, x1, y0, y1) bounding camera-frame points in undistorted normalised image
+    coordinates (a pinhole projection maps each triangle into the hull of its vertices, so
+    no ray outside can hit); the whole plane if a point lies behind the camera."""
+    if pc[:, 2].min() <= 1e-6:
+        return (-np.inf, np.inf, -np.inf, np.inf)
+    x, y = pc[:, 0] / pc[:, 2], pc[:, 1] / pc[:, 2]
+    return (x.min() - margin, x.max() + margin, y.min() - margin, y.max() + margin)
+
+
+def _in_box(xy: np.ndarray, box) -> np.ndarray:
+    return np.flatnonzero((xy[:, 0] >= box[0]) & (xy[:, 0] <= box[1]) & (xy[:, 1] >= box[2]) & (xy[:, 1] <= box[3]))
+
+
+def _inv_len(xy: np.ndarray) -> np.ndarray:
+    """1/|(x, y, 1)| in float32, the same arithmetic as `_world_dirs` (depth = t * that)."""
+    x, y = xy[:, 0], xy[:, 1]
+    return np.float32(1.0) / np.sqrt(x * x + y * y + np.float32(1.0))
+
+
+def _select_in_box(grid: np.ndarray, W: int, H: int, box, tile: int) -> np.ndarray:
+    """Flat indices (row-major) of the pixels whose centre ray lies inside `box`."""
+    rows = max(1, tile // W)
+    out = []
+    for v0 in range(0, H, rows):
+        v1 = min(H, v0 + rows)
+        sel = _in_box(grid[v0 + 1:v1 + 1, 1:W + 1].reshape(-1, 2), box)
+        if len(sel):
+            out.append(sel + v0 * W)
+    return np.concatenate(out) if out else np.zeros(0, np.int64)
+
+
+_POOL: ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
+
+
+def _threads(setting: int) -> int:
+    return max(1, setting if setting > 0 else min(os.cpu_count() or 1, 4))
+
+
+def _map(fn, items: list, threads: int) -> list:
+    """fn over items, in order; on a shared thread pool when there is more than one item
+    (numpy's loops and Embree release the GIL, so both cores work)."""
+    global _POOL
+    if threads <= 1 or len(items) <= 1:
+        return [fn(i) for i in items]
+    with _POOL_LOCK:
+        if _POOL is None or _POOL._max_workers < threads:
+            _POOL = ThreadPoolExecutor(max_workers=threads, thread_name_prefix="render")
+    return list(_POOL.map(fn, items))
+
+
+def _chunks(a: np.ndarray, tile: int, threads: int, min_chunk: int = 16384) -> list[np.ndarray]:
+    """`a` cut into pieces of at most `tile`, at least `threads` of them when it is large."""
+    n = len(a)
+    if n == 0:
+        return []
+    k = max(-(-n // max(tile, 1)), min(threads, max(1, n // min_chunk)))
+    return np.array_split(a, k)
+
+
+class _InvCache:
+    """1/|(x, y, 1)| of every pixel-centre ray (the camera-z of the unit ray), per intrinsics."""
+
+    def __init__(self, size: int = 4) -> None:
+        self._cache: OrderedDict[tuple, np.ndarray] = OrderedDict()
+        self._size = size
+        self._lock = threading.Lock()
+
+    def grid(self, intr: Intrinsics, grid: np.ndarray) -> np.ndarray:
+        key = (intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy, tuple(intr.dist))
+        with self._lock:
+            g = self._cache.get(key)
+            if g is None:
+                W, H = intr.width, intr.height
+                g = _inv_len(grid[1:H + 1, 1:W + 1].reshape(-1, 2)).reshape(H, W)
+                self._cache[key] = g
+                while len(self._cache) > self._size:
+                    self._cache.popitem(last=False)
+            self._cache.move_to_end(key)
+            return g
+
+
+_INV = _InvCache()
+
+
+class _Group:
+    """Some of the posed parts (the rigid ones, or the swaying ones) seen by one camera under
+    one set of lights: their primary hits over the frame and the anti-aliasing samples
+    cast so far, per pixel. Reused while the parts' posed vertices are equal: between
+    settle frames the table stands still, so only the swaying parts are cast again."""
+
+    def __init__(self, posed: Sequence[Posed], indices: list[int], vertices: list[np.ndarray], box,
+                 lights: Sequence[Light], st: RenderSettings, total_power: float, store: bool) -> None:
+        self.vertices = [v.copy() for v in vertices] if store else vertices
+        self.box = box
+        self.geom = _FrameGeometry(posed, indices)
+        self.shade = _Shader(self.geom, lights, st, total_power)
+        self.store = store
+        self.lock = threading.Lock()
+        self._slot: np.ndarray | None = None  # pixel -> row of _st/_sc, -1 = not cast yet
+        self._st = np.zeros((0, 0), np.float32)
+        self._sc = np.zeros((0, 0, 3), np.float32)
+        self._n = 0
+
+    def same(self, vertices: list[np.ndarray]) -> bool:
+        return len(vertices) == len(self.vertices) and all(
+            a.shape == b.shape and np.array_equal(a, b) for a, b in zip(vertices, self.vertices))
+
+    def commit(self) -> None:
+        """Build the Embree BVH now (open3d builds it on the first cast), before threads share it."""
+        if not self.geom.empty:
+            self.geom.cast(np.zeros(3, np.float32), np.array([[0.0, 0.0, 1.0]], np.float32))
+
+    def primary(self, grid: np.ndarray, origin: np.ndarray, R: np.ndarray, W: int, H: int, tile: int,
+                threads: int) -> None:
+        """Cast the pixel-centre rays inside this group's box; keep the hits (flat pixel, t,
+        colour, part)."""
+        self.commit()
+        sel = _select_in_box(grid, W, H, self.box, tile)
+
+        def run(chunk):
+            xy = grid[chunk // W + 1, chunk % W + 1]
+            dirs, _ = _world_dirs(xy, R)
+            col, pid, t = self.shade(origin, dirs)
+            hit = np.flatnonzero(pid >= 0)
+            return chunk[hit], t[hit], col[hit], pid[hit]
+
+        out = _map(run, _chunks(sel, tile, threads), threads)
+        cat = (lambda k, dt, shape: np.concatenate([o[k] for o in out]) if out else np.zeros(shape, dt))
+        self.hit_pix = cat(0, np.int64, (0,))
+        self.hit_t = cat(1, np.float32, (0,))
+        self.hit_col = cat(2, np.float32, (0, 3))
+        self.hit_pid = cat(3, np.int16, (0,))
+
+    def samples(self, pix: np.ndarray, rays_of, origin: np.ndarray, S2: int, npix: int, tile: int,
+                threads: int) -> tuple[np.ndarray, np.ndarray]:
+        """(t (n, S2), colour (n, S2, 3)) of the anti-aliasing samples of the pixels `pix`;
+        `rays_of(k)` gives the sample rays (xy, dirs; S2 per pixel in a row) of pix[k].
+        Misses read _MISS / background. Kept per pixel when the group is stored."""
+        with self.lock:
+            if not self.store:
+                t = np.empty((len(pix), S2), np.float32)
+                c = np.empty((len(pix), S2, 3), np.float32)
+                self._fill(np.arange(len(pix)), np.arange(len(pix)), t, c, rays_of, origin, S2, tile, threads)
+                return t, c
+            if self._slot is None:
+                self._slot = np.full(npix, -1, np.int32)
+            slot = self._slot[pix]
+            new = np.flatnonzero(slot < 0)
+            if len(new):
+                if self._n + len(new) > len(self._st):
+                    cap = max(2 * len(self._st), self._n + len(new), 1024)
+                    st_, sc_ = np.empty((cap, S2), np.float32), np.empty((cap, S2, 3), np.float32)
+                    if self._n:
+                        st_[:self._n], sc_[:self._n] = self._st[:self._n], self._sc[:self._n]
+                    self._st, self._sc = st_, sc_
+                rows = np.arange(self._n, self._n + len(new), dtype=np.int32)
+                self._fill(new, rows, self._st, self._sc, rays_of, origin, S2, tile, threads)
+                self._slot[pix[new]] = rows
+                slot[new] = rows
+                self._n += len(new)
+            return self._st[slot], self._sc[slot]
+
+    def _fill(self, k: np.ndarray, rows: np.ndarray, t_out, c_out, rays_of, origin, S2, tile, threads) -> None:
+        """Cast the samples of pixels k into rows of (t_out, c_out), in chunks on the pool."""
+        parts = _chunks(np.arange(len(k)), max(1, tile // S2), threads, min_chunk=max(1, 16384 // S2))
+
+        def run(j):
+            xy, dirs = rays_of(k[j])
+            return self._cast_samples(xy, dirs, origin, len(j), S2)
+
+        for j, (t, c) in zip(parts, _map(run, parts, threads)):
+            t_out[rows[j]], c_out[rows[j]] = t, c
+
+    def _cast_samples(self, xy, dirs, origin, n, S2):
+        t = np.full(n * S2, _MISS, np.float32)
+        col = np.empty((n * S2, 3), np.float32)
+        col[:] = self.shade.background
+        sel = _in_box(xy, self.box)
+        if len(sel):
+            c, _, tt = self.shade(origin, dirs[sel])
+            t[sel], col[sel] = tt, c
+        return t.reshape(n, S2), col.reshape(n, S2, 3)
+
+
 class Renderer:
-    """Renders posed parts through a camera; stateless apart from the ray cache."""
+    """Renders posed parts through a camera.
+
+    Same images as `render_reference.ReferenceRenderer` (bit for bit: every ray meets the
+    same triangles with the same floats), faster: the parts are cast as two groups (rigid
+    and swaying), each only inside its own projected box, and a group whose posed
+    vertices, camera, lights and settings are unchanged since an earlier frame is not cast
+    again (its hits and anti-aliasing samples are kept, per pixel; a still table during a
+    settle leaves only the swaying parts to cast). The depth test takes the nearer hit.
+    Frames above `cache_max_pixels` are rendered the same way without keeping anything.
+    """
+
+    cache_entries = 8  # groups kept (rigid + swaying, per camera and resolution)
+    cache_max_pixels = 1_500_000  # frames larger than this keep no groups (a 4K group is ~200 MB)
 
     def __init__(self, settings: RenderSettings | None = None) -> None:
         self.settings = settings or RenderSettings()
+        self._groups: OrderedDict[tuple, _Group] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def clear_cache(self) -> None:
+        with self._lock:
+            self._groups.clear()
+
+    def _group(self, kind, key, posed, indices, vertices, box, active, total_power, store) -> tuple[_Group, bool]:
+        with self._lock:
+            g = self._groups.get((kind, key))
+            if g is not None and g.same(vertices) and g.box == box:
+                self._groups.move_to_end((kind, key))
+                return g, True
+        g = _Group(posed, indices, vertices, box, active, self.settings, total_power, store)
+        if store:
+            with self._lock:
+                self._groups[(kind, key)] = g
+                self._groups.move_to_end((kind, key))
+                while len(self._groups) > self.cache_entries:
+                    self._groups.popitem(last=False)
+        return g, False
 
     def render(self, posed: Sequence[Posed], camera: CameraModel, lights: Sequence[Light],
                light_on: dict[int, bool] | None = None) -> RenderResult:
@@ -305,67 +538,127 @@ class Renderer:
         if st.supersample < 1:
             raise RenderError(f"supersample must be >= 1, got {st.supersample}")
         t_start = time.perf_counter()
-        geom = _FrameGeometry(posed)
+        threads = _threads(st.threads)
+        verts = []
+        for p in posed:
+            vw = np.asarray(p.vertices_world, dtype=np.float64)
+            if vw.shape != p.part.vertices.shape:
+                raise RenderError(f"part {p.part.name!r}: posed vertices {vw.shape} do not match the "
+                                  f"rest vertices {p.part.vertices.shape}")
+            if not np.all(np.isfinite(vw)):
+                raise RenderError(f"part {p.part.name!r}: posed vertices contain NaN/inf")
+            verts.append(vw)
         on = light_on or {}
         active = [lt for lt in lights if on.get(lt.channel, True)]
-        shade = _Shader(geom, active, st, total_power=sum(lt.power for lt in lights))
+        total_power = sum(lt.power for lt in lights)
         grid = _RAYS.grid(intr)
         origin = camera.pose.center.astype(np.float32)
         R = camera.pose.R
+        margin = 2.0 / min(intr.fx, intr.fy)
+        # the scene's box as one array (as the reference has it): inside it a miss has the
+        # depth _MISS * inv of its ray, outside _MISS, which the edge test can tell apart
+        n_tri = sum(len(p.part.triangles) for p in posed)
+        nv = [len(v) for v in verts]
+        box = None
+        groups: list[_Group] = []
+        reused = []
+        if n_tri and sum(nv):
+            pc = camera.pose.to_camera(np.concatenate(verts))
+            box = _box_of(pc, margin)
+            starts = np.concatenate([[0], np.cumsum(nv)])
+            store = W * H <= self.cache_max_pixels
+            key = (W, H, intr.fx, intr.fy, intr.cx, intr.cy, tuple(intr.dist), R.tobytes(),
+                   camera.pose.t.tobytes(), tuple(active), total_power, dataclasses.astuple(st))
+            rigid = [i for i, p in enumerate(posed) if p.part.sway_weight is None and len(p.part.triangles)]
+            sway = [i for i, p in enumerate(posed) if p.part.sway_weight is not None and len(p.part.triangles)]
+            for kind, idx in (("rigid", rigid), ("sway", sway)):
+                if not idx:
+                    continue
+                rows = np.concatenate([np.arange(starts[i], starts[i + 1]) for i in idx])
+                gkey = key + (tuple(idx), tuple(id(posed[i].part) for i in idx))
+                g, hit = self._group(kind, gkey, posed, idx, [verts[i] for i in idx], _box_of(pc[rows], margin),
+                                     active, total_power, store)
+                g.wide_box = _box_of(pc[rows], 2.0 * margin)
+                if not hit:
+                    g.primary(grid, origin, R, W, H, st.tile_rays, threads)
+                groups.append(g)
+                reused.append(kind if hit else None)
+        shade_bg = _Shader.background_of(active, st, total_power)
         t_setup = time.perf_counter()
 
+        npx = W * H
         radiance = np.empty((H, W, 3), np.float32)
-        radiance[:] = shade.background
+        radiance[:] = shade_bg
         part = np.full((H, W), -1, np.int16)
         depth = np.full((H, W), _MISS, np.float32)
-        box = geom.normalized_box(camera, margin=2.0 / min(intr.fx, intr.fy))
-        rows = max(1, st.tile_rays // W)
-        for v0 in range(0, H, rows) if box is not None else ():
-            v1 = min(H, v0 + rows)
-            xy = grid[v0 + 1:v1 + 1, 1:W + 1].reshape(-1, 2)
-            # only rays inside the scene's pinhole bounding box can hit anything
-            sel = np.flatnonzero((xy[:, 0] >= box[0]) & (xy[:, 0] <= box[1])
-                                 & (xy[:, 1] >= box[2]) & (xy[:, 1] <= box[3]))
-            if len(sel) == 0:
+        rad_f, part_f, depth_f = radiance.reshape(npx, 3), part.reshape(npx), depth.reshape(npx)
+        t_ray = np.full(npx, _MISS, np.float32)
+        for g in groups:  # the nearer hit wins
+            if len(g.hit_pix) == 0:
                 continue
-            dirs, inv = _world_dirs(xy[sel], R)
-            col, pid, t = shade(origin, dirs)
-            rr, cc = np.divmod(sel, W)
-            rr += v0
-            radiance[rr, cc] = col
-            part[rr, cc] = pid
-            depth[rr, cc] = t * inv
+            near = np.flatnonzero(g.hit_t < t_ray[g.hit_pix])
+            p = g.hit_pix[near]
+            t_ray[p] = g.hit_t[near]
+            rad_f[p] = g.hit_col[near]
+            part_f[p] = g.hit_pid[near]
+        rect = None
+        if box is not None:
+            p = _select_in_box(grid, W, H, box, st.tile_rays)
+            if len(p):
+                depth_f[p] = t_ray[p] * _INV.grid(intr, grid).reshape(npx)[p]
+                rr, cc = np.divmod(p, W)
+                # the box's pixels and one ring around: outside it nothing differs
+                rect = (max(0, int(rr[0]) - 1), min(H, int(rr[-1]) + 2), max(0, int(cc.min()) - 1),
+                        min(W, int(cc.max()) + 2))
         t_primary = time.perf_counter()
 
         n_edge = 0
         S = st.supersample
-        if S > 1 and not geom.empty:
-            edge = _edge_mask(part, depth, radiance, st)
-            vs, us = np.nonzero(edge)
+        if S > 1 and rect is not None:
+            a, b, c, d = rect
+            sub = _edge_mask(part[a:b, c:d], depth[a:b, c:d], radiance[a:b, c:d], st)
+            vs, us = np.nonzero(sub)
+            vs, us = vs + a, us + c
             n_edge = len(vs)
-            per_batch = max(1, st.tile_rays // (S * S))
-            cells = (np.arange(S * S) % S, np.arange(S * S) // S)
-            for k0 in range(0, n_edge, per_batch):
-                ku, kv = us[k0:k0 + per_batch], vs[k0:k0 + per_batch]
-                n = len(ku)
-                jit = _pixel_jitter(ku, kv, S * S, st.seed)
+            S2 = S * S
+            cells = (np.arange(S2) % S, np.arange(S2) // S)
+            pix = vs.astype(np.int64) * W + us
+            centre = grid[vs + 1, us + 1]  # the pixel-centre rays
+
+            def rays_of(k):
+                jit = _pixel_jitter(us[k], vs[k], S2, st.seed)
                 ou = (cells[0][None, :] + jit[:, :, 0]) / S - 0.5
                 ov = (cells[1][None, :] + jit[:, :, 1]) / S - 0.5
-                su = (ku[:, None] + ou).ravel()
-                sv = (kv[:, None] + ov).ravel()
-                dirs, _ = _world_dirs(_sample_xy(grid, su, sv), R)
-                col, _, _ = shade(origin, dirs)
-                radiance[kv, ku] = col.reshape(n, S * S, 3).mean(axis=1)
+                xy = _sample_xy(grid, (us[k][:, None] + ou).ravel(), (vs[k][:, None] + ov).ravel())
+                return xy, _world_dirs(xy, R)[0]
+
+            best_t = np.full((n_edge, S2), _MISS, np.float32)
+            best_c = np.empty((n_edge, S2, 3), np.float32)
+            best_c[:] = shade_bg
+            for g in groups:
+                # a sample lies within ~0.5 px of its pixel centre: pixels whose centre is
+                # outside the group's box widened by 2 px more cannot reach it
+                cand = _in_box(centre, g.wide_box)
+                if len(cand) == 0:
+                    continue
+                t, col = g.samples(pix[cand], lambda k, cand=cand: rays_of(cand[k]), origin, S2, npx,
+                                   st.tile_rays, threads)
+                bt, bc = best_t[cand], best_c[cand]
+                near = t < bt
+                bt[near] = t[near]
+                bc[near] = col[near]
+                best_t[cand], best_c[cand] = bt, bc
+            radiance[vs, us] = best_c.mean(axis=1)
         t_aa = time.perf_counter()
 
         labels = np.full((H, W), LABEL_BACKGROUND, np.int8)
         hitmask = part >= 0
-        if not geom.empty:
-            labels[hitmask] = geom.labels[part[hitmask]]
+        if groups:
+            labels[hitmask] = np.array([p.part.label for p in posed], np.int8)[part[hitmask]]
         depth[~hitmask] = np.inf  # misses were _MISS (finite) for the edge test
         return RenderResult(radiance, labels, depth, part, n_edge / float(W * H), {
             "setup_s": t_setup - t_start, "primary_s": t_primary - t_setup,
-            "antialias_s": t_aa - t_primary, "total_s": t_aa - t_start})
+            "antialias_s": t_aa - t_primary, "total_s": t_aa - t_start}, tuple(k for k in reused if k))
 
 
 class _Shader:
@@ -383,9 +676,15 @@ class _Shader:
         self.light_pts = np.concatenate(pts).astype(np.float32) if pts else np.zeros((0, 3), np.float32)
         self.light_w = np.concatenate(w).astype(np.float32) if w else np.zeros(0, np.float32)
         lit = sum(lt.power for lt in lights)
-        frac = lit / total_power if total_power > 0 else 0.0
         self.ambient = np.float32(st.ambient * lit)
-        self.background = np.asarray(st.background, np.float32) * np.float32(frac)
+        self.background = _Shader.background_of(lights, st, total_power)
+
+    @staticmethod
+    def background_of(lights: Sequence[Light], st: RenderSettings, total_power: float) -> np.ndarray:
+        """The black box's radiance with these lights on (a miss reads this)."""
+        lit = sum(lt.power for lt in lights)
+        frac = lit / total_power if total_power > 0 else 0.0
+        return np.asarray(st.background, np.float32) * np.float32(frac)
 
     def __call__(self, origin: np.ndarray, dirs: np.ndarray):
         n = len(dirs)
@@ -403,13 +702,12 @@ class _Shader:
         t_out[idx] = t
         pos = d * t[:, None]
         pos += origin[None, :]
-        tri = g.triangles[prim]
         w0 = (1.0 - uv[:, 0] - uv[:, 1])[:, None]
         w1, w2 = uv[:, 0:1], uv[:, 1:2]
-        vn = g.vertex_normals
-        nrm = vn[tri[:, 0]] * w0
-        nrm += vn[tri[:, 1]] * w1
-        nrm += vn[tri[:, 2]] * w2
+        vt = g.tri_vn[prim]
+        nrm = vt[:, 0] * w0
+        nrm += vt[:, 1] * w1
+        nrm += vt[:, 2] * w2
         nrm *= (np.float32(1.0) / np.sqrt(np.maximum((nrm * nrm).sum(axis=1), np.float32(1e-20))))[:, None]
         fn = g.face_normals[prim]
         crease = (nrm * fn).sum(axis=1) < 0.7  # sharp edge: keep the facet normal
@@ -417,15 +715,16 @@ class _Shader:
         tpart = g.tri_part[prim]
         flip = ((nrm * d).sum(axis=1) > 0) & g.two_sided[tpart]  # back face of a two-sided part
         nrm[flip] *= np.float32(-1.0)
-        rv = g.rest
-        rest = rv[tri[:, 0]] * w0
-        rest += rv[tri[:, 1]] * w1
-        rest += rv[tri[:, 2]] * w2
+        rt = g.tri_rest[prim]
+        rest = rt[:, 0] * w0
+        rest += rt[:, 1] * w1
+        rest += rt[:, 2] * w2
         albedo = np.empty((len(t), 3), np.float32)
-        order = np.argsort(tpart, kind="stable")
-        bounds = np.flatnonzero(np.diff(tpart[order])) + 1
-        for sel in np.split(order, bounds):
-            pi = int(tpart[sel[0]])
+        for pi in g.part_ids:
+            sel = np.flatnonzero(tpart == pi) if len(g.part_ids) > 1 else np.arange(len(t))
+            if len(sel) == 0:
+                continue
+            pi = int(pi)
             a = np.asarray(g.parts[pi].albedo(rest[sel], g.tri_local[prim[sel]]), dtype=np.float32)
             if a.shape != (len(sel), 3):
                 raise RenderError(f"part {g.parts[pi].name!r}: albedo returned shape {a.shape}, "

@@ -13,37 +13,54 @@ import math
 
 import numpy as np
 
-_U32 = np.uint64(0xFFFFFFFF)
+def _hash_seed(shape, seed: int) -> np.ndarray:
+    return np.full(shape, (seed * 0x9E3779B1 + 0x85EBCA6B) & 0xFFFFFFFF, dtype=np.uint32)
+
+
+def _hash_mix(h: np.ndarray, a, k: int) -> np.ndarray:
+    """One round of `hash_unit`: fold integer coordinate k (array a) into the state h (a new array)."""
+    h = h ^ np.asarray(a).astype(np.int64).astype(np.uint32) * np.uint32((0x27D4EB2F + 0x1000193 * k) & 0xFFFFFFFF)
+    h *= np.uint32(0x85EBCA6B)
+    h ^= h >> np.uint32(13)
+    h *= np.uint32(0xC2B2AE35)
+    h ^= h >> np.uint32(16)
+    return h
 
 
 def hash_unit(*ints: np.ndarray, seed: int = 0) -> np.ndarray:
-    """Deterministic hash of integer lattice coordinates to floats in [0, 1)."""
-    h = np.full(np.broadcast(*ints).shape, (seed * 0x9E3779B1 + 0x85EBCA6B) & 0xFFFFFFFF, dtype=np.uint64)
+    """Deterministic hash of integer lattice coordinates to floats in [0, 1).
+
+    In uint32 arithmetic (wrapping = the low 32 bits of the uint64 products it was first
+    written with: the same values at half the memory traffic; the renderer's hot path).
+    An integer is taken by its low 32 bits (two's complement)."""
+    h = _hash_seed(np.broadcast(*ints).shape, seed)
     for k, a in enumerate(ints):
-        a = np.asarray(a).astype(np.int64).astype(np.uint64) & _U32
-        h = (h ^ (a * np.uint64(0x27D4EB2F + 0x1000193 * k) & _U32)) & _U32
-        h = (h * np.uint64(0x85EBCA6B)) & _U32
-        h ^= h >> np.uint64(13)
-        h = (h * np.uint64(0xC2B2AE35)) & _U32
-        h ^= h >> np.uint64(16)
+        h = _hash_mix(h, a, k)
     return h.astype(np.float64) / 4294967296.0
 
 
 def value_noise(p: np.ndarray, scale: float, seed: int = 0) -> np.ndarray:
-    """Smooth noise in [0, 1) over 2-D or 3-D points, features about `scale` apart."""
+    """Smooth noise in [0, 1) over 2-D or 3-D points, features about `scale` apart.
+
+    The lattice hashes of the 2^dim corners share their leading rounds (corners that
+    agree in the first coordinates have the same partial state): 14 rounds in 3-D
+    instead of 24, the same values as hashing every corner on its own."""
     q = np.asarray(p, dtype=np.float64) / scale
     i0 = np.floor(q)
     f = q - i0
     f = f * f * (3 - 2 * f)
     i0 = i0.astype(np.int64)
     dim = q.shape[1]
+    states = {(): _hash_seed(len(q), seed)}
+    for d in range(dim):
+        states = {offs + (o,): _hash_mix(h, i0[:, d] + o, d) for offs, h in states.items() for o in (0, 1)}
     out = np.zeros(len(q))
     for corner in range(1 << dim):
-        offs = [(corner >> d) & 1 for d in range(dim)]
+        offs = tuple((corner >> d) & 1 for d in range(dim))
         w = np.ones(len(q))
         for d, o in enumerate(offs):
             w *= f[:, d] if o else 1 - f[:, d]
-        out += w * hash_unit(*[i0[:, d] + o for d, o in enumerate(offs)], seed=seed)
+        out += w * (states[offs].astype(np.float64) / 4294967296.0)
     return out
 
 
