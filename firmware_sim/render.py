@@ -339,8 +339,13 @@ _POOL: ThreadPoolExecutor | None = None
 _POOL_LOCK = threading.Lock()
 
 
+default_threads: int | None = None  # RenderSettings.threads = 0 means this (None: the cores, at most 4)
+
+
 def _threads(setting: int) -> int:
-    return max(1, setting if setting > 0 else min(os.cpu_count() or 1, 4))
+    if setting > 0:
+        return setting
+    return max(1, default_threads if default_threads else min(os.cpu_count() or 1, 4))
 
 
 def _map(fn, items: list, threads: int) -> list:

@@ -4,13 +4,20 @@ Why it matters: every synthetic scan (72 views x cameras) and every settle check
 simulator waits on the renderer, so its images per second bound how long tests, demos
 and synthetic data sets take. Measured through `SimCamera.grab` (render, anti-aliasing,
 sensor noise) on the default seedling, after one warm-up frame per resolution (that
-frame builds the per-pixel ray cache; its time is reported apart).
+frame builds the per-pixel ray cache; its time is reported apart). Every timed frame is
+a fresh view, as in a scan: the table turns 5 degrees and the sway dies out before it,
+and the renderer keeps nothing from the frame before. The previous renderer
+(`firmware_sim.render_reference`) is timed on the same frames next to it, and a 72-view
+two-camera scan (the README's demo: 1280 x 916, adaptive settle, 320 px settle frames)
+gives the wall time that a newcomer waits.
 """
 
 from __future__ import annotations
 
 import resource
+import tempfile
 import time
+from pathlib import Path
 
 from station.bench.report import emit
 
@@ -22,13 +29,42 @@ def register(sub) -> None:
     p.add_argument("--frames", type=int, default=3, help="timed frames per resolution (default 3)")
     p.add_argument("--seed", type=int, default=0, help="population seed of the seedling (default 0)")
     p.add_argument("--json", metavar="PATH", help="also write the figures as JSON here")
+    p.add_argument("--no-reference", action="store_true", help="do not time the previous renderer")
+    p.add_argument("--scan-views", type=int, default=72,
+                   help="views of the timed two-camera scan (default 72; 0 skips it)")
     p.set_defaults(func=_run)
 
 
-def measure(frames: int = 3, seed: int = 0, resolutions=RESOLUTIONS) -> dict:
-    """The figures: {"images_per_s": {"WxH": ...}, "peak_rss_mb": ..., ...}."""
+def _grab_rate(cam, world, clock, frames: int) -> tuple[float, float]:
+    """(images per second over `frames` fresh views, seconds of the first one)."""
+    def fresh_view():
+        m = world.motion.plan(clock.now(), 5.0, 45.0, 180.0)
+        clock.sleep(m.t_end - clock.now() + 120.0)  # the sway is long gone: one render per grab
+        clear = getattr(world.renderer, "clear_cache", None)
+        if clear is not None:
+            clear()  # nothing kept from the frame before (a scan's capture has nothing to reuse)
+
+    fresh_view()
+    t0 = time.perf_counter()
+    cam.grab(5.0)
+    first = time.perf_counter() - t0
+    spent = 0.0
+    for _ in range(frames):
+        fresh_view()
+        t0 = time.perf_counter()
+        cam.grab(5.0)
+        spent += time.perf_counter() - t0
+    return frames / spent, first
+
+
+def measure(frames: int = 3, seed: int = 0, resolutions=RESOLUTIONS, reference: bool = True,
+            scan_views: int = 0) -> dict:
+    """The figures: {"images_per_s": {"WxH": ...}, "peak_rss_mb": ..., ...}; with
+    `reference` also the previous renderer's rate, with `scan_views` > 0 the wall seconds
+    of a scan of that many views with both cameras ("scan_72x2_wall_s" for 72)."""
     from firmware_sim.camera import SimCamera
     from firmware_sim.motion import MotionPlan
+    from firmware_sim.render_reference import ReferenceRenderer
     from firmware_sim.world.population import draw_spec
     from firmware_sim.world.scene import StationWorld, demo_cameras
     from firmware_sim.world.seedling import build_seedling
@@ -40,33 +76,69 @@ def measure(frames: int = 3, seed: int = 0, resolutions=RESOLUTIONS) -> dict:
     clock = VirtualClock()
     seedling = build_seedling(draw_spec(seed))
     world = StationWorld(seedling=seedling, motion=MotionPlan(), clock=clock)
+    fast = world.renderer
     native = demo_cameras(3840, 2748)["front"]
     cam = SimCamera("front", world, native.intrinsics, native.pose, clock, noise_sigma=1.0, seed=seed)
     cam.open()
-    ips, first, edge = {}, {}, {}
+    ips, first, edge, ref_ips = {}, {}, {}, {}
     for w, h in resolutions:
         key = f"{w}x{h}"
         cam.configure(CameraSettings(width=w, height=h))
-        t0 = time.perf_counter()
-        cam.grab(5.0)
-        first[key] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        for _ in range(frames):
-            cam.grab(5.0)
-        ips[key] = frames / (time.perf_counter() - t0)
+        world.renderer = fast
+        ips[key], first[key] = _grab_rate(cam, world, clock, frames)
         edge[key] = cam.sim_last_result.edge_fraction
-    return {
+        if reference:
+            world.renderer = ReferenceRenderer(fast.settings)
+            ref_ips[key] = _grab_rate(cam, world, clock, frames)[0]
+            world.renderer = fast
+    fast.clear_cache()
+    out = {
         "images_per_s": ips,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "first_image_s": first,
         "antialiased_pixel_fraction": edge,
         "triangles": int(sum(len(p.triangles) for p in world.parts())),
-        "supersample": world.renderer.settings.supersample,
+        "supersample": fast.settings.supersample,
         "frames": frames,
     }
+    if reference:
+        out["reference_images_per_s"] = ref_ips
+        out["speedup"] = {k: round(ips[k] / ref_ips[k], 2) for k in ips}
+    if scan_views > 0:
+        out[f"scan_{scan_views}x2_wall_s"] = round(scan_wall_s(scan_views, seed), 1)
+    return out
+
+
+def scan_wall_s(views: int = 72, seed: int = 0) -> float:
+    """Wall seconds of a simulated scan as `station scan --sim` makes it (the default
+    station's two cameras at 1280 x 916, adaptive settle, 320 px settle frames)."""
+    from firmware_sim.station import SimulatedStation
+    from station.clock import VirtualClock
+    from station.commands.scan_cmd import DEFAULT_PROFILE, DEFAULT_STATION
+    from station.config import load_profile, load_station
+    from station.daemon import Daemon
+
+    st, prof = load_station(DEFAULT_STATION), load_profile(DEFAULT_PROFILE)
+    with tempfile.TemporaryDirectory(prefix="bench-render-scan-") as tmp:
+        clock = VirtualClock(start=time.time())
+        t0 = time.perf_counter()
+        sim = SimulatedStation(st, clock, seed=seed, data_dir=Path(tmp))
+        sst = sim.start()
+        devices = sim.devices(frame_interval_s=prof.settle.frame_interval_s)
+        try:
+            d = Daemon(sst, prof, devices, clock, data_dir=Path(tmp), views=views, settle_width=320,
+                       queue_jobs=False)
+            d.start_up()
+            out = d.scan("BENCH", views)
+            if out.status != "complete":
+                raise RuntimeError(f"bench render: the timed scan ended {out.status}: {out.message}")
+        finally:
+            devices.close()
+            sim.close()
+        return time.perf_counter() - t0
 
 
 def _run(args) -> int:
-    emit("station bench render (SimCamera.grab, default seedling)", measure(args.frames, args.seed),
-         args.json)
+    emit("station bench render (SimCamera.grab, default seedling)",
+         measure(args.frames, args.seed, reference=not args.no_reference, scan_views=args.scan_views), args.json)
     return 0

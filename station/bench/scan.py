@@ -46,6 +46,9 @@ def register(sub) -> None:
     p.add_argument("--population", type=int, default=40, help="population drawn to pick from (default 40)")
     p.add_argument("--settle-width", type=int, default=160,
                    help="settle frames at most this wide (default 160: half the bench cameras)")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="seedlings scanned in parallel processes, each with its own simulated station "
+                        "(default 1; the figures are the same as a serial run's)")
     p.add_argument("--station", type=Path, default=DEFAULT_STATION)
     p.add_argument("--profile", type=Path, default=DEFAULT_PROFILE)
     p.set_defaults(func=_run)
@@ -107,9 +110,33 @@ def _scan_one(st, prof, seed: int, views: int, size, settle_width: int, mode: st
         sim.close()
 
 
+def _worker_init(render_threads: int) -> None:
+    from firmware_sim import render
+
+    render.default_threads = render_threads  # the processes share the cores
+
+
+def _scan_many(jobs: int, calls: list[tuple]) -> list[dict]:
+    """`_scan_one(*c)` for every c, in order: serially, or in `jobs` processes (each scan has
+    its own clock, simulator and seed, so the results are those of a serial run)."""
+    if jobs <= 1 or len(calls) <= 1:
+        return [_scan_one(*c) for c in calls]
+    import multiprocessing
+    import os
+    from concurrent.futures import ProcessPoolExecutor
+
+    jobs = min(jobs, len(calls))
+    threads = max(1, (os.cpu_count() or 1) // jobs)
+    with ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("spawn"), initializer=_worker_init,
+                             initargs=(threads,)) as pool:
+        return list(pool.map(_scan_one, *zip(*calls)))
+
+
 def _run(args) -> int:
     from station.config import load_profile, load_station
 
+    if args.jobs < 1:
+        raise ValueError(f"--jobs must be >= 1, got {args.jobs}")
     st = load_station(args.station)
     prof = load_profile(args.profile)
     views = max(2, min(int(args.views), 60))  # the turntable sim keeps 64 moves of history
@@ -122,8 +149,8 @@ def _run(args) -> int:
     seeds = pick_batch(args.seedlings, max(args.population, args.seedlings), prof.species, thr_mm_s)
     t_wall = time.perf_counter()
     with tempfile.TemporaryDirectory(prefix="bench-scan-") as tmp:
-        adaptive = [_scan_one(st, prof, s, views, (w, h), args.settle_width, "adaptive", None, Path(tmp) / f"a{s}")
-                    for s in seeds]
+        adaptive = _scan_many(args.jobs, [(st, prof, s, views, (w, h), args.settle_width, "adaptive", None,
+                                           Path(tmp) / f"a{s}") for s in seeds])
         # the batch's fixed delay: residual motion at every view no larger than adaptive's
         need = []
         for a in adaptive:
@@ -131,8 +158,8 @@ def _run(args) -> int:
             for v in a["views"]:
                 need.append(max(math.log(max(v["amp_end"], 1e-12) / max(v["amp_cap"], 1e-12)) / sm.sigma, 0.0))
         delay = max(need)
-        fixed = [_scan_one(st, prof, s, views, (w, h), args.settle_width, "fixed", delay, Path(tmp) / f"f{s}")
-                 for s in seeds]
+        fixed = _scan_many(args.jobs, [(st, prof, s, views, (w, h), args.settle_width, "fixed", delay,
+                                        Path(tmp) / f"f{s}") for s in seeds])
     exposure_s = prof.capture.exposure_us * 1e-6
     limit = 0.0
     per = []
@@ -156,7 +183,7 @@ def _run(args) -> int:
         "physical_limit_s": round(limit, 3), "adaptive_over_limit": round(adaptive_s / limit, 3),
         "phases_s": phases,
         "fixed_phases_s": {k: round(sum(f["phases"][k] for f in fixed), 3) for k in ("rotate", "settle", "capture", "write")},
-        "per_seedling": per, "bench_wall_s": round(time.perf_counter() - t_wall, 1),
+        "per_seedling": per, "bench_wall_s": round(time.perf_counter() - t_wall, 1), "jobs": args.jobs,
     }
     emit(f"station bench scan --sim: {len(seeds)} seedlings x {views} views (simulated clock)", figures, args.json)
     return 0
