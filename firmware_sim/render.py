@@ -6,8 +6,10 @@ calibration and reconstruction downstream meet precisely the lens model they est
 
 One frame:
 1. primary rays through pixel centres: per-pixel ray coordinates are cached per
-   intrinsics (they never change); only rays inside the scene's pinhole bounding box are
-   cast, in tiles, to bound time and memory;
+   intrinsics (they never change); the rigid parts and the swaying parts are two
+   groups, each cast only inside its own pinhole bounding box (nearer hit wins), in
+   tiles on a small thread pool; a group unchanged since an earlier frame (the rigid
+   parts while the table stands still) keeps its hits and anti-aliasing samples;
 2. Lambert shading of every hit from the strip lights (each a few point samples,
    inverse-square falloff) plus a small ambient term, albedo from the part's procedural
    texture at the REST-frame hit point (barycentric interpolation with primitive_uvs),
@@ -498,7 +500,8 @@ class Renderer:
     """Renders posed parts through a camera.
 
     Same images as `render_reference.ReferenceRenderer` (bit for bit: every ray meets the
-    same triangles with the same floats), faster: the parts are cast as two groups (rigid
+    same triangles with the same floats, but for a ray hitting two triangles at exactly
+    the same distance, which either BVH may resolve either way), faster: the parts are cast as two groups (rigid
     and swaying), each only inside its own projected box, and a group whose posed
     vertices, camera, lights and settings are unchanged since an earlier frame is not cast
     again (its hits and anti-aliasing samples are kept, per pixel; a still table during a

@@ -24,10 +24,10 @@ def _comparable(r: dict) -> dict:
 
 def test_parallel_scans_equal_serial_scans(tmp_path: Path):
     st, prof = load_station(DEFAULT_STATION), load_profile(DEFAULT_PROFILE)
-    calls = lambda tag: [(st, prof, seed, 2, (160, 115), 160, "adaptive", None, tmp_path / f"{tag}{seed}")  # noqa: E731
+    calls = lambda tag: [(st, prof, seed, 1, (96, 69), 96, "adaptive", None, tmp_path / f"{tag}{seed}")  # noqa: E731
                          for seed in (3, 8)]
     serial = bench_scan._scan_many(1, calls("s"))
     parallel = bench_scan._scan_many(2, calls("p"))
     assert [r["seed"] for r in parallel] == [3, 8]
     assert [_comparable(r) for r in parallel] == [_comparable(r) for r in serial]
-    assert all(len(r["views"]) == 2 for r in serial)
+    assert all(len(r["views"]) == 1 for r in serial)

@@ -56,7 +56,7 @@ def test_antialiasing_keeps_thin_stem_width(radius, x0):
     expected = np.array([_silhouette_width(cam, radius, x0, 0.0, 200.0 - (v - 119.5) * 600.0 / 800.0)
                          for v in rows])
     assert 2.0 < expected.mean() < 7.0
-    assert abs(measured.mean() - expected.mean()) < 0.2
+    assert abs(measured.mean() - expected.mean()) < 0.03  # measured 0.0002 .. 0.023 px
     # coverage is fractional on the edge pixels, i.e. they were supersampled
     assert res.edge_fraction > 0
     frac = res.radiance[60:180, :, 1]
