@@ -16,10 +16,12 @@ Test-only hooks carry a `sim_` prefix: `sim_fail_next` (timeouts), `sim_unplug` 
 from __future__ import annotations
 
 import math
+import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from firmware_sim.render import RenderResult, sensor_image
+from firmware_sim.render import RenderResult, draw_noise, sensor_image
 from firmware_sim.world.scene import PLATTER_RADIUS_MM, StationWorld
 from station.camera_model import CameraModel, Intrinsics, Pose
 from station.clock import Clock
@@ -30,6 +32,19 @@ PIXEL_FORMATS = ("RGB8", "RGB8Packed")
 EXPOSURE_RANGE_US = (20.0, 1_000_000.0)
 GAIN_RANGE_DB = (0.0, 24.0)
 MIN_SIZE = 16
+
+
+_NOISE_POOL: ThreadPoolExecutor | None = None
+_NOISE_LOCK = threading.Lock()
+
+
+def _noise_pool() -> ThreadPoolExecutor:
+    """One thread that draws a frame's read noise while the frame renders (same stream)."""
+    global _NOISE_POOL
+    with _NOISE_LOCK:
+        if _NOISE_POOL is None:
+            _NOISE_POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="sim-noise")
+        return _NOISE_POOL
 
 
 class SimCamera:
@@ -139,10 +154,13 @@ class SimCamera:
                                 f"grab timeout {timeout_s} s")
         t0 = self.clock.now()
         self.sim_last_result = None  # let the previous frame's maps go before rendering
+        noise = None
+        if self.noise_sigma > 0:  # frame k's noise stream, drawn while the frame renders
+            rng = np.random.default_rng([self.seed, self._index])
+            noise = _noise_pool().submit(draw_noise, rng, self.intrinsics.width * self.intrinsics.height * 3)
         radiance, result, instants = self._integrate(t0, exposure_s)
         gain = self.exposure_us / self.ref_exposure_us * 10.0 ** (self.gain_db / 20.0)
-        rng = np.random.default_rng([self.seed, self._index]) if self.noise_sigma > 0 else None
-        image = sensor_image(radiance, gain, self.noise_sigma, rng)
+        image = sensor_image(radiance, gain, self.noise_sigma, None, noise.result() if noise is not None else None)
         angle, sway = self.world.state_at(t0 + exposure_s / 2)
         meta = {"index": self._index, "exposure_us": self.exposure_us, "gain_db": self.gain_db,
                 "width": self.intrinsics.width, "height": self.intrinsics.height,

@@ -325,15 +325,27 @@ def _inv_len(xy: np.ndarray) -> np.ndarray:
     return np.float32(1.0) / np.sqrt(x * x + y * y + np.float32(1.0))
 
 
-def _select_in_box(grid: np.ndarray, W: int, H: int, box, tile: int) -> np.ndarray:
-    """Flat indices (row-major) of the pixels whose centre ray lies inside `box`."""
-    rows = max(1, tile // W)
+def _select_in_box(grid: np.ndarray, W: int, H: int, box, tile: int, extents=None) -> np.ndarray:
+    """Flat indices (row-major) of the pixels whose centre ray lies inside `box`; with the
+    grid's per-row y and per-column x extents, only the rows and columns that can hold
+    such a pixel are looked at."""
+    r0, r1, c0, c1 = 0, H, 0, W
+    if extents is not None and all(np.isfinite(box)):
+        ylo, yhi, xlo, xhi = extents
+        rows = np.flatnonzero((yhi >= box[2]) & (ylo <= box[3]))
+        cols = np.flatnonzero((xhi >= box[0]) & (xlo <= box[1]))
+        if len(rows) == 0 or len(cols) == 0:
+            return np.zeros(0, np.int64)
+        r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    cw = c1 - c0
+    step = max(1, tile // cw)
     out = []
-    for v0 in range(0, H, rows):
-        v1 = min(H, v0 + rows)
-        sel = _in_box(grid[v0 + 1:v1 + 1, 1:W + 1].reshape(-1, 2), box)
+    for v0 in range(r0, r1, step):
+        v1 = min(r1, v0 + step)
+        sel = _in_box(grid[v0 + 1:v1 + 1, c0 + 1:c1 + 1].reshape(-1, 2), box)
         if len(sel):
-            out.append(sel + v0 * W)
+            rr, cc = np.divmod(sel, cw)
+            out.append((rr + v0) * W + cc + c0)
     return np.concatenate(out) if out else np.zeros(0, np.int64)
 
 
@@ -372,20 +384,25 @@ def _chunks(a: np.ndarray, tile: int, threads: int, min_chunk: int = 16384) -> l
 
 
 class _InvCache:
-    """1/|(x, y, 1)| of every pixel-centre ray (the camera-z of the unit ray), per intrinsics."""
+    """Per intrinsics: 1/|(x, y, 1)| of every pixel-centre ray (the camera-z of the unit
+    ray), and the grid's y range per row and x range per column (to skip rows and
+    columns outside a box)."""
 
-    def __init__(self, size: int = 4) -> None:
-        self._cache: OrderedDict[tuple, np.ndarray] = OrderedDict()
+    def __init__(self, size: int = 3) -> None:
+        self._cache: OrderedDict[tuple, tuple] = OrderedDict()
         self._size = size
         self._lock = threading.Lock()
 
-    def grid(self, intr: Intrinsics, grid: np.ndarray) -> np.ndarray:
+    def get(self, intr: Intrinsics, grid: np.ndarray) -> tuple:
         key = (intr.width, intr.height, intr.fx, intr.fy, intr.cx, intr.cy, tuple(intr.dist))
         with self._lock:
             g = self._cache.get(key)
             if g is None:
                 W, H = intr.width, intr.height
-                g = _inv_len(grid[1:H + 1, 1:W + 1].reshape(-1, 2)).reshape(H, W)
+                px = grid[1:H + 1, 1:W + 1]
+                inv = _inv_len(px.reshape(-1, 2)).reshape(H, W)
+                ext = (px[:, :, 1].min(axis=1), px[:, :, 1].max(axis=1), px[:, :, 0].min(axis=0), px[:, :, 0].max(axis=0))
+                g = (inv, ext)
                 self._cache[key] = g
                 while len(self._cache) > self._size:
                     self._cache.popitem(last=False)
@@ -425,11 +442,11 @@ class _Group:
             self.geom.cast(np.zeros(3, np.float32), np.array([[0.0, 0.0, 1.0]], np.float32))
 
     def primary(self, grid: np.ndarray, origin: np.ndarray, R: np.ndarray, W: int, H: int, tile: int,
-                threads: int) -> None:
+                threads: int, extents=None) -> None:
         """Cast the pixel-centre rays inside this group's box; keep the hits (flat pixel, t,
         colour, part)."""
         self.commit()
-        sel = _select_in_box(grid, W, H, self.box, tile)
+        sel = _select_in_box(grid, W, H, self.box, tile, extents)
 
         def run(chunk):
             xy = grid[chunk // W + 1, chunk % W + 1]
@@ -560,6 +577,7 @@ class Renderer:
         active = [lt for lt in lights if on.get(lt.channel, True)]
         total_power = sum(lt.power for lt in lights)
         grid = _RAYS.grid(intr)
+        inv_grid, extents = _INV.get(intr, grid)
         origin = camera.pose.center.astype(np.float32)
         R = camera.pose.R
         margin = 2.0 / min(intr.fx, intr.fy)
@@ -588,7 +606,7 @@ class Renderer:
                                      active, total_power, store)
                 g.wide_box = _box_of(pc[rows], 2.0 * margin)
                 if not hit:
-                    g.primary(grid, origin, R, W, H, st.tile_rays, threads)
+                    g.primary(grid, origin, R, W, H, st.tile_rays, threads, extents)
                 groups.append(g)
                 reused.append(kind if hit else None)
         shade_bg = _Shader.background_of(active, st, total_power)
@@ -611,9 +629,9 @@ class Renderer:
             part_f[p] = g.hit_pid[near]
         rect = None
         if box is not None:
-            p = _select_in_box(grid, W, H, box, st.tile_rays)
+            p = _select_in_box(grid, W, H, box, st.tile_rays, extents)
             if len(p):
-                depth_f[p] = t_ray[p] * _INV.grid(intr, grid).reshape(npx)[p]
+                depth_f[p] = t_ray[p] * inv_grid.reshape(npx)[p]
                 rr, cc = np.divmod(p, W)
                 # the box's pixels and one ring around: outside it nothing differs
                 rect = (max(0, int(rr[0]) - 1), min(H, int(rr[-1]) + 2), max(0, int(cc.min()) - 1),
@@ -794,19 +812,33 @@ def _edge_mask(part: np.ndarray, depth: np.ndarray, radiance: np.ndarray,
     return edge
 
 
+_NOISE_STEP = 1 << 22  # noise is drawn in slices of this many values (part of the byte stream)
+
+
+def draw_noise(rng: np.random.Generator, size: int) -> list[np.ndarray]:
+    """The read-noise draws `sensor_image` makes for a frame of `size` values (unit normal,
+    float32, in its slices): drawn ahead, e.g. on another thread while the frame renders."""
+    return [rng.standard_normal(min(_NOISE_STEP, size - k), dtype=np.float32) for k in range(0, size, _NOISE_STEP)]
+
+
 def sensor_image(radiance: np.ndarray, gain: float = 1.0, noise_sigma_dn: float = 0.0,
-                 rng: np.random.Generator | None = None) -> np.ndarray:
+                 rng: np.random.Generator | None = None, noise: list[np.ndarray] | None = None) -> np.ndarray:
     """Linear radiance -> 8-bit RGB: scale by gain (exposure x analogue gain), add Gaussian
-    read noise of `noise_sigma_dn` digital numbers from `rng` (seeded: same bytes), clip."""
-    dn = radiance * np.float32(255.0 * gain)
-    if noise_sigma_dn > 0:
+    read noise of `noise_sigma_dn` digital numbers from `rng` (seeded: same bytes), clip.
+    `noise` = `draw_noise(rng, radiance.size)` made beforehand gives the same bytes."""
+    scale = np.float32(255.0 * gain)
+    if noise_sigma_dn > 0 and noise is None:
         if rng is None:
             raise RenderError("sensor noise needs a seeded numpy Generator (rng)")
-        flat = dn.reshape(-1)
-        step = 1 << 22  # noise in slices: no second full-frame float array
-        for k in range(0, flat.size, step):
-            part = flat[k:k + step]
-            part += rng.standard_normal(part.size, dtype=np.float32) * np.float32(noise_sigma_dn)
-    np.rint(dn, out=dn)
-    np.clip(dn, 0, 255, out=dn)
-    return dn.astype(np.uint8)
+    flat = radiance.reshape(-1)
+    out = np.empty(flat.size, np.uint8)
+    sigma = np.float32(noise_sigma_dn)
+    for j, k in enumerate(range(0, flat.size, _NOISE_STEP)):  # slices: no full-frame float temporaries
+        dn = flat[k:k + _NOISE_STEP] * scale
+        if noise_sigma_dn > 0:
+            z = noise[j] if noise is not None else rng.standard_normal(dn.size, dtype=np.float32)
+            dn += z * sigma
+        np.rint(dn, out=dn)
+        np.clip(dn, 0, 255, out=dn)
+        out[k:k + _NOISE_STEP] = dn
+    return out.reshape(radiance.shape)
