@@ -44,7 +44,7 @@ def _assert_same(fast, ref):
     assert mad <= MAX_MEAN_ABS_DN and iou >= MIN_MASK_IOU
     # in fact bit for bit: every ray meets the same triangles with the same floats; only
     # a ray hitting two triangles at exactly the same distance (an edge shared by two
-    # faces) may be resolved either way by the two BVHs (1 pixel of 10.5 M seen at 4K)
+    # faces) may be resolved either way by the two BVHs (0-2 pixels per 1280 x 916 capture)
     same = np.all(fast.radiance == ref.radiance, axis=2) & (fast.part == ref.part) & (fast.depth == ref.depth)
     assert same.mean() >= MIN_SAME_PIXELS
     assert np.array_equal(fast.labels, ref.labels)
