@@ -155,19 +155,6 @@ class _FrameGeometry:
         self.tri_rest = self.rest[self.triangles]
         self.part_ids = np.unique(self.tri_part)
 
-    def normalized_box(self, camera: CameraModel, margin: float) -> tuple[float, float, float, float] | None:
-        """(x0, x1, y0, y1) bounding the scene in undistorted normalised image coordinates
-        (a pinhole projection maps each triangle into the hull of its vertices, so no ray
-        outside can hit); the whole plane if something lies behind the camera; None if
-        the scene is empty."""
-        if self.empty:
-            return None
-        pc = camera.pose.to_camera(self.vertices)
-        if pc[:, 2].min() <= 1e-6:
-            return (-np.inf, np.inf, -np.inf, np.inf)
-        x, y = pc[:, 0] / pc[:, 2], pc[:, 1] / pc[:, 2]
-        return (x.min() - margin, x.max() + margin, y.min() - margin, y.max() + margin)
-
     def cast(self, origin: np.ndarray, dirs: np.ndarray) -> dict[str, np.ndarray]:
         n = len(dirs)
         if self.empty or n == 0:
@@ -401,7 +388,8 @@ class _InvCache:
                 W, H = intr.width, intr.height
                 px = grid[1:H + 1, 1:W + 1]
                 inv = _inv_len(px.reshape(-1, 2)).reshape(H, W)
-                ext = (px[:, :, 1].min(axis=1), px[:, :, 1].max(axis=1), px[:, :, 0].min(axis=0), px[:, :, 0].max(axis=0))
+                ext = (px[:, :, 1].min(axis=1), px[:, :, 1].max(axis=1),
+                       px[:, :, 0].min(axis=0), px[:, :, 0].max(axis=0))
                 g = (inv, ext)
                 self._cache[key] = g
                 while len(self._cache) > self._size:
