@@ -16,6 +16,7 @@ Test-only hooks carry a `sim_` prefix: `sim_fail_next` (timeouts), `sim_unplug` 
 from __future__ import annotations
 
 import math
+import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
@@ -36,6 +37,14 @@ MIN_SIZE = 16
 
 _NOISE_POOL: ThreadPoolExecutor | None = None
 _NOISE_LOCK = threading.Lock()
+
+
+def _forget_noise_pool() -> None:
+    global _NOISE_POOL, _NOISE_LOCK
+    _NOISE_POOL, _NOISE_LOCK = None, threading.Lock()  # a forked child has no pool thread
+
+
+os.register_at_fork(after_in_child=_forget_noise_pool)
 
 
 def _noise_pool() -> ThreadPoolExecutor:
