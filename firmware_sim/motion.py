@@ -1,9 +1,12 @@
-"""Kinematics of the simulated turntable: trapezoidal moves on a clock.
+"""Kinematics of the simulated turntable: trapezoidal (and shaped) moves on a clock.
 
 The simulated turntable (Modbus slave) plans each move here, and the synthetic world
 reads the same plan to know the platter's angle and angular acceleration at any instant
 (the seedling's sway is driven by that acceleration). State is a pure function of
-time: nothing ticks in a thread, so a `VirtualClock` works unchanged.
+time: nothing ticks in a thread, so a `VirtualClock` works unchanged. A shaped move
+(MOVE_SHAPED) is the trapezoid convolved with the shaper's impulses: a sum of scaled,
+delayed trapezoids, so its acceleration stays piecewise constant (overlapping segments,
+which the sway model superposes).
 """
 
 from __future__ import annotations
@@ -104,13 +107,18 @@ class MotionPlan:
         self._base_deg = start_deg
         self._history_limit = 64
 
-    def plan(self, t0: float, delta_deg: float, v_max: float, a_max: float) -> Move:
+    def plan(self, t0: float, delta_deg: float, v_max: float, a_max: float,
+             impulses: tuple[tuple[float, float], ...] = ()) -> Move:
+        """Plan a move at t0; with `impulses` ((delay s, amplitude) summing to 1) it is shaped."""
         with self._lock:
             start = self._angle_at_locked(t0)
             if self._moves and t0 < self._moves[-1].t_end:
                 # a new target while moving: stop where we are, go from there
                 self._truncate_locked(t0)
-            move = Move(t0, start, delta_deg, v_max, a_max)
+            if len(impulses) > 1:
+                move: Move = ShapedMove(t0, start, delta_deg, v_max, a_max, tuple(impulses))
+            else:
+                move = Move(t0, start, delta_deg, v_max, a_max)
             self._moves.append(move)
             if len(self._moves) > self._history_limit:
                 dropped = self._moves.pop(0)
@@ -165,6 +173,33 @@ class MotionPlan:
         with self._lock:
             segs = [s for m in self._moves for s in m.accel_segments()]
         return [s for s in segs if s[1] > since and s[1] > s[0]]
+
+
+@dataclass(frozen=True)
+class ShapedMove(Move):
+    """The trapezoid of (delta, v_max, a_max) convolved with `impulses`: the sum over
+    impulses (t_i, A_i) of the trapezoid scaled by A_i and started t_i later."""
+
+    impulses: tuple[tuple[float, float], ...] = ()
+
+    def _parts(self) -> list[Move]:
+        return [Move(self.t0 + t, 0.0, self.delta_deg * a, self.v_max * a, self.a_max * a)
+                for t, a in self.impulses]
+
+    @property
+    def duration(self) -> float:
+        return max(t for t, _ in self.impulses) + Move.duration.fget(self)
+
+    def offset_at(self, t: float) -> float:
+        if t >= self.t_end:
+            return self.delta_deg
+        return sum(p.offset_at(t) for p in self._parts())
+
+    def velocity_at(self, t: float) -> float:
+        return sum(p.velocity_at(t) for p in self._parts())
+
+    def accel_segments(self) -> list[tuple[float, float, float]]:
+        return sorted(s for p in self._parts() for s in p.accel_segments())
 
 
 class _Prefix(Move):

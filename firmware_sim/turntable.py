@@ -75,6 +75,8 @@ class SimTurntable:
         self._index_deg = 0.0
         self._stall_at: float | None = None
         self._target = 0  # counts
+        self._shaper_words = [0] * R.SHAPER_BLOCK_COUNT  # SHAPER_COUNT + table, as written
+        self._shaper: tuple[tuple[float, float], ...] = ()
         self._last_seq = 0
         self._link: PtyLink | SocketLink | None = None
         self._server_thread: _ServerThread | None = None
@@ -171,10 +173,10 @@ class SimTurntable:
             return R.Exc.BUSY
         if self._fault != R.FaultCode.NONE or not self._homed:
             return R.Exc.REFUSED
-        target = arg if code == R.Command.MOVE_ABS else self._target + arg
+        target = self._target + arg if code == R.Command.MOVE_REL else arg
         if not R.INT32_MIN <= target <= R.INT32_MAX:
             return R.Exc.ILLEGAL_VALUE
-        self._start_move(t, target, accel)
+        self._start_move(t, target, accel, self._shaper if code == R.Command.MOVE_SHAPED else ())
         return None
 
     def _start_homing(self, t: float, accel: float) -> R.Exc | None:
@@ -194,7 +196,8 @@ class SimTurntable:
             self._homing_end = move.t_end
         return None
 
-    def _start_move(self, t: float, target: int, accel: float) -> None:
+    def _start_move(self, t: float, target: int, accel: float,
+                    impulses: tuple[tuple[float, float], ...] = ()) -> None:
         self._target = target
         here = self.motion.angle_at(t)
         delta = R.counts_to_deg(target) + self._home_ref - here
@@ -206,7 +209,7 @@ class SimTurntable:
             delta = sign * max(0.0, abs(delta) - lost)  # fewer steps reach the platter
             if delta == 0.0:
                 return
-        move = self.motion.plan(t, delta, self._speed / R.COUNTS_PER_DEG, accel)
+        move = self.motion.plan(t, delta, self._speed / R.COUNTS_PER_DEG, accel, impulses)
         stall = self.faults.take(Fault.STALL)
         if stall and stall < abs(delta):
             t_stall = _time_to_travel(move, stall)
@@ -230,6 +233,18 @@ class SimTurntable:
         self._speed = new[R.Holding.SPEED]
         self._accel = new[R.Holding.ACCEL]
         self._homing_speed = new[R.Holding.HOMING_SPEED]
+        return None
+
+    def _write_shaper(self, address: int, values: list[int]) -> R.Exc | None:
+        """A write into SHAPER_COUNT..table: checked as a whole (all or nothing)."""
+        words = list(self._shaper_words)
+        for i, v in enumerate(values):
+            words[address + i - R.Holding.SHAPER_COUNT] = v
+        try:
+            self._shaper = R.decode_shaper_block(words)
+        except R.ShaperTableError:
+            return R.Exc.ILLEGAL_VALUE
+        self._shaper_words = words
         return None
 
     def _write_command(self, fc: int, address: int, values: list[int],
@@ -267,6 +282,11 @@ class SimTurntable:
                 present = self._read_inputs(t)
             elif fc in (1, 3) or (fc in (5, 6, 15, 16) and values is None):
                 pass  # reads (and pymodbus's read-back after a single write)
+            elif fc in (6, 16) and address >= R.Holding.SHAPER_COUNT:
+                if address + len(values) > R.Holding.SHAPER_COUNT + R.SHAPER_BLOCK_COUNT:
+                    exc = R.Exc.ILLEGAL_ADDRESS
+                else:
+                    exc = self._write_shaper(address, list(values))
             elif fc in (6, 16):
                 params = [v for i, v in enumerate(values)
                           if address + i <= R.Holding.HOMING_SPEED]
@@ -290,7 +310,10 @@ class SimTurntable:
         present, exc = self.handle(fc, address, count, values)
         if present is not None:
             registers[0:len(present)] = present  # input block starts at wire address 0
-        if fc == 3:
+        if fc == 3 and address >= R.Holding.SHAPER_COUNT:
+            off, at = address - R.Holding.SHAPER_COUNT, address - start_address
+            registers[at:at + count] = self._shaper_words[off:off + count]
+        elif fc == 3:
             registers[R.Holding.SPEED:R.Holding.HOMING_SPEED + 1] = [
                 self._speed, self._accel, self._homing_speed]
         # pymodbus recognises only its own enum as "answer with an exception"

@@ -25,7 +25,8 @@ from dataclasses import dataclass
 
 COUNTS_PER_DEG = 100  # encoder/target resolution: 0.01 degree
 DEVICE_ID_MAGIC = 0x5454  # "TT": what the DEVICE_ID register of a turntable reads
-FIRMWARE_VERSION = 0x0100  # major.minor in the high/low byte; major = register map
+FIRMWARE_VERSION = 0x0101  # major.minor in the high/low byte; major = register map
+SHAPED_MOVES_MINOR = 1  # firmware minor version from which MOVE_SHAPED and the shaper table exist
 MAP_MAJOR = FIRMWARE_VERSION >> 8
 LIGHT_CHANNELS = 4  # coils 0..3
 DEFAULT_UNIT = 1
@@ -60,10 +61,16 @@ class Holding(enum.IntEnum):
     CMD_SEQ = 0x0011  # sequence number: a re-sent command (same SEQ) is not re-executed
     CMD_ARG_HI = 0x0012  # int32 argument (centidegrees), high word
     CMD_ARG_LO = 0x0013
+    SHAPER_COUNT = 0x0020  # uint16, impulses of the move shaper, 0..MAX_SHAPER_IMPULSES (map 1.1)
+    SHAPER_TABLE = 0x0021  # per impulse: delay (uint16, 0.1 ms), amplitude (uint16, 1/10000)
 
 
 PARAM_COUNT = Holding.HOMING_SPEED - Holding.SPEED + 1
 CMD_BLOCK_COUNT = Holding.CMD_ARG_LO - Holding.CMD_CODE + 1
+MAX_SHAPER_IMPULSES = 4
+SHAPER_BLOCK_COUNT = 1 + 2 * MAX_SHAPER_IMPULSES  # SHAPER_COUNT + the table
+SHAPER_DELAY_S = 1e-4  # one count of an impulse delay
+SHAPER_AMP_ONE = 10000  # amplitude counts of 1.0: a table's amplitudes sum to this
 
 
 class Coil(enum.IntEnum):
@@ -89,6 +96,7 @@ class Command(enum.IntEnum):
     STOP = 4  # decelerate at ACCEL to rest (also ends a homing run, unhomed)
     ESTOP = 5  # cut motion at once, latch ESTOP, clear HOMED
     CLEAR_FAULT = 6  # clear a latched fault (HOMED stays as it is)
+    MOVE_SHAPED = 7  # target := ARG, the trapezoid convolved with the shaper table (map 1.1)
 
 
 # commands that are harmless to execute twice: always executed, even with a stale SEQ,
@@ -204,6 +212,52 @@ def command_block(code: Command, seq: int, arg_counts: int = 0) -> list[int]:
     return [int(code), seq & 0xFFFF, *split_int32(arg_counts)]
 
 
+class ShaperTableError(ValueError):
+    """A shaper table the controller must refuse (exception 03)."""
+
+
+def shaper_block(impulses) -> list[int]:
+    """SHAPER_COUNT + table for one function-16 write; `impulses` are (delay s, amplitude)
+    with amplitudes summing to 1 (None or empty: unshaped). Rounding goes to the first
+    amplitude so that the counts sum to exactly SHAPER_AMP_ONE."""
+    imp = list(impulses or ())
+    if len(imp) > MAX_SHAPER_IMPULSES:
+        raise ShaperTableError(f"{len(imp)} shaper impulses, the table holds {MAX_SHAPER_IMPULSES}")
+    delays = [round(t / SHAPER_DELAY_S) for t, _ in imp]
+    amps = [round(a * SHAPER_AMP_ONE) for _, a in imp]
+    if amps:
+        amps[0] += SHAPER_AMP_ONE - sum(amps)
+    words = [len(imp)]
+    for d, a in zip(delays, amps):
+        words += [d, a]
+    words += [0] * (SHAPER_BLOCK_COUNT - len(words))
+    decode_shaper_block(words)  # the same checks the controller makes
+    return words
+
+
+def decode_shaper_block(words: list[int]) -> tuple[tuple[float, float], ...]:
+    """The impulses a SHAPER_COUNT..table write describes; ShaperTableError if the
+    controller must refuse it (count > 4, first delay not 0, delays decreasing or over
+    6.5535 s, an amplitude 0, amplitudes not summing to SHAPER_AMP_ONE)."""
+    if len(words) != SHAPER_BLOCK_COUNT:
+        raise ShaperTableError(f"the shaper block is {SHAPER_BLOCK_COUNT} registers, got {len(words)}")
+    n = words[0]
+    if n > MAX_SHAPER_IMPULSES:
+        raise ShaperTableError(f"SHAPER_COUNT {n} > {MAX_SHAPER_IMPULSES}")
+    pairs = [(words[1 + 2 * i], words[2 + 2 * i]) for i in range(n)]
+    if not pairs:
+        return ()
+    if pairs[0][0] != 0:
+        raise ShaperTableError(f"the first impulse's delay must be 0, got {pairs[0][0]}")
+    if any(b[0] < a[0] for a, b in zip(pairs, pairs[1:])):
+        raise ShaperTableError("impulse delays must not decrease")
+    if any(not 1 <= a <= SHAPER_AMP_ONE for _, a in pairs) or any(not 0 <= d <= 0xFFFF for d, _ in pairs):
+        raise ShaperTableError("impulse amplitudes must be 1..10000, delays 0..65535")
+    if sum(a for _, a in pairs) != SHAPER_AMP_ONE:
+        raise ShaperTableError(f"impulse amplitudes sum to {sum(a for _, a in pairs)}, not {SHAPER_AMP_ONE}")
+    return tuple((d * SHAPER_DELAY_S, a / SHAPER_AMP_ONE) for d, a in pairs)
+
+
 def fault_name(code: int) -> str:
     try:
         return FaultCode(code).name
@@ -256,6 +310,7 @@ def build_sim_device(unit: int, action):
 
     coils = [SimData(Coil.LIGHT_0, count=LIGHT_CHANNELS, values=False, datatype=DataType.BITS)]
     discrete = [SimData(0, count=16, values=False, datatype=DataType.BITS)]  # unused
-    holding = [regs(Holding.SPEED, PARAM_COUNT), regs(Holding.CMD_CODE, CMD_BLOCK_COUNT)]
+    holding = [regs(Holding.SPEED, PARAM_COUNT), regs(Holding.CMD_CODE, CMD_BLOCK_COUNT),
+               regs(Holding.SHAPER_COUNT, SHAPER_BLOCK_COUNT)]
     inputs = [regs(Input.STATUS, INPUT_COUNT)]
     return SimDevice(unit, simdata=(coils, discrete, holding, inputs), action=action)

@@ -96,6 +96,7 @@ class ModbusTurntable:
         self._identified = False
         self._seq = 0
         self._target: float | None = None  # the driver's chain of targets, deg
+        self.shaper: tuple[tuple[float, float], ...] = ()  # impulses of every move (set_shaper)
 
     # --- transport ------------------------------------------------------------------
 
@@ -314,7 +315,8 @@ class ModbusTurntable:
         if base is None:  # after a stop or fault: go on from where the encoder is
             base = R.counts_to_deg(self._poll("read the position").position_counts)
         target = R.counts_to_deg(R.deg_to_counts(base + delta_deg))
-        self._command(R.Command.MOVE_ABS, R.deg_to_counts(target),
+        code = R.Command.MOVE_SHAPED if len(self.shaper) > 1 else R.Command.MOVE_ABS
+        self._command(code, R.deg_to_counts(target),
                       what=f"move by {delta_deg:g} deg to {target:.2f} deg")
         with self._state:
             self._target = target
@@ -384,6 +386,28 @@ class ModbusTurntable:
         if self._is_exception(rsp):
             raise TurntableFault(f"{self._where()}: speed {speed_dps:g} deg/s, acceleration "
                                  f"{accel_dps2:g} deg/s^2 refused: {_exc_text(rsp.exception_code)}")
+
+    def set_shaper(self, impulses=None) -> None:
+        """Shape every following move with `impulses` ((delay s, amplitude), amplitudes
+        summing to 1; None or one impulse: unshaped). Writes the controller's shaper table;
+        moves then go out as MOVE_SHAPED (corrections stay plain MOVE_ABS: they are tiny).
+        Needs register map 1.1; older firmware is refused with a message saying so."""
+        imp = tuple((float(t), float(a)) for t, a in (impulses or ()))
+        self._ensure_identified()
+        fw = self.firmware_version or 0
+        if imp and (fw & 0xFF) < R.SHAPED_MOVES_MINOR:
+            raise TurntableFault(f"{self._where()}: firmware {fw >> 8}.{fw & 0xFF} has no shaped moves "
+                                 f"(MOVE_SHAPED needs map {R.MAP_MAJOR}.{R.SHAPED_MOVES_MINOR}): set "
+                                 "scan.shaper: none in the profile, or update the firmware")
+        if not imp and not self.shaper:
+            return
+        words = R.shaper_block(imp if len(imp) > 1 else ())
+        reg = R.register_name("holding", R.Holding.SHAPER_COUNT)
+        rsp = self._transact("set the move shaper", reg, 16, lambda c: c.write_registers(
+            R.Holding.SHAPER_COUNT, words, **R.unit_kwargs(self.unit_id)))
+        if self._is_exception(rsp):
+            raise TurntableFault(f"{self._where()}: shaper table {imp} refused: {_exc_text(rsp.exception_code)}")
+        self.shaper = imp if len(imp) > 1 else ()
 
     # --- Lights protocol ------------------------------------------------------------
 
