@@ -9,18 +9,26 @@ camera's line of sight is still seen by the other. Each view's metadata records 
 encoder angle, settle time and residual motion, warnings, exposure. `timings` keeps
 clock seconds per phase (settle, capture) and real seconds for writing, for
 `station bench scan`.
+
+Predictive mode (settle.mode: predictive) fits the swing (station.settle.wait_predictive);
+its settle frames run at `settle.sample_interval_s` with the short `settle.exposure_us`
+(gain making up for it). The first fit of a scan, made without a prior, identifies the
+seedling's sway mode (`sway`); later views fit only amplitude and phase, and
+`new_shaper()` turns the identified mode into the impulses of the profile's shaper.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import time
 from typing import Callable
 
 from station.clock import Clock
 from station.config import Profile, StationConfig
 from station.hardware.protocols import Camera, CameraSettings, ConfigureReport
-from station.settle import MotionMeter, SettleResult, wait_fixed, wait_settled
+from station.settle import MotionMeter, SettleResult, SwayEstimate, wait_fixed, wait_predictive, wait_settled
+from station.shaping import Impulses, shaper
 
 log = logging.getLogger("station.capture")
 
@@ -48,6 +56,30 @@ class Capturer:
         self.reports: dict[str, ConfigureReport] = {}
         self.timings = {"settle": 0.0, "capture": 0.0, "write": 0.0}
         self._low = False
+        self.reset_sway()
+
+    def reset_sway(self) -> None:
+        """A new seedling (a scan's start): identify its sway again."""
+        self.sway: SwayEstimate | None = None  # the identified mode (predictive)
+        self.identification: SettleResult | None = None  # the settle that identified it
+        self.watch: int | None = None  # the settle camera that saw the largest swing last
+        self._shaper_given = False
+
+    def new_shaper(self) -> Impulses | None:
+        """The impulses of the profile's shaper, once, right after the identification;
+        None before, after, without a shaper, or when the identified step's swing is
+        already below `shaper_min_motion` x threshold (shaping would only cost time)."""
+        name = self.profile.scan.shaper
+        if name == "none" or self.sway is None or self._shaper_given:
+            return None
+        self._shaper_given = True
+        st = self.profile.settle
+        fit = self.identification.fit if self.identification is not None else None
+        if fit is not None and fit.envelope_px(fit.t_ref, st.frame_interval_s) < self.profile.scan.shaper_min_motion * st.threshold_px:
+            log.info("shaping: the identified swing (%.3f px) is below %.2g x threshold: moves stay unshaped",
+                     fit.envelope_px(fit.t_ref, st.frame_interval_s), self.profile.scan.shaper_min_motion)
+            return None
+        return shaper(name, self.sway.freq_hz, self.sway.damping_ratio)
 
     def _full_settings(self, name: str) -> CameraSettings:
         cc = self.station.camera(name)
@@ -68,15 +100,20 @@ class Capturer:
     def _set_low(self, low: bool) -> None:
         if low == self._low:
             return
+        predictive = self.settle_mode == "predictive"
         for name in self.settle_cameras:
             cc = self.station.camera(name)
-            if cc.width <= self.settle_width:
+            if cc.width <= self.settle_width and not predictive:
                 continue
             s = self._full_settings(name)
-            if low:
+            if low and cc.width > self.settle_width:
                 scale = self.settle_width / cc.width
                 s.width = max(16, int(round(cc.width * scale)))
                 s.height = max(16, int(round(cc.height * scale)))
+            if low and predictive and s.exposure_us and self.profile.settle.exposure_us < s.exposure_us:
+                # short settle exposures (fast frames); the gain keeps the plant as bright
+                s.gain_db = (s.gain_db or 0.0) + 20 * math.log10(s.exposure_us / self.profile.settle.exposure_us)
+                s.exposure_us = self.profile.settle.exposure_us
             self.cameras[name].configure(s)
         self._low = low
 
@@ -91,6 +128,18 @@ class Capturer:
             if self.settle_mode == "fixed":
                 res = wait_fixed(self.clock, self.fixed_delay_s, cams[0], st.threshold_px, widths[0],
                                  st.frame_interval_s, self.grab_timeout_s, self.meter)
+            elif self.settle_mode == "predictive":
+                # every camera takes turns (one is blind to a swing along its line of sight,
+                # and the plant turns between views)
+                res = wait_predictive(cams, self.clock, st.threshold_px, st.frame_interval_s, st.max_wait_s, widths,
+                                      self.sway, None, self.grab_timeout_s, should_abort)
+                if res.fit is not None and res.warning != "aborted":
+                    self.watch = res.watch
+                    if self.sway is None:  # the first fit of this seedling: its sway mode
+                        self.sway = res.fit.estimate()
+                        self.identification = res
+                        log.info("sway identified: %.3f Hz, damping %.3f (amplitude %.3f px, %d frames)",
+                                 self.sway.freq_hz, self.sway.damping_ratio, res.fit.amplitude_px, res.frames)
             else:
                 res = wait_settled(cams, self.clock, st.threshold_px, st.consecutive_frames, st.frame_interval_s,
                                    st.max_wait_s, widths, self.grab_timeout_s, should_abort, self.meter)

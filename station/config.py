@@ -139,16 +139,28 @@ class ScanConfig:
     views: int = field(default=72, metadata={"min": 1, "max": 3600})
     speed_dps: float = field(default=45.0, metadata=_pos(0.1))
     accel_dps2: float = field(default=180.0, metadata=_pos(0.1))
+    # input shaping of every move once the seedling's sway is identified (station/shaping.py)
+    shaper: Literal["none", "zv", "zvd", "ei"] = "none"
+    shaper_min_motion: float = field(default=0.5, metadata={"min": 0.0})  # x threshold: below, no shaping
 
 
 @dataclass(frozen=True)
 class SettleConfig:
-    mode: Literal["adaptive", "fixed"] = "adaptive"
+    mode: Literal["adaptive", "fixed", "predictive"] = "adaptive"
     threshold_px: float = field(default=0.3, metadata=_pos(0.0))
     consecutive_frames: int = field(default=3, metadata=_pos(1))
     frame_interval_s: float = field(default=0.05, metadata=_pos(0.001))
     max_wait_s: float = field(default=8.0, metadata=_pos(0.0))
     fixed_delay_s: float = field(default=3.0, metadata=_pos(0.0))
+    # predictive: the cameras' frame period and exposure while settling (fast enough for
+    # the stiffest seedling; the gain makes up for the shorter exposure)
+    sample_interval_s: float = field(default=0.01, metadata=_pos(0.001))
+    exposure_us: float = field(default=5000.0, metadata=_pos(1.0))
+
+    def camera_frame_interval_s(self) -> float:
+        """The frame period the cameras must deliver while settling (simulated cameras are
+        built with it)."""
+        return self.sample_interval_s if self.mode == "predictive" else self.frame_interval_s
 
 
 @dataclass(frozen=True)
@@ -175,6 +187,11 @@ class Profile:
     traits: TraitsConfig = field(default_factory=TraitsConfig)
     calibration_max_age_days: float = field(default=90.0, metadata=_pos(0.0))
     description: str | None = None
+
+    def __post_init__(self) -> None:
+        if self.scan.shaper != "none" and self.settle.mode != "predictive":
+            raise ValueError(f"scan.shaper: {self.scan.shaper} needs settle.mode: predictive (its fit of the "
+                             f"first step identifies the sway to shape for), got settle.mode: {self.settle.mode}")
 
 
 def load_station(path: str | Path) -> StationConfig:

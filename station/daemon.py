@@ -436,6 +436,7 @@ class Daemon:
             set_motion = getattr(self.devices.turntable, "set_motion", None)
             if set_motion is not None:
                 set_motion(self.profile.scan.speed_dps, self.profile.scan.accel_dps2)
+            self._shape_moves(folder, None)
             self._lights(True)
             have = folder.captured(verify_hash=False) if start_view > 0 else set()
             for view in range(start_view, views):
@@ -450,6 +451,7 @@ class Daemon:
                 self.machine.fire("settle", f"view {view + 1}/{views} arrived at {encoder:.2f} deg")
                 self.ui.show_scanning(plant, view + 1, views, "settling")
                 res = self.capturer.settle(should_abort=self._abort_requested)
+                self._shape_moves(folder, view, res)
                 if res.warning == "aborted":
                     self._check_operator(moving=False)
                 if res.warning:
@@ -478,6 +480,26 @@ class Daemon:
         except HardwareError as e:
             self._fault(str(e))
             return self._ended(ScanOutcome(folder, "interrupted", str(e), views_done=self.current_view))
+
+    def _shape_moves(self, folder: ScanFolder, view: int | None, res=None) -> None:
+        """Input shaping (profile scan.shaper): at a scan's start (view None) forget the last
+        seedling and go back to plain moves; once this one's sway is identified (the
+        predictive settle of its first step), shape every later move for it."""
+        set_shaper = getattr(self.devices.turntable, "set_shaper", None)
+        if view is None:
+            self.capturer.reset_sway()
+            if set_shaper is not None and self.profile.scan.shaper != "none":
+                set_shaper(None)
+            return
+        sway = self.capturer.sway
+        if res is None or sway is None or self.capturer.identification is not res:
+            return
+        impulses = self.capturer.new_shaper() if set_shaper is not None else None
+        if impulses is not None:
+            set_shaper(impulses)
+        folder.append_event({"event": "sway_identified", "view": view, "sway_freq_hz": round(sway.freq_hz, 4),
+                             "sway_damping": round(sway.damping_ratio, 4), "shaper": self.profile.scan.shaper,
+                             "impulses": [[round(t, 5), round(a, 5)] for t, a in impulses] if impulses else None})
 
     def _calibration_warnings(self, folder: ScanFolder) -> list[str]:
         cal = folder.status().get("calibration") or {}

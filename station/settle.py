@@ -36,19 +36,25 @@ BACKGROUND_MAX_RGB = (40, 45, 50)  # the seed paper's dark-box background colour
 
 @dataclass
 class SettleResult:
-    mode: str  # "adaptive" or "fixed"
+    mode: str  # "adaptive", "fixed" or "predictive"
     settled: bool  # motion went below the threshold (fixed: residual at the end below it)
     settle_time_s: float  # clock time from the start of the wait to the capture decision
     residual_motion_px: float  # max frame-to-frame motion over the last N frames (full-res px)
     frames: int  # frames grabbed for the decision
     warning: str | None = None
     motions_px: list[float] = field(default_factory=list)
+    fit: "SwayFit | None" = None  # predictive: the damped oscillation fitted to this view's frames
+    watch: int | None = None  # predictive: the camera (index) that saw the largest swing
 
     def meta(self) -> dict:
         """The fields a view's metadata records."""
-        return {"settle_mode": self.mode, "settle_time_s": round(self.settle_time_s, 4),
-                "residual_motion_px": round(self.residual_motion_px, 4), "settle_frames": self.frames,
-                "settle_warning": self.warning}
+        out = {"settle_mode": self.mode, "settle_time_s": round(self.settle_time_s, 4),
+               "residual_motion_px": round(self.residual_motion_px, 4), "settle_frames": self.frames,
+               "settle_warning": self.warning}
+        if self.fit is not None:
+            out.update({"sway_freq_hz": round(self.fit.freq_hz, 4), "sway_damping": round(self.fit.damping_ratio, 4),
+                        "sway_amplitude_px": round(self.fit.amplitude_px, 4)})
+        return out
 
 
 def foreground_mask(image: np.ndarray, background_max=BACKGROUND_MAX_RGB, margin_dn: int = 10) -> np.ndarray:
@@ -213,3 +219,330 @@ def wait_fixed(clock: Clock, delay_s: float, camera: Camera | None = None, thres
         warning = f"fixed delay {delay_s:g} s: residual motion {residual:.2f} px >= threshold {threshold_px:g} px"
         log.warning("settle: %s", warning)
     return SettleResult("fixed", warning is None, clock.now() - t0, residual, 2, warning, [residual])
+
+
+# --- predictive settle: fit the swing, capture when its envelope is below the threshold ---
+
+@dataclass(frozen=True)
+class SwayEstimate:
+    """A seedling's sway mode as identified from settle frames (carried from view to view)."""
+
+    freq_hz: float  # natural frequency
+    damping_ratio: float
+    amplitude_px: float = math.nan  # displacement envelope at the end of the identifying move
+    rms_px: float = math.nan  # fit residual
+    frames: int = 0
+
+    @property
+    def sigma(self) -> float:
+        return self.damping_ratio * 2 * math.pi * self.freq_hz
+
+    @property
+    def omega_d(self) -> float:
+        return 2 * math.pi * self.freq_hz * math.sqrt(1 - self.damping_ratio**2)
+
+
+class CrownTracker:
+    """Signed displacement (px) of the crown and stem tip against the first frame fed.
+
+    The part of a seedling that swings is its top: the pot and the stem's base do not
+    move, and a window that includes them dilutes the motion. So one Lucas-Kanade
+    translation is solved over the top `top_fraction` of the plant's foreground box
+    (rows, and the columns the plant fills there), against the reference frame; every
+    later frame's displacement is signed and absolute, which a damped-oscillation fit
+    needs (frame-to-frame magnitudes lose the phase)."""
+
+    def __init__(self, top_fraction: float = 1 / 6) -> None:
+        self.top_fraction = top_fraction
+        self._ref: np.ndarray | None = None
+        self._p: np.ndarray | None = None
+        self._win = (3, 3)
+        self._last = np.zeros(2, np.float32)
+
+    def reset(self) -> None:
+        self._ref = None
+
+    def feed(self, image: np.ndarray) -> np.ndarray | None:
+        """(dx, dy) of the crown since the reference frame, px of this frame; None for the
+        first frame (it becomes the reference) or when no plant is in view."""
+        gray = cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+        if self._ref is None or self._ref.shape != gray.shape:
+            mask = foreground_mask(image)
+            ys, xs = np.nonzero(mask)
+            if len(ys) < 8:
+                return None
+            y0, y1 = ys.min(), ys.min() + max(int((ys.max() - ys.min() + 1) * self.top_fraction), 2)
+            sel = (ys >= y0) & (ys <= y1)
+            x0, x1 = xs[sel].min(), xs[sel].max()
+            h, w = gray.shape
+            self._p = np.array([[[(x0 + x1) / 2.0, (y0 + y1) / 2.0]]], np.float32)
+            self._win = (min(int(x1 - x0 + 9), w - 1) | 1, min(int(y1 - y0 + 9), h - 1) | 1)
+            self._ref = gray
+            self._last = np.zeros(2, np.float32)
+            return None
+        crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 50, 1e-4)
+        guess = self._p + self._last[None, None, :]
+        nxt, st, _ = cv2.calcOpticalFlowPyrLK(self._ref, gray, self._p, guess.copy(), winSize=self._win,
+                                              maxLevel=2, criteria=crit, flags=cv2.OPTFLOW_USE_INITIAL_FLOW)
+        if st is None or st[0, 0] != 1:
+            return np.array([math.inf, math.inf])
+        self._last = (nxt - self._p)[0, 0]
+        return self._last.astype(float)
+
+
+@dataclass
+class SwayFit:
+    """d(t) = c + e^{-σt} (a cos ω_d t + b sin ω_d t), per camera and image axis (one mode:
+    frequency and damping shared, offset, amplitude and phase per camera)."""
+
+    freq_hz: float
+    damping_ratio: float
+    coefs: list  # per camera: (3, 2) array of c, a, b per axis (px, full resolution)
+    rms_px: float
+    t_ref: float  # time origin of the model
+    samples: int = 0
+
+    @property
+    def sigma(self) -> float:
+        return self.damping_ratio * 2 * math.pi * self.freq_hz
+
+    def amplitudes_px(self) -> list[float]:
+        """Displacement envelope at t_ref, per camera (px)."""
+        return [float(np.sqrt((c[1:] ** 2).sum())) for c in self.coefs]
+
+    @property
+    def amplitude_px(self) -> float:
+        return max(self.amplitudes_px(), default=0.0)
+
+    def envelope_px(self, t: float, interval_s: float) -> float:
+        """Motion over `interval_s` at time t, the envelope of the worst camera: velocity
+        envelope x interval, the quantity the settle threshold is set on."""
+        w = 2 * math.pi * self.freq_hz
+        return self.amplitude_px * math.exp(-self.sigma * max(t - self.t_ref, 0.0)) * w * interval_s
+
+    def predict(self, cam: int, t) -> np.ndarray:
+        tt = np.atleast_1d(np.asarray(t, float)) - self.t_ref
+        return _basis(tt, self.freq_hz, self.damping_ratio) @ self.coefs[cam]
+
+    def time_below(self, threshold_px: float, interval_s: float) -> float:
+        """When the envelope falls below `threshold_px` (t_ref if it already is)."""
+        e0 = self.envelope_px(self.t_ref, interval_s)
+        if e0 <= threshold_px:
+            return self.t_ref
+        if self.sigma <= 0:
+            return math.inf
+        return self.t_ref + math.log(e0 / threshold_px) / self.sigma
+
+    def estimate(self) -> SwayEstimate:
+        return SwayEstimate(self.freq_hz, self.damping_ratio, self.amplitude_px, self.rms_px, self.samples)
+
+
+def _basis(tt: np.ndarray, freq_hz: float, zeta: float) -> np.ndarray:
+    w = 2 * math.pi * freq_hz
+    wd = w * math.sqrt(max(1 - zeta**2, 1e-9))
+    e = np.exp(-zeta * w * tt)
+    return np.stack([np.ones_like(tt), e * np.cos(wd * tt), e * np.sin(wd * tt)], axis=1)
+
+
+def _linear_fit(groups, freq_hz: float, zeta: float) -> tuple[list, float, np.ndarray]:
+    """Offset, amplitude and phase per group for a given mode: (coefs, rss, residuals)."""
+    coefs, res = [], []
+    for tt, d in groups:
+        a = _basis(tt, freq_hz, zeta)
+        if len(tt) >= 3:
+            try:  # normal equations: a 3 x 3 solve (the grid search makes hundreds)
+                coef = np.linalg.solve(a.T @ a + 1e-12 * np.eye(3), a.T @ d)
+            except np.linalg.LinAlgError:
+                coef, *_ = np.linalg.lstsq(a, d, rcond=None)
+        else:  # too few samples for this camera: offset only
+            coef = np.zeros((3, d.shape[1]))
+            coef[0] = d.mean(axis=0) if len(d) else 0.0
+        coefs.append(coef)
+        res.append((d - a @ coef).ravel())
+    r = np.concatenate(res) if res else np.zeros(0)
+    return coefs, float((r**2).sum()), r
+
+
+FREQ_RANGE_HZ = (0.5, 25.0)  # searched when the seedling's frequency is not known yet
+MAX_SWAY_HZ = 15.0  # stiffest seedling expected (the massoniana population tops out near 11 Hz)
+
+
+def fit_sway(samples, prior: SwayEstimate | None = None, t_ref: float = 0.0,
+             freq_range_hz: tuple[float, float] = FREQ_RANGE_HZ) -> SwayFit | None:
+    """Least-squares damped oscillation through each camera's (times, (dx, dy)) samples.
+
+    `samples` is one (times, displacements) pair per camera (or a single pair). With a
+    prior (the seedling's identified mode) only offset, amplitude and phase are fitted
+    (linear: a few frames suffice); without, frequency and damping come from a grid
+    search (log-spaced frequencies over `freq_range_hz`, several dampings) refined by least
+    squares over (f, ζ) with the linear part solved inside (variable projection). Samples
+    need not be evenly spaced."""
+    if len(samples) == 2 and not isinstance(samples[0], tuple):
+        samples = [samples]
+    groups = []
+    for times, disp in samples:
+        t = np.asarray(times, float)
+        d = np.asarray(disp, float).reshape(len(t), -1)
+        ok = np.all(np.isfinite(d), axis=1)
+        groups.append((t[ok] - t_ref, d[ok]))
+    n = sum(len(g[0]) for g in groups)
+    if n < 4:
+        return None
+    size = sum(g[1].size for g in groups)
+    if prior is not None:
+        coefs, rss, _ = _linear_fit(groups, prior.freq_hz, prior.damping_ratio)
+        return SwayFit(prior.freq_hz, prior.damping_ratio, coefs, math.sqrt(rss / size), t_ref, n)
+    if n < 8:
+        return None
+    lo, hi = freq_range_hz
+    best = None
+    for f in np.geomspace(lo, hi, 160):
+        for z in (0.04, 0.1, 0.25):
+            rss = _linear_fit(groups, f, z)[1]
+            if best is None or rss < best[0]:
+                best = (rss, f, z)
+    from scipy.optimize import least_squares
+
+    sol = least_squares(lambda p: _linear_fit(groups, float(p[0]), float(p[1]))[2], x0=[best[1], best[2]],
+                        bounds=([lo * 0.9, 0.005], [hi * 1.1, 0.6]), x_scale=[best[1] * 0.05, 0.02])
+    f, z = float(sol.x[0]), float(sol.x[1])
+    coefs, rss, _ = _linear_fit(groups, f, z)
+    return SwayFit(f, z, coefs, math.sqrt(rss / size), t_ref, n)
+
+
+def wait_predictive(camera: Camera | Sequence[Camera], clock: Clock, threshold_px: float, frame_interval_s: float,
+                    max_wait_s: float, full_width: int | Sequence[int] | None = None,
+                    prior: SwayEstimate | None = None, watch: int | None = None, grab_timeout_s: float = 2.0,
+                    should_abort: Callable[[], bool] | None = None, identify_span_s: float = 0.3,
+                    burst_frames: int = 4, min_rms_px: float = 0.02,
+                    max_freq_hz: float = MAX_SWAY_HZ) -> SettleResult:
+    """Fit the swing and capture as soon as its fitted envelope is below the threshold.
+
+    The crown's signed displacement (CrownTracker, px at `full_width`) is sampled at the
+    cameras' own frame rate (they should run fast enough for the stiffest seedling:
+    a sample interval well under a quarter of its period) and fitted with a damped
+    oscillation (fit_sway). The threshold is the motion between frames
+    `frame_interval_s` apart, as for the adaptive mode, so the fitted envelope is
+    compared as velocity envelope x `frame_interval_s`.
+
+    - Without a `prior` (the seedling's first step) the frames come back to back, from
+      every camera in turn, until they span `identify_span_s` and 1.25 periods of the
+      fitted frequency: that fit identifies frequency and damping (returned in `fit`).
+    - With one, `burst_frames` frames of the `watch` camera fit offset, amplitude and
+      phase; then no frame is grabbed until the predicted crossing.
+    Either way the capture needs one more frame at or after the predicted instant that
+    agrees with the fit (within 3 x its rms, at least `min_rms_px`) and, refitted, is
+    still below the threshold: the next frame confirms. `max_wait_s` ends in a warning.
+    Aliasing: settle frames whose Nyquist limit (per camera) is below `max_freq_hz`, the
+    stiffest sway expected, give a warning (such a swing would be seen at a false, slower
+    frequency), and so does a fit near the Nyquist limit."""
+    cams = list(camera) if isinstance(camera, (list, tuple)) else [camera]
+    widths = list(full_width) if isinstance(full_width, (list, tuple)) else [full_width] * len(cams)
+    order = list(range(len(cams))) if prior is None or watch is None else [int(watch) % len(cams)]
+    trackers = [CrownTracker() for _ in cams]
+    times: list[list[float]] = [[] for _ in cams]
+    disps: list[list[np.ndarray]] = [[] for _ in cams]
+    t0 = clock.now()
+    frames = 0
+    next_t = t0
+    pending = False  # the next frame is the one that confirms (or not) the predicted crossing
+    fit = prev = None
+    warning = None
+    while True:
+        wait = next_t - clock.now()
+        if wait > 0:
+            clock.sleep(wait)
+        c = order[frames % len(order)]
+        frame = cams[c].grab(grab_timeout_s)
+        frames += 1
+        d = trackers[c].feed(frame.image)
+        d = np.zeros(2) if d is None else np.asarray(d, float)  # the reference: 0 at its own instant
+        ts = float(frame.timestamp) - t0
+        d = d * _scale(widths[c], frame.image)
+        times[c].append(ts)
+        disps[c].append(d)
+        elapsed = clock.now() - t0
+        prev, fit = fit, None
+        n_watch = min(len(times[i]) for i in order)
+        span = max(max(t) for t in times if t) - min(min(t) for t in times if t)
+        period = 1.0 / prior.freq_hz if prior is not None else math.inf
+        if prior is not None and n_watch >= burst_frames:
+            fit = fit_sway([(times[i], disps[i]) for i in order], prior)
+            if fit is not None and span < 0.3 * period:
+                # a slow swing seen over a small part of its period: offset and amplitude are
+                # not told apart yet; keep sampling (a tenth of a period apart) before deciding
+                fit, next_t = None, min(t0 + ts + 0.1 * period, t0 + max_wait_s)
+        elif prior is None and span >= identify_span_s - 1e-9:
+            nyq = _nyquist_hz(times, order)
+            if nyq < max_freq_hz and warning is None:
+                warning = (f"settle frames at {2 * nyq:.0f} Hz per camera cannot follow a sway above {nyq:.0f} Hz "
+                           f"(stiffest expected {max_freq_hz:g} Hz): it would alias; sample faster")
+            fit = fit_sway([(times[i], disps[i]) for i in order], None,
+                           freq_range_hz=(FREQ_RANGE_HZ[0], min(FREQ_RANGE_HZ[1], 0.9 * nyq)))
+            if fit is not None and span < 1.25 / fit.freq_hz:
+                fit = None  # not a period and a quarter yet: frequency not pinned down
+            elif fit is not None and fit.freq_hz > 0.8 * nyq and fit.amplitude_px > 3 * max(fit.rms_px, min_rms_px):
+                warning = (f"sway fitted at {fit.freq_hz:.1f} Hz, close to the {nyq:.0f} Hz Nyquist limit of "
+                           f"the settle frames: it may be an alias (sample faster)")
+            if fit is not None:
+                period = 1.0 / fit.freq_hz
+        if fit is not None and not math.isfinite(fit.amplitude_px):
+            fit = None
+        if fit is not None:
+            t_below = fit.time_below(threshold_px, frame_interval_s)
+            consistent = True
+            if pending and prev is not None and c < len(prev.coefs):
+                err = float(np.linalg.norm(prev.predict(order.index(c) if c in order else 0, ts)[0] - d))
+                consistent = err <= 3 * max(prev.rms_px, min_rms_px)
+            if t_below <= ts + 1e-9 and pending and consistent:
+                residual = fit.envelope_px(ts, frame_interval_s)
+                return SettleResult("predictive", True, elapsed, residual, frames, warning,
+                                    [fit.envelope_px(t, frame_interval_s) for t in times[c]], fit,
+                                    _dominant(fit, order))
+            # the confirming frame at the predicted crossing, refitting on the way every
+            # quarter period (the estimate of a slow swing improves as it is watched)
+            pending = t_below <= ts + 0.25 * period
+            next_t = t0 + min(max(t_below, ts), ts + 0.25 * period)
+            next_t = max(next_t, clock.now())
+        elif next_t < clock.now():
+            pending = False
+            next_t = clock.now()
+        else:
+            pending = False
+        if should_abort is not None and should_abort():
+            return SettleResult("predictive", False, elapsed, _residual(fit, elapsed, frame_interval_s), frames,
+                                "aborted", [], fit)
+        if elapsed >= max_wait_s or next_t - t0 > max_wait_s:
+            if next_t - t0 > max_wait_s and elapsed < max_wait_s:
+                clock.sleep(max(t0 + max_wait_s - clock.now(), 0.0))
+                elapsed = clock.now() - t0
+            residual = _residual(fit, elapsed, frame_interval_s)
+            warning = (f"still moving after {elapsed:.2f} s (max wait {max_wait_s:g} s): fitted residual motion "
+                       f"{residual:.2f} px > threshold {threshold_px:g} px; captured anyway")
+            log.warning("settle: %s", warning)
+            return SettleResult("predictive", False, elapsed, residual, frames, warning, [], fit)
+
+
+def _dominant(fit: SwayFit, order: list[int]) -> int | None:
+    """The camera to watch next time: the one that saw the largest swing, unless another
+    saw nearly as much (then None: all of them)."""
+    amps = fit.amplitudes_px()
+    if len(order) == 1:
+        return order[0]
+    ranked = sorted(amps, reverse=True)
+    return order[int(np.argmax(amps))] if ranked[0] >= 1.5 * ranked[1] else None
+
+
+def _residual(fit: SwayFit | None, t: float, interval_s: float) -> float:
+    return fit.envelope_px(t, interval_s) if fit is not None else math.inf
+
+
+def _nyquist_hz(times: list[list[float]], order: list[int]) -> float:
+    """Nyquist limit of the slowest-sampled camera (half its median sample rate)."""
+    rates = []
+    for i in order:
+        dt = np.diff(times[i])
+        dt = dt[dt > 0]
+        if len(dt):
+            rates.append(1.0 / float(np.median(dt)))
+    return 0.5 * min(rates) if rates else math.inf

@@ -120,3 +120,86 @@ def test_abort_and_fixed_delay(seedling):
     assert long.settled and long.residual_motion_px < 0.15  # 9 s: the swing is gone
     blind = wait_fixed(clock, 0.5)
     assert blind.settle_time_s == pytest.approx(0.5) and math.isnan(blind.residual_motion_px)
+
+
+# --- predictive settle -------------------------------------------------------------------
+
+from station.settle import SwayEstimate, fit_sway, wait_predictive  # noqa: E402
+
+
+def test_fit_recovers_a_damped_oscillation_from_uneven_samples():
+    rng = np.random.default_rng(3)
+    f, z = 3.2, 0.06
+    w = 2 * math.pi * f
+    t = np.sort(rng.uniform(0.0, 0.6, 45))
+    x = 0.4 + np.exp(-z * w * t) * (0.8 * np.cos(w * math.sqrt(1 - z * z) * t) - 0.3 * np.sin(w * math.sqrt(1 - z * z) * t))
+    d = np.stack([x, 0.2 * x], axis=1) + rng.normal(0, 0.01, (len(t), 2))
+    fit = fit_sway((t, d))
+    assert fit.freq_hz == pytest.approx(f, rel=0.02) and fit.damping_ratio == pytest.approx(z, abs=0.015)
+    assert fit.amplitude_px == pytest.approx(math.hypot(0.8, 0.3) * math.hypot(1, 0.2), rel=0.05)
+    # with the mode known, five samples of a later stretch give amplitude and phase
+    late = (t > 0.3) & (t < 0.42)
+    known = fit_sway((t[late], d[late]), SwayEstimate(f, z))
+    assert known.amplitude_px == pytest.approx(fit.amplitude_px, rel=0.15)
+    assert fit_sway((t[:3], d[:3])) is None  # too few samples to say anything
+
+
+def _fast_rig(spec, frame_interval_s=0.01, size=(96, 69), exposure_us=5000.0):
+    """Both cameras of the station, `size` settle frames of a 320 x 229 station, fast frames."""
+    st = load_station(STATION)
+    seedling = build_seedling(spec)
+    clock = VirtualClock()
+    motion = MotionPlan()
+    world = StationWorld(seedling, motion, clock)
+    cams = []
+    for i, cc in enumerate(st.cameras):
+        cam = SimCamera(cc.name, world, cc.sim_true_intrinsics().scaled(*FULL), cc.nominal_pose(), clock,
+                        frame_interval_s=frame_interval_s, seed=i, sub_instants=1)
+        cam.open()
+        cam.configure(CameraSettings(width=size[0], height=size[1], exposure_us=exposure_us,
+                                     gain_db=20 * math.log10(20000.0 / exposure_us)))
+        cams.append(cam)
+    px_per_mm = cams[0].native.fx / np.linalg.norm(st.cameras[0].position_mm)
+    return clock, motion, cams, seedling.sway_model, px_per_mm
+
+
+def _swaying(f, zeta, gain):
+    import dataclasses
+
+    spec = draw_spec(0)
+    return dataclasses.replace(spec, sway=dataclasses.replace(spec.sway, natural_freq_hz=f, damping_ratio=zeta,
+                                                              gain_mm_per_deg_s2=gain))
+
+
+def test_predictive_settle_identifies_the_sway_then_predicts_the_capture():
+    clock, motion, cams, sm, px_per_mm = _fast_rig(_swaying(4.0, 0.06, 0.004))
+    thr, interval = 0.3, 0.05
+
+    def true_motion_px(t):  # the swing's frame-to-frame motion envelope, full-resolution px
+        return sm.amplitude_mm(t, motion.accel_segments()) * sm.omega * interval * px_per_mm
+
+    prior = None
+    for step in range(2):
+        t_end = _step(clock, motion)
+        res = wait_predictive(cams, clock, thr, interval, 8.0, [FULL[0]] * 2, prior=prior)
+        assert res.settled and res.mode == "predictive" and res.warning is None
+        assert res.fit.freq_hz == pytest.approx(4.0, rel=0.05)  # the truth of the sway model
+        t_cap = t_end + res.settle_time_s
+        t_true = t_end + math.log(true_motion_px(t_end) / thr) / sm.sigma
+        assert true_motion_px(t_end) > 3 * thr  # there was a swing to wait out
+        assert res.residual_motion_px < thr  # the fitted envelope of the crown
+        assert true_motion_px(t_cap) < 1.6 * thr  # the stem tip, which moves more than the crown
+        assert t_cap < t_true + 0.15  # and not much later than the physics allows
+        if prior is None:
+            assert res.frames > 15  # identifying takes frames ...
+            prior = res.fit.estimate()
+        else:
+            assert res.frames <= 12  # ... predicting takes few
+        assert res.meta()["sway_freq_hz"] == pytest.approx(res.fit.freq_hz, abs=1e-3)
+
+
+def test_predictive_settle_warns_when_its_frames_are_too_slow_for_a_stiff_seedling():
+    clock, motion, cams, sm, _ = _fast_rig(_swaying(11.0, 0.05, 0.0008), frame_interval_s=0.05, size=(80, 57))
+    _step(clock, motion)
+    res = wait_predictive(cams[:1], clock, 0.3, 0.05, 3.0, FULL[0])
+    assert res.warning is not None and "alias" in res.warning

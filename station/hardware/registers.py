@@ -225,8 +225,10 @@ def shaper_block(impulses) -> list[int]:
         raise ShaperTableError(f"{len(imp)} shaper impulses, the table holds {MAX_SHAPER_IMPULSES}")
     delays = [round(t / SHAPER_DELAY_S) for t, _ in imp]
     amps = [round(a * SHAPER_AMP_ONE) for _, a in imp]
+    if amps and abs(sum(amps) - SHAPER_AMP_ONE) > len(amps):
+        raise ShaperTableError(f"shaper amplitudes sum to {sum(a for _, a in imp):.4f}, not 1")
     if amps:
-        amps[0] += SHAPER_AMP_ONE - sum(amps)
+        amps[0] += SHAPER_AMP_ONE - sum(amps)  # rounding only
     words = [len(imp)]
     for d, a in zip(delays, amps):
         words += [d, a]

@@ -1,0 +1,38 @@
+"""A shaped scan through the real daemon, drivers and simulators (the bench's own path):
+the first step identifies the sway, every later move is MOVE_SHAPED, and the swing it
+leaves is measured on the simulated plant."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+
+from station.bench.scan import _scan_one, binned, mode_profile
+from station.config import ConfigError, load_profile, load_station
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_shaped_scan_identifies_the_sway_and_shapes_later_moves(tmp_path):
+    st = binned(load_station(ROOT / "profiles" / "station-sim.yaml"), 160, 115)
+    prof = load_profile(ROOT / "profiles" / "massoniana-1y.yaml")
+    prof = mode_profile(dataclasses.replace(prof, scan=dataclasses.replace(prof.scan, views=3)), "shaped", "zv")
+    run = _scan_one(st, prof, 15, 3, (160, 115), 96, "shaped", None, tmp_path)  # seed 15: 3.5 Hz, a real swing
+    sm = run["sway"]
+    f, _ = run["identified"]
+    assert f == pytest.approx(sm.natural_freq_hz, rel=0.10)
+    assert run["shaped"]
+    v1, v2 = run["views"][1], run["views"][2]  # view 1: the identifying plain step; view 2: shaped
+    assert v2["amp_end"] < 0.25 * v1["amp_end"]  # the shaped step barely excites the sway
+    folder = next((tmp_path / "scans").iterdir())
+    events = [line for line in (folder / "events.jsonl").read_text().splitlines() if "sway_identified" in line]
+    assert len(events) == 1 and '"impulses": [[0.0' in events[0]
+
+
+def test_a_shaper_needs_the_predictive_settle(tmp_path):
+    bad = tmp_path / "p.yaml"
+    bad.write_text("profile:\n  name: x\n  species: massoniana\n  scan:\n    shaper: zv\n  settle:\n    mode: adaptive\n")
+    with pytest.raises(ConfigError, match="shaper.*predictive"):
+        load_profile(bad)
