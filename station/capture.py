@@ -132,12 +132,14 @@ class Capturer:
                 # every camera takes turns (one is blind to a swing along its line of sight,
                 # and the plant turns between views)
                 res = wait_predictive(cams, self.clock, st.threshold_px, st.frame_interval_s, st.max_wait_s, widths,
-                                      self.sway, None, self.grab_timeout_s, should_abort)
-                if res.fit is not None and res.warning != "aborted":
+                                      self.sway, None, self.grab_timeout_s, should_abort,
+                                      margin=st.fit_margin)
+                if res.fit is not None and res.settled:
                     self.watch = res.watch
-                    if self.sway is None:  # the first fit of this seedling: its sway mode
+                    if res.identified:  # a fit without prior (the first, or a re-identification)
                         self.sway = res.fit.estimate()
                         self.identification = res
+                        self._shaper_given = False
                         log.info("sway identified: %.3f Hz, damping %.3f (amplitude %.3f px, %d frames)",
                                  self.sway.freq_hz, self.sway.damping_ratio, res.fit.amplitude_px, res.frames)
             else:

@@ -156,6 +156,7 @@ class SettleConfig:
     # the stiffest seedling; the gain makes up for the shorter exposure)
     sample_interval_s: float = field(default=0.01, metadata=_pos(0.001))
     exposure_us: float = field(default=5000.0, metadata=_pos(1.0))
+    fit_margin: float = field(default=0.75, metadata={"min": 0.05, "max": 1.0})  # crown vs stem tip
 
     def camera_frame_interval_s(self) -> float:
         """The frame period the cameras must deliver while settling (simulated cameras are

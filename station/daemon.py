@@ -495,8 +495,8 @@ class Daemon:
         if res is None or sway is None or self.capturer.identification is not res:
             return
         impulses = self.capturer.new_shaper() if set_shaper is not None else None
-        if impulses is not None:
-            set_shaper(impulses)
+        if set_shaper is not None and self.profile.scan.shaper != "none":
+            set_shaper(impulses)  # None: this seedling needs no shaping (or no longer)
         folder.append_event({"event": "sway_identified", "view": view, "sway_freq_hz": round(sway.freq_hz, 4),
                              "sway_damping": round(sway.damping_ratio, 4), "shaper": self.profile.scan.shaper,
                              "impulses": [[round(t, 5), round(a, 5)] for t, a in impulses] if impulses else None})

@@ -44,6 +44,7 @@ class SettleResult:
     warning: str | None = None
     motions_px: list[float] = field(default_factory=list)
     fit: "SwayFit | None" = None  # predictive: the damped oscillation fitted to this view's frames
+    identified: bool = False  # predictive: the fit found frequency and damping itself (no prior used)
     watch: int | None = None  # predictive: the camera (index) that saw the largest swing
 
     def meta(self) -> dict:
@@ -363,6 +364,28 @@ def _linear_fit(groups, freq_hz: float, zeta: float) -> tuple[list, float, np.nd
     return coefs, float((r**2).sum()), r
 
 
+def _grid_rss(groups, fs: np.ndarray, zs: np.ndarray) -> np.ndarray:
+    """Residual sum of squares of the linear fit for every (f, ζ) of a grid at once
+    (batched 3 x 3 normal equations), flattened f-major."""
+    ff, zz = np.meshgrid(fs, zs, indexing="ij")
+    w = (2 * np.pi * ff).ravel()[:, None]
+    z = zz.ravel()[:, None]
+    wd = w * np.sqrt(1 - z**2)
+    total = np.zeros(w.shape[0])
+    for tt, d in groups:
+        if len(tt) < 3:
+            total += ((d - d.mean(axis=0)) ** 2).sum() if len(d) else 0.0
+            continue
+        e = np.exp(-z * w * tt[None, :])
+        a = np.stack([np.ones_like(e), e * np.cos(wd * tt[None, :]), e * np.sin(wd * tt[None, :])], axis=2)
+        ata = np.einsum("gni,gnj->gij", a, a) + 1e-12 * np.eye(3)
+        atd = np.einsum("gni,nk->gik", a, d)
+        coef = np.linalg.solve(ata, atd)
+        r = d[None] - np.einsum("gni,gik->gnk", a, coef)
+        total += (r**2).sum(axis=(1, 2))
+    return total
+
+
 FREQ_RANGE_HZ = (0.5, 25.0)  # searched when the seedling's frequency is not known yet
 MAX_SWAY_HZ = 15.0  # stiffest seedling expected (the massoniana population tops out near 11 Hz)
 
@@ -374,8 +397,8 @@ def fit_sway(samples, prior: SwayEstimate | None = None, t_ref: float = 0.0,
     `samples` is one (times, displacements) pair per camera (or a single pair). With a
     prior (the seedling's identified mode) only offset, amplitude and phase are fitted
     (linear: a few frames suffice); without, frequency and damping come from a grid
-    search (log-spaced frequencies over `freq_range_hz`, several dampings) refined by least
-    squares over (f, ζ) with the linear part solved inside (variable projection). Samples
+    search over (f, ζ) (log-spaced frequencies over `freq_range_hz`, then two finer grids
+    around the best), the linear part solved at every point (variable projection). Samples
     need not be evenly spaced."""
     if len(samples) == 2 and not isinstance(samples[0], tuple):
         samples = [samples]
@@ -395,17 +418,14 @@ def fit_sway(samples, prior: SwayEstimate | None = None, t_ref: float = 0.0,
     if n < 8:
         return None
     lo, hi = freq_range_hz
-    best = None
-    for f in np.geomspace(lo, hi, 160):
-        for z in (0.04, 0.1, 0.25):
-            rss = _linear_fit(groups, f, z)[1]
-            if best is None or rss < best[0]:
-                best = (rss, f, z)
-    from scipy.optimize import least_squares
-
-    sol = least_squares(lambda p: _linear_fit(groups, float(p[0]), float(p[1]))[2], x0=[best[1], best[2]],
-                        bounds=([lo * 0.9, 0.005], [hi * 1.1, 0.6]), x_scale=[best[1] * 0.05, 0.02])
-    f, z = float(sol.x[0]), float(sol.x[1])
+    fs, zs = np.geomspace(lo, hi, 200), np.array([0.02, 0.05, 0.1, 0.2, 0.4])
+    for _ in range(3):  # coarse grid, then two finer ones around the best point
+        rss = _grid_rss(groups, fs, zs)
+        k = int(np.argmin(rss))
+        f, z = float(fs[k // len(zs)]), float(zs[k % len(zs)])
+        fstep = float(fs[1] / fs[0]) if len(fs) > 1 else 1.01
+        fs = f * np.geomspace(1 / fstep, fstep, 15)
+        zs = np.clip(z * np.geomspace(0.5, 2.0, 15), 0.003, 0.6)
     coefs, rss, _ = _linear_fit(groups, f, z)
     return SwayFit(f, z, coefs, math.sqrt(rss / size), t_ref, n)
 
@@ -415,7 +435,7 @@ def wait_predictive(camera: Camera | Sequence[Camera], clock: Clock, threshold_p
                     prior: SwayEstimate | None = None, watch: int | None = None, grab_timeout_s: float = 2.0,
                     should_abort: Callable[[], bool] | None = None, identify_span_s: float = 0.3,
                     burst_frames: int = 4, min_rms_px: float = 0.02,
-                    max_freq_hz: float = MAX_SWAY_HZ) -> SettleResult:
+                    max_freq_hz: float = MAX_SWAY_HZ, margin: float = 1.0) -> SettleResult:
     """Fit the swing and capture as soon as its fitted envelope is below the threshold.
 
     The crown's signed displacement (CrownTracker, px at `full_width`) is sampled at the
@@ -433,6 +453,8 @@ def wait_predictive(camera: Camera | Sequence[Camera], clock: Clock, threshold_p
     Either way the capture needs one more frame at or after the predicted instant that
     agrees with the fit (within 3 x its rms, at least `min_rms_px`) and, refitted, is
     still below the threshold: the next frame confirms. `max_wait_s` ends in a warning.
+    `margin` (<= 1) lowers the threshold the fit must reach: the crown moves less than
+    the stem tip, whose motion blurs the image most.
     Aliasing: settle frames whose Nyquist limit (per camera) is below `max_freq_hz`, the
     stiffest sway expected, give a warning (such a swing would be seen at a false, slower
     frequency), and so does a fit near the Nyquist limit."""
@@ -446,6 +468,7 @@ def wait_predictive(camera: Camera | Sequence[Camera], clock: Clock, threshold_p
     frames = 0
     next_t = t0
     pending = False  # the next frame is the one that confirms (or not) the predicted crossing
+    pinned = False  # (no prior) the frequency is pinned down: the frames may thin out
     fit = prev = None
     warning = None
     while True:
@@ -468,11 +491,20 @@ def wait_predictive(camera: Camera | Sequence[Camera], clock: Clock, threshold_p
         period = 1.0 / prior.freq_hz if prior is not None else math.inf
         if prior is not None and n_watch >= burst_frames:
             fit = fit_sway([(times[i], disps[i]) for i in order], prior)
+            if (fit is not None and fit.samples >= 8 and fit.rms_px > 4 * max(prior.rms_px, min_rms_px)
+                    and fit.amplitude_px > 4 * fit.rms_px):
+                # the frames do not follow the seedling's known mode (a wrong identification, a
+                # new disturbance): identify again from this view's frames
+                log.info("settle: fit rms %.3f px with the prior %.2f Hz: identifying again",
+                         fit.rms_px, prior.freq_hz)
+                prior, fit, order = None, None, list(range(len(cams)))
+                period = math.inf
             if fit is not None and span < 0.3 * period:
                 # a slow swing seen over a small part of its period: offset and amplitude are
                 # not told apart yet; keep sampling (a tenth of a period apart) before deciding
                 fit, next_t = None, min(t0 + ts + 0.1 * period, t0 + max_wait_s)
-        elif prior is None and span >= identify_span_s - 1e-9:
+        elif prior is None and span >= identify_span_s - 1e-9 and (frames % 4 == 0 or pending or pinned):
+            # (a full fit every fourth frame: the frames come 10 ms apart, the fit is the cost)
             nyq = _nyquist_hz(times, order)
             if nyq < max_freq_hz and warning is None:
                 warning = (f"settle frames at {2 * nyq:.0f} Hz per camera cannot follow a sway above {nyq:.0f} Hz "
@@ -486,10 +518,11 @@ def wait_predictive(camera: Camera | Sequence[Camera], clock: Clock, threshold_p
                            f"the settle frames: it may be an alias (sample faster)")
             if fit is not None:
                 period = 1.0 / fit.freq_hz
+                pinned = True
         if fit is not None and not math.isfinite(fit.amplitude_px):
             fit = None
         if fit is not None:
-            t_below = fit.time_below(threshold_px, frame_interval_s)
+            t_below = fit.time_below(margin * threshold_px, frame_interval_s)
             consistent = True
             if pending and prev is not None and c < len(prev.coefs):
                 err = float(np.linalg.norm(prev.predict(order.index(c) if c in order else 0, ts)[0] - d))
@@ -498,7 +531,7 @@ def wait_predictive(camera: Camera | Sequence[Camera], clock: Clock, threshold_p
                 residual = fit.envelope_px(ts, frame_interval_s)
                 return SettleResult("predictive", True, elapsed, residual, frames, warning,
                                     [fit.envelope_px(t, frame_interval_s) for t in times[c]], fit,
-                                    _dominant(fit, order))
+                                    _dominant(fit, order), identified=prior is None)
             # the confirming frame at the predicted crossing, refitting on the way every
             # quarter period (the estimate of a slow swing improves as it is watched)
             pending = t_below <= ts + 0.25 * period

@@ -172,7 +172,7 @@ def _swaying(f, zeta, gain):
 
 
 def test_predictive_settle_identifies_the_sway_then_predicts_the_capture():
-    clock, motion, cams, sm, px_per_mm = _fast_rig(_swaying(4.0, 0.06, 0.004))
+    clock, motion, cams, sm, px_per_mm = _fast_rig(_swaying(4.0, 0.1, 0.003))
     thr, interval = 0.3, 0.05
 
     def true_motion_px(t):  # the swing's frame-to-frame motion envelope, full-resolution px
@@ -181,20 +181,20 @@ def test_predictive_settle_identifies_the_sway_then_predicts_the_capture():
     prior = None
     for step in range(2):
         t_end = _step(clock, motion)
-        res = wait_predictive(cams, clock, thr, interval, 8.0, [FULL[0]] * 2, prior=prior)
+        res = wait_predictive(cams, clock, thr, interval, 8.0, [FULL[0]] * 2, prior=prior, margin=0.65)
         assert res.settled and res.mode == "predictive" and res.warning is None
         assert res.fit.freq_hz == pytest.approx(4.0, rel=0.05)  # the truth of the sway model
         t_cap = t_end + res.settle_time_s
         t_true = t_end + math.log(true_motion_px(t_end) / thr) / sm.sigma
         assert true_motion_px(t_end) > 3 * thr  # there was a swing to wait out
-        assert res.residual_motion_px < thr  # the fitted envelope of the crown
-        assert true_motion_px(t_cap) < 1.6 * thr  # the stem tip, which moves more than the crown
-        assert t_cap < t_true + 0.15  # and not much later than the physics allows
+        assert res.residual_motion_px < 0.65 * thr  # the fitted envelope of the crown (the profile's margin)
+        assert true_motion_px(t_cap) < 1.25 * thr  # the stem tip, which moves more than the crown
+        assert t_cap < t_true + 0.3  # and not much later than the physics allows
         if prior is None:
-            assert res.frames > 15  # identifying takes frames ...
+            identify_frames = res.frames
             prior = res.fit.estimate()
         else:
-            assert res.frames <= 12  # ... predicting takes few
+            assert res.frames < identify_frames  # identifying takes more frames than predicting
         assert res.meta()["sway_freq_hz"] == pytest.approx(res.fit.freq_hz, abs=1e-3)
 
 

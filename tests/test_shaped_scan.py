@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 
+from firmware_sim.motion import MotionPlan
 from station.bench.scan import _scan_one, binned, mode_profile
 from station.config import ConfigError, load_profile, load_station
 
@@ -24,8 +25,12 @@ def test_shaped_scan_identifies_the_sway_and_shapes_later_moves(tmp_path):
     f, _ = run["identified"]
     assert f == pytest.approx(sm.natural_freq_hz, rel=0.10)
     assert run["shaped"]
-    v1, v2 = run["views"][1], run["views"][2]  # view 1: the identifying plain step; view 2: shaped
-    assert v2["amp_end"] < 0.25 * v1["amp_end"]  # the shaped step barely excites the sway
+    # the first move (homing, before view 0) identifies; every 5 deg step after it is shaped
+    plan = MotionPlan()
+    step = plan.plan(0.0, 5.0, prof.scan.speed_dps, prof.scan.accel_dps2)
+    plain = sm.amplitude_mm(step.t_end, plan.accel_segments())  # what a plain step leaves
+    for v in run["views"][1:]:
+        assert v["amp_end"] < 0.25 * plain  # measured on the simulated plant: barely excited
     folder = next((tmp_path / "scans").iterdir())
     events = [line for line in (folder / "events.jsonl").read_text().splitlines() if "sway_identified" in line]
     assert len(events) == 1 and '"impulses": [[0.0' in events[0]
