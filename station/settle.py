@@ -44,8 +44,8 @@ class SettleResult:
     warning: str | None = None
     motions_px: list[float] = field(default_factory=list)
     fit: "SwayFit | None" = None  # predictive: the damped oscillation fitted to this view's frames
-    identified: bool = False  # predictive: the fit found frequency and damping itself (no prior used)
     watch: int | None = None  # predictive: the camera (index) that saw the largest swing
+    identified: bool = False  # predictive: the fit found frequency and damping itself (no prior used)
 
     def meta(self) -> dict:
         """The fields a view's metadata records."""
@@ -513,7 +513,8 @@ def wait_predictive(camera: Camera | Sequence[Camera], clock: Clock, threshold_p
                            freq_range_hz=(FREQ_RANGE_HZ[0], min(FREQ_RANGE_HZ[1], 0.9 * nyq)))
             if fit is not None and span < 1.25 / fit.freq_hz:
                 fit = None  # not a period and a quarter yet: frequency not pinned down
-            elif fit is not None and fit.freq_hz > 0.8 * nyq and fit.amplitude_px > 3 * max(fit.rms_px, min_rms_px):
+            elif (fit is not None and warning is None and fit.freq_hz > 0.8 * nyq
+                  and fit.amplitude_px > 3 * max(fit.rms_px, min_rms_px)):
                 warning = (f"sway fitted at {fit.freq_hz:.1f} Hz, close to the {nyq:.0f} Hz Nyquist limit of "
                            f"the settle frames: it may be an alias (sample faster)")
             if fit is not None:
@@ -550,8 +551,9 @@ def wait_predictive(camera: Camera | Sequence[Camera], clock: Clock, threshold_p
                 clock.sleep(max(t0 + max_wait_s - clock.now(), 0.0))
                 elapsed = clock.now() - t0
             residual = _residual(fit, elapsed, frame_interval_s)
-            warning = (f"still moving after {elapsed:.2f} s (max wait {max_wait_s:g} s): fitted residual motion "
-                       f"{residual:.2f} px > threshold {threshold_px:g} px; captured anyway")
+            warning = (f"{warning}; " if warning else "") + (
+                f"still moving after {elapsed:.2f} s (max wait {max_wait_s:g} s): fitted residual motion "
+                f"{residual:.2f} px > threshold {threshold_px:g} px; captured anyway")
             log.warning("settle: %s", warning)
             return SettleResult("predictive", False, elapsed, residual, frames, warning, [], fit)
 

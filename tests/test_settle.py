@@ -201,5 +201,5 @@ def test_predictive_settle_identifies_the_sway_then_predicts_the_capture():
 def test_predictive_settle_warns_when_its_frames_are_too_slow_for_a_stiff_seedling():
     clock, motion, cams, sm, _ = _fast_rig(_swaying(11.0, 0.05, 0.0008), frame_interval_s=0.05, size=(80, 57))
     _step(clock, motion)
-    res = wait_predictive(cams[:1], clock, 0.3, 0.05, 3.0, FULL[0])
-    assert res.warning is not None and "alias" in res.warning
+    res = wait_predictive(cams[:1], clock, 0.3, 0.05, 0.6, FULL[0])
+    assert res.warning is not None and "alias" in res.warning and "20 Hz" in res.warning

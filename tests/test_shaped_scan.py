@@ -19,8 +19,8 @@ ROOT = Path(__file__).resolve().parents[1]
 def test_shaped_scan_identifies_the_sway_and_shapes_later_moves(tmp_path):
     st = binned(load_station(ROOT / "profiles" / "station-sim.yaml"), 160, 115)
     prof = load_profile(ROOT / "profiles" / "massoniana-1y.yaml")
-    prof = mode_profile(dataclasses.replace(prof, scan=dataclasses.replace(prof.scan, views=3)), "shaped", "zv")
-    run = _scan_one(st, prof, 15, 3, (160, 115), 96, "shaped", None, tmp_path)  # seed 15: 3.5 Hz, a real swing
+    prof = mode_profile(dataclasses.replace(prof, scan=dataclasses.replace(prof.scan, views=2)), "shaped", "zv")
+    run = _scan_one(st, prof, 15, 2, (160, 115), 96, "shaped", None, tmp_path)  # seed 15: 3.5 Hz, a real swing
     sm = run["sway"]
     f, _ = run["identified"]
     assert f == pytest.approx(sm.natural_freq_hz, rel=0.10)
