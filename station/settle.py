@@ -387,6 +387,7 @@ def _grid_rss(groups, fs: np.ndarray, zs: np.ndarray) -> np.ndarray:
 
 
 FREQ_RANGE_HZ = (0.5, 25.0)  # searched when the seedling's frequency is not known yet
+IDENTIFY_PERIODS = 1.25  # periods of the swing watched before its frequency and damping are trusted
 MAX_SWAY_HZ = 15.0  # stiffest seedling expected (the massoniana population tops out near 11 Hz)
 
 
@@ -446,8 +447,8 @@ def wait_predictive(camera: Camera | Sequence[Camera], clock: Clock, threshold_p
     compared as velocity envelope x `frame_interval_s`.
 
     - Without a `prior` (the seedling's first step) the frames come back to back, from
-      every camera in turn, until they span `identify_span_s` and 1.25 periods of the
-      fitted frequency: that fit identifies frequency and damping (returned in `fit`).
+      every camera in turn, until they span `identify_span_s` and IDENTIFY_PERIODS periods
+      of the fitted frequency: that fit identifies frequency and damping (`fit`).
     - With one, `burst_frames` frames of the `watch` camera fit offset, amplitude and
       phase; then no frame is grabbed until the predicted crossing.
     Either way the capture needs one more frame at or after the predicted instant that
@@ -511,8 +512,8 @@ def wait_predictive(camera: Camera | Sequence[Camera], clock: Clock, threshold_p
                            f"(stiffest expected {max_freq_hz:g} Hz): it would alias; sample faster")
             fit = fit_sway([(times[i], disps[i]) for i in order], None,
                            freq_range_hz=(FREQ_RANGE_HZ[0], min(FREQ_RANGE_HZ[1], 0.9 * nyq)))
-            if fit is not None and span < 1.25 / fit.freq_hz:
-                fit = None  # not a period and a quarter yet: frequency not pinned down
+            if fit is not None and span < IDENTIFY_PERIODS / fit.freq_hz:
+                fit = None  # too few periods yet: frequency and damping not pinned down
             elif (fit is not None and warning is None and fit.freq_hz > 0.8 * nyq
                   and fit.amplitude_px > 3 * max(fit.rms_px, min_rms_px)):
                 warning = (f"sway fitted at {fit.freq_hz:.1f} Hz, close to the {nyq:.0f} Hz Nyquist limit of "

@@ -124,7 +124,7 @@ def test_abort_and_fixed_delay(seedling):
 
 # --- predictive settle -------------------------------------------------------------------
 
-from station.settle import SwayEstimate, fit_sway, wait_predictive  # noqa: E402
+from station.settle import IDENTIFY_PERIODS, SwayEstimate, fit_sway, wait_predictive  # noqa: E402
 
 
 def test_fit_recovers_a_damped_oscillation_from_uneven_samples():
@@ -189,7 +189,10 @@ def test_predictive_settle_identifies_the_sway_then_predicts_the_capture():
         assert true_motion_px(t_end) > 3 * thr  # there was a swing to wait out
         assert res.residual_motion_px < 0.65 * thr  # the fitted envelope of the crown (the profile's margin)
         assert true_motion_px(t_cap) < 1.25 * thr  # the stem tip, which moves more than the crown
-        assert t_cap < t_true + 0.3  # and not much later than the physics allows
+        if prior is not None:  # predicting: not much later than the physics allows
+            assert t_cap < t_true + 0.3
+        else:  # identifying watches at least IDENTIFY_PERIODS periods first
+            assert t_end + IDENTIFY_PERIODS / 4.0 <= t_cap < t_end + 2.0
         if prior is None:
             identify_frames = res.frames
             prior = res.fit.estimate()
