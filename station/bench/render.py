@@ -124,7 +124,7 @@ def scan_wall_s(views: int = 72, seed: int = 0) -> float:
         t0 = time.perf_counter()
         sim = SimulatedStation(st, clock, seed=seed, data_dir=Path(tmp))
         sst = sim.start()
-        devices = sim.devices(frame_interval_s=prof.settle.frame_interval_s)
+        devices = sim.devices(frame_interval_s=prof.settle.camera_frame_interval_s())
         try:
             d = Daemon(sst, prof, devices, clock, data_dir=Path(tmp), views=views, settle_width=320,
                        queue_jobs=False)

@@ -83,7 +83,7 @@ def open_station(args, data_dir: Path | None):
         sim = SimulatedStation(st, clock, seedling_spec=args.seedling, seed=args.seed, data_dir=data_dir)
         sst = sim.start()
         try:
-            devices = sim.devices(frame_interval_s=prof.settle.frame_interval_s)
+            devices = sim.devices(frame_interval_s=prof.settle.camera_frame_interval_s())
         except BaseException:
             sim.close()
             raise

@@ -41,7 +41,7 @@ def scan_sim(station, data_dir: Path, views: int, size=SCAN_SIZE, step_deg: floa
     sim = SimulatedStation(station, clock, seed=seed, camera_size=size, with_panel=False, data_dir=data_dir)
     st = sim.start()
     seen: dict = {}
-    devices = sim.devices(frame_interval_s=prof.settle.frame_interval_s)
+    devices = sim.devices(frame_interval_s=prof.settle.camera_frame_interval_s())
     try:
         daemon = Daemon(st, prof, devices, clock, data_dir=data_dir, views=views, settle_width=160)
 

@@ -52,7 +52,7 @@ def sim_scan(data_dir: Path, *, seed: int = 0, views: int = 24, size=(640, 458),
     sim = SimulatedStation(st, clock, seed=seed, species=species, data_dir=data_dir)
     sst = sim.start()
     try:
-        devices = sim.devices(frame_interval_s=prof.settle.frame_interval_s)
+        devices = sim.devices(frame_interval_s=prof.settle.camera_frame_interval_s())
         daemon = Daemon(sst, prof, devices, clock, data_dir=data_dir, views=views, settle_width=settle_width)
         try:
             daemon.start_up()
