@@ -57,6 +57,7 @@ class DenseParams:
     min_views: int = 8
     snap: bool = True
     drop_unseen: bool = True
+    visibility_mm: float = 4.0  # a point up to this far behind the depth buffer counts as seen
     keep_images_mb: float = 1024.0  # above this the images are read a second time for colour
 
 
@@ -235,14 +236,17 @@ def colour_points(pts: np.ndarray, normals: np.ndarray, views: list[_View], p: D
             continue
         f = 0.5 * (i.fx + i.fy)
         zmed = float(np.median(z[idx]))
-        d = max(1, int(math.ceil(p.voxel_mm * f / zmed)))  # depth-buffer cell >= one voxel on the surface
+        d = max(1, int(round(p.voxel_mm * f / zmed)))  # depth-buffer cell about one voxel on the surface
         hb, wb = i.height // d + 1, i.width // d + 1
         cu = (np.floor(u[idx] + 0.5) // d).astype(np.int64)
         cv_ = (np.floor(v[idx] + 0.5) // d).astype(np.int64)
         flat = cv_ * wb + cu
         zbuf = np.full(hb * wb, np.inf, np.float32)
         np.minimum.at(zbuf, flat, z[idx].astype(np.float32))
-        vis = z[idx] <= zbuf[flat] + 2.5 * p.voxel_mm
+        # each point covers its cell's neighbours too (3 x 3 minimum), so the buffer has no
+        # holes between surface points through which hidden points would show
+        zbuf = cv2.erode(zbuf.reshape(hb, wb), np.ones((3, 3), np.uint8)).reshape(-1)
+        vis = z[idx] <= zbuf[flat] + p.visibility_mm
         idx = idx[vis]
         # weight: how squarely the surface faces this camera
         ray = pts[idx] - vw.model.pose.center[None, :]
