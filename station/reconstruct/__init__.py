@@ -1,0 +1,1 @@
+"""Reconstruction: from a scan folder's images to a metric point cloud."""
