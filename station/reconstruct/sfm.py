@@ -17,9 +17,11 @@ centres lie on a circle around the table axis, which gives the station's y axis.
 Pipeline: SIFT on the CPU per image (cropped to its mask's bounding box, keypoints kept
 inside the mask), matching of ring-neighbour pairs only (each view with its +-N
 neighbours in its camera's ring and the other cameras' views at nearby angles, far
-fewer pairs than exhaustive matching), incremental mapping with one camera (intrinsics)
-per station camera started from the views' own intrinsics. The model is written in
-COLMAP's text format (docs/sfm-format.md).
+fewer pairs than exhaustive matching), then poses: triangulation at the encoder poses,
+every view placed on its own by PnP against the other views' points, bundle adjustment
+with all poses free (COLMAP's incremental mapping from the images alone fails on the
+demo rig's nearly affine views: docs/sfm.md). One camera (intrinsics) per station
+camera, held at the views' own intrinsics. The model is written in COLMAP's text format.
 
 Pixel convention: COLMAP puts pixel centres at +0.5 (the image's corner is (0, 0)),
 `station.camera_model` at integer coordinates; conversions add or remove 0.5.
@@ -365,51 +367,52 @@ def _map_from_encoder(db_path: Path, img_root: Path, views, names, ids, pairs, o
     finally:
         db.close()
 
-    say("mapping", 0, 3)
+    say("mapping", 0, 2)
     rec = pycolmap.triangulate_points(rec, str(db_path), str(img_root), str(out_dir / "tri0"),
                                       options=_triangulation_options(24.0, seed))
-    db = pycolmap.Database.open(str(db_path))
-    try:
-        est = pycolmap.AbsolutePoseEstimationOptions()
-        est.ransac.max_error = 8.0
-        est.ransac.random_seed = seed
-        ref = pycolmap.AbsolutePoseRefinementOptions()
-        ref.refine_focal_length = ref.refine_extra_params = False
-        poses, unplaced = {}, []
-        for name in names:
-            iid = ids[name]
-            uv, xyz = _correspondences(db, rec, iid, kp, pairs_of)
-            out = None
-            if len(uv) >= min_inliers:
-                out = pycolmap.estimate_and_refine_absolute_pose(uv, xyz, rec.cameras[rec.images[iid].camera_id], est, ref)
-            if out is None or int(out["num_inliers"]) < min_inliers:
-                unplaced.append(iid)
-            else:
-                poses[iid] = out["cam_from_world"]
-    finally:
-        db.close()
-    say("mapping", 1, 3)
-    for iid, pose in poses.items():
-        rec.frames[rec.images[iid].frame_id].rig_from_world = pose
-    for iid in unplaced:
-        rec.deregister_frame(rec.images[iid].frame_id)
-    if rec.num_reg_images() < MIN_VIEWS:
-        return rec
-    rec = pycolmap.triangulate_points(rec, str(db_path), str(img_root), str(out_dir / "tri1"),
-                                      options=_triangulation_options(4.0, seed))
-    if not bundle_adjust:
-        return rec
+    est = pycolmap.AbsolutePoseEstimationOptions()
+    est.ransac.max_error = 8.0
+    est.ransac.random_seed = seed
+    ref = pycolmap.AbsolutePoseRefinementOptions()
+    ref.refine_focal_length = ref.refine_extra_params = False
     ba = pycolmap.BundleAdjustmentOptions()
     ba.refine_focal_length = refine_intrinsics
     ba.refine_extra_params = refine_intrinsics
     ba.print_summary = False
     ba.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
-    pycolmap.bundle_adjustment(rec, ba)
-    say("mapping", 2, 3)
-    rec = pycolmap.triangulate_points(rec, str(db_path), str(img_root), str(out_dir / "tri2"),
-                                      options=_triangulation_options(4.0, seed))
-    pycolmap.bundle_adjustment(rec, ba)
-    say("mapping", 3, 3)
+    # two rounds: the second places every view again against the points of the first
+    # round's adjusted poses (a view placed wrongly on weak early points gets a second try)
+    for rnd in range(2):
+        db = pycolmap.Database.open(str(db_path))
+        try:
+            poses, unplaced = {}, []
+            for name in names:
+                iid = ids[name]
+                uv, xyz = _correspondences(db, rec, iid, kp, pairs_of)
+                out = None
+                if len(uv) >= min_inliers:
+                    cam = rec.cameras[rec.images[iid].camera_id]
+                    out = pycolmap.estimate_and_refine_absolute_pose(uv, xyz, cam, est, ref)
+                if out is None or int(out["num_inliers"]) < min_inliers:
+                    unplaced.append(iid)
+                else:
+                    poses[iid] = out["cam_from_world"]
+        finally:
+            db.close()
+        for iid, pose in poses.items():
+            if rec.images[iid].has_pose:
+                rec.frames[rec.images[iid].frame_id].rig_from_world = pose
+        if rnd == 1:
+            for iid in unplaced:
+                if rec.images[iid].has_pose:
+                    rec.deregister_frame(rec.images[iid].frame_id)
+        if rec.num_reg_images() < MIN_VIEWS:
+            return rec
+        rec = pycolmap.triangulate_points(rec, str(db_path), str(img_root), str(out_dir / f"tri{rnd + 1}"),
+                                          options=_triangulation_options(8.0 if rnd == 0 else 4.0, seed))
+        if bundle_adjust:
+            pycolmap.bundle_adjustment(rec, ba)
+        say("mapping", rnd + 1, 2)
     return rec
 
 
