@@ -211,7 +211,7 @@ class QcConfig:
 
     mask_iou_min: float = field(default=0.75, metadata={"min": 0.0, "max": 1.0})
     pose_residual_max_px: float = field(default=2.0, metadata=_pos(0.0))
-    stem_points_per_mm_min: float = field(default=10.0, metadata=_pos(0.0))
+    stem_points_per_mm_min: float = field(default=3.0, metadata=_pos(0.0))  # 1 mm voxels: a 2.5 mm stem gives ~5
     block_tolerance_rel: float = field(default=0.02, metadata=_pos(0.0))
 
 

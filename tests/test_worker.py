@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import os
 import signal
@@ -31,6 +33,8 @@ VIEWS = 8
 def scan(tmp_path):
     st = load_station(ROOT / "profiles/station-sim.yaml")
     pr = load_profile(ROOT / "profiles/massoniana-1y.yaml")
+    # noise images with no calibration: the reconstruction must refuse them at once (no SfM)
+    pr = dataclasses.replace(pr, reconstruct=dataclasses.replace(pr.reconstruct, sfm="never"))
 
     def make(views=VIEWS, written=None, status="complete", plant="W1"):
         f = ScanFolder.create(tmp_path, plant, pr, st, {}, time.time(), views, ["front", "oblique"])
@@ -54,10 +58,14 @@ def test_station_worker_once_processes_a_complete_scan(tmp_path, scan):
     jid = JobQueue(tmp_path).enqueue(f.path)
     r = _station("worker", "--data-dir", str(tmp_path), "--once")
     assert r.returncode == 0, r.stderr
-    assert "took 1 job" in r.stdout and "done 1" in r.stdout
+    assert "took 1 job" in r.stdout and "failed 1" in r.stdout
     job = JobQueue(tmp_path).job(jid)
-    assert job["status"] == "done" and job["finished_stages"] == ["verify", "contact_sheet"]
-    assert set(job["timings"]) == {"verify", "contact_sheet"} and job["timings"]["verify"]["wall_s"] > 0
+    # verify and the contact sheet run; the reconstruction refuses an uncalibrated scan without SfM,
+    # for good (no retry), and says what to do
+    assert job["status"] == "failed" and job["finished_stages"] == ["verify", "contact_sheet"]
+    assert job["attempts"] == 1 and "stage reconstruction" in job["last_error"]
+    assert "station calibrate" in job["last_error"]
+    assert {"verify", "contact_sheet"} <= set(job["timings"]) and job["timings"]["verify"]["wall_s"] > 0
     v = json.loads((f.path / "stages/verify.json").read_text())
     assert v["status"] == "ok" and v["counts"]["ok"] == 2 * VIEWS and v["counts"]["problems"] == 0
     cs = json.loads((f.path / "stages/contact_sheet.json").read_text())
@@ -65,7 +73,7 @@ def test_station_worker_once_processes_a_complete_scan(tmp_path, scan):
     sheet = cv2.imread(str(f.path / "stages/contact_sheet.png"))
     assert sheet.shape[1] == cs["size"]["width"] and sheet.shape[0] == cs["size"]["height"]
     assert sheet.std() > 10  # the thumbnails are there, not a blank page
-    assert Registry(tmp_path).scan(f.scan_id)["job_status"] == "done"
+    assert Registry(tmp_path).scan(f.scan_id)["job_status"] == "failed"
 
 
 def test_corrupt_image_fails_the_job_for_good_and_says_which(tmp_path, scan):
@@ -85,12 +93,12 @@ def test_corrupt_image_fails_the_job_for_good_and_says_which(tmp_path, scan):
 
 def test_incomplete_scan_verifies_with_missing_views_reported(tmp_path, scan):
     f = scan(views=VIEWS, written=5, status="incomplete")
-    (rec_v, rec_c) = run_stages(f)
+    (rec_v, rec_c) = run_stages(f, only=["verify", "contact_sheet"])
     assert rec_v["counts"]["missing"] == 6 and rec_v["counts"]["problems"] == 0
     assert rec_c["counts"]["missing"] == 6 and rec_c["counts"]["tiles"] == 10
     g = scan(views=VIEWS, written=5, status="complete", plant="W2")
     with pytest.raises(StageFailed, match="missing from a scan marked complete"):
-        run_stages(g)
+        run_stages(g, only=["verify", "contact_sheet"])
 
 
 def test_unexpected_error_is_retried_and_recorded(tmp_path, scan):
@@ -183,14 +191,15 @@ def test_worker_killed_mid_job_is_retried_from_its_last_finished_stage(tmp_path,
 
 def test_station_process_reruns_from_a_stage(tmp_path, scan):
     f = scan()
-    r = _station("process", str(f.path))
+    r = _station("process", str(f.path), "--only", "verify", "--only", "contact_sheet")
     assert r.returncode == 0, r.stderr
     assert "verify: ok" in r.stdout and "contact_sheet: ok" in r.stdout
     verify_before = (f.path / "stages/verify.json").read_text()
     sheet_before = json.loads((f.path / "stages/contact_sheet.json").read_text())["started_at"]
     r = _station("process", str(f.path), "--from", "contact_sheet")
-    assert r.returncode == 0, r.stderr
-    assert "verify" not in r.stdout
+    assert r.returncode == 1  # the reconstruction after it refuses the uncalibrated noise scan
+    assert "verify" not in r.stdout and "contact_sheet: ok" in r.stdout
+    assert "reconstruction: FAILED" in r.stderr and "station calibrate" in r.stderr
     assert (f.path / "stages/verify.json").read_text() == verify_before
     assert json.loads((f.path / "stages/contact_sheet.json").read_text())["started_at"] > sheet_before
     r = _station("process", str(tmp_path))

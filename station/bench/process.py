@@ -103,16 +103,26 @@ def _station_cmd() -> list[str]:
     return [sys.executable, "-m", "station.cli"]
 
 
-def make_scan(work: Path, size: tuple[int, int], args) -> tuple[Path, float | None]:
-    """A complete simulated scan at `size` under `work` (made now, or the one kept)."""
+def make_scan(work: Path, size: tuple[int, int], args, calibration_from: Path | None = None
+              ) -> tuple[Path, float | None]:
+    """A complete simulated scan at `size` under `work` (made now, or the one kept). The
+    first size's station is calibrated by the simulated technician (`--calibrate`); the
+    others get a copy of that calibration (the same lens on a re-binned sensor: the scan's
+    cameras scale the intrinsics to the images), so the seed's 3840 x 2748 costs no
+    calibration renders at full size."""
+    import shutil
+
     key = f"{size[0]}x{size[1]}"
     data_dir = work / key / f"seed{args.seed}_v{args.views}"
     found = _complete_scan(data_dir)
     if found is not None:
         return found, None
+    if calibration_from is not None and (calibration_from / "calibration").is_dir() \
+            and not (data_dir / "calibration").exists():
+        shutil.copytree(calibration_from / "calibration", data_dir / "calibration")
     st = station_file_for(args.station, size, work / key / "station.yaml")
     t0 = time.perf_counter()
-    cmd = _station_cmd() + ["scan", "--sim", "--station", str(st), "--profile", str(args.profile),
+    cmd = _station_cmd() + ["scan", "--sim", "--calibrate", "--station", str(st), "--profile", str(args.profile),
                             "--seed", str(args.seed), "--views", str(args.views), "--out", str(data_dir)]
     print(f"bench process: scanning at {key} ({args.views} views) into {data_dir}", file=sys.stderr, flush=True)
     r = subprocess.run(cmd)
@@ -151,9 +161,11 @@ def process_scan(scan: Path) -> dict:
 def measure(args) -> dict:
     sizes = parse_sizes(args.sizes)
     runs, scan_s = {}, {}
+    first_data = None
     for size in sizes:
         key = f"{size[0]}x{size[1]}"
-        scan, made_s = make_scan(args.work, size, args)
+        scan, made_s = make_scan(args.work, size, args, first_data)
+        first_data = first_data or scan.parent.parent
         if made_s is not None:
             scan_s[key] = made_s
         print(f"bench process: processing {scan}", file=sys.stderr, flush=True)

@@ -252,8 +252,9 @@ def _children(cells: np.ndarray) -> np.ndarray:
 
 
 def _test_view(sil: Silhouette, sat: np.ndarray, centres: np.ndarray, half: float, rule: str,
-               tol: float) -> tuple[np.ndarray, np.ndarray]:
-    """(hit, full) of cells of half-edge `half` in one view."""
+               tol: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(hit, full, outside) of cells of half-edge `half` in one view (outside: the cell
+    projects wholly outside the image)."""
     n = len(centres)
     if rule == "centre" and sil.P is not None:
         hc = centres @ sil.P[:, :3].T + sil.P[:, 3]
@@ -323,17 +324,23 @@ def _test_view(sil: Silhouette, sat: np.ndarray, centres: np.ndarray, half: floa
     full &= whole | gone
     hit |= unsure
     full &= ~unsure
-    return hit, full
+    return hit, full, gone
 
 
 def carve(silhouettes: Sequence[Silhouette], grid: GridSpec, *, rule: Literal["footprint", "centre"] = "footprint",
           tolerance_px: float = 0.0, allowed_misses: int = 0, coarse_cells: int = 8,
-          progress: Callable[[str, float], None] | None = None) -> CarveResult:
+          min_covering: int = 0, progress: Callable[[str, float], None] | None = None) -> CarveResult:
     """Carve `grid` with every silhouette; `rule` is the finest level's test (coarser
     levels always use the footprint, which bounds every finer test, so nothing that the
     finest test keeps is lost on the way down). A cell survives up to `allowed_misses`
     views that see no foreground there (a hole in one mask then does not cut the plant;
-    Phenomenal's `error_tolerance`)."""
+    Phenomenal's `error_tolerance`).
+
+    `min_covering`: a cell that projects wholly outside the image of a silhouette with
+    `outside="keep"` is not judged by that view, and is carved when fewer than this many
+    views have it in their image at all. A camera that sees only part of the box (the
+    front camera misses the platter's near edge) then neither carves what lies beyond
+    its frame nor leaves the parts no camera sees standing."""
     if not silhouettes:
         raise CarveError("carve: no silhouettes")
     if rule not in ("footprint", "centre"):
@@ -360,6 +367,8 @@ def carve(silhouettes: Sequence[Silhouette], grid: GridSpec, *, rule: Literal["f
     # decided[c, view]: inside, or a miss already counted in `misses` (children inherit both)
     decided = np.zeros_like(inside)
     misses = np.zeros(len(cells), np.int16)
+    outs = np.zeros(len(cells), np.int16)  # keep-views in whose image the cell does not lie
+    max_outs = n_views - int(min_covering) if min_covering else n_views
     # order views so the emptiest silhouettes come first: they drop the most cells early
     order = sorted(range(n_views), key=lambda i: silhouettes[i].foreground_px)
     tests = 0
@@ -370,6 +379,7 @@ def carve(silhouettes: Sequence[Silhouette], grid: GridSpec, *, rule: Literal["f
             # the finest level holds only cells whose centres lie in the box
             keep = np.all((cells >= k0) & (cells < k1), axis=1)
             cells, inside, decided, misses = cells[keep], inside[keep], decided[keep], misses[keep]
+            outs = outs[keep]
         n_in = len(cells)
         alive = misses <= allowed_misses
         final_rule = rule if lv == 0 else "footprint"
@@ -384,10 +394,14 @@ def carve(silhouettes: Sequence[Silhouette], grid: GridSpec, *, rule: Literal["f
             for a in range(0, len(idx), _CHUNK):
                 sub = idx[a:a + _CHUNK]
                 centres = (cells[sub].astype(np.float64) + 0.5) * size
-                hit, f = _test_view(sil, sat, centres, size / 2, final_rule, tolerance_px)
+                hit, f, gone = _test_view(sil, sat, centres, size / 2, final_rule, tolerance_px)
                 miss = sub[~hit]
                 misses[miss] += 1
                 alive[miss] = misses[miss] <= allowed_misses
+                if sil.outside == "keep" and min_covering:
+                    out = sub[gone]  # wholly outside: so are the children, decided below
+                    outs[out] += 1
+                    alive[out] &= outs[out] <= max_outs
                 inside[sub[f], byte] |= bit
                 decided[sub[f | ~hit], byte] |= bit
             del sat
@@ -401,6 +415,7 @@ def carve(silhouettes: Sequence[Silhouette], grid: GridSpec, *, rule: Literal["f
             inside = np.repeat(inside[split], 8, axis=0)
             decided = np.repeat(decided[split], 8, axis=0)
             misses = np.repeat(misses[split], 8)
+            outs = np.repeat(outs[split], 8)
         else:
             cells = cells[alive]
         per_level.append({"level": lv, "edge_mm": size, "tested": n_in, "kept": kept,

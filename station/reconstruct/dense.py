@@ -120,7 +120,7 @@ def prepare_views(views, p: DenseParams, progress=None) -> tuple[list[_View], li
             continue
         keep = used + lv.image.nbytes <= budget
         used += lv.image.nbytes if keep else 0
-        out.append(_View(v, Silhouette.from_camera(lv.model, mask, f"{lv.camera}/{lv.view}"), lv.model,
+        out.append(_View(v, Silhouette.from_camera(lv.model, mask, f"{lv.camera}/{lv.view}", outside="keep"), lv.model,
                          lv.image if keep else None))
         _progress(progress, f"masks {i + 1}/{len(views)}", 0.1 * (i + 1) / len(views))
     return out, problems
@@ -307,7 +307,7 @@ def dense_cloud(views, profile_or_params=None, *, voxel_mm: float | None = None,
     t = time.perf_counter()
     grid = GridSpec(tuple(p.box_lo_mm), tuple(p.box_hi_mm), p.voxel_mm)
     cr: CarveResult = carve([v.sil for v in prepared], grid, rule="centre", tolerance_px=p.tolerance_px,
-                            allowed_misses=p.allowed_misses,
+                            allowed_misses=p.allowed_misses, min_covering=max(p.min_views, len(prepared) // 2),
                             progress=lambda m, f: _progress(progress, m, 0.1 + 0.35 * f))
     times["carve"] = time.perf_counter() - t
     info["carve"] = cr.info

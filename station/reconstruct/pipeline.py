@@ -161,8 +161,7 @@ def reconstruct(folder, out_dir: Path, *, progress: Progress | None = None) -> R
                                     f"or missed step?): " + ", ".join(f"{c}/{v}" for c, v in check.flagged[:8]))
             else:
                 frame = to_station_frame(res, views)
-                record["sfm"]["frame"] = {"axis_tilt_deg": frame.tilt_deg if hasattr(frame, "tilt_deg") else None,
-                                          "warnings": list(getattr(frame, "warnings", []))}
+                record["sfm"]["frame"] = frame.to_dict() if hasattr(frame, "to_dict") else {}
                 registered = []
                 for v in views:
                     cam = res.cameras.get((v.camera, int(v.view)))

@@ -21,7 +21,7 @@ import numpy as np
 class QcThresholds:
     mask_iou_min: float = 0.75
     pose_residual_max_px: float = 2.0
-    stem_points_per_mm_min: float = 10.0
+    stem_points_per_mm_min: float = 3.0
     block_tolerance_rel: float = 0.02
 
     @classmethod
@@ -153,9 +153,11 @@ def run_qc(*, views: Sequence | None = None, points_world: np.ndarray | None = N
     if block_check is not None:
         out["block"] = block_check
         out["block_max_abs_rel_err"] = block_check["max_abs_rel_err"]
-        if block_check["max_abs_rel_err"] > thresholds.block_tolerance_rel:
+        out["block_height_rel_err"] = block_check["height_rel_err"]
+        # the height, the seed's measure: a visual hull overstates a box's width and depth
+        if abs(block_check["height_rel_err"]) > thresholds.block_tolerance_rel:
             reasons.append(f"calibration block measures {np.round(block_check['measured_mm'], 2).tolist()} mm, "
-                           f"true {block_check['true_mm']} mm (off by {100 * block_check['max_abs_rel_err']:.1f} % "
+                           f"true {block_check['true_mm']} mm (height off by {100 * block_check['height_rel_err']:+.1f} % "
                            f"> {100 * thresholds.block_tolerance_rel:g} %)")
     else:
         out["block"], out["block_max_abs_rel_err"] = None, None

@@ -8,7 +8,8 @@ each side face and the top face is a peak in the points' coordinate across it, a
 bottom edge (the block stands on the platter, which is background) is extrapolated from
 the lowest 2-20 % of its points (uniform in height on the side faces). Every scan
 reports the measured block against its true size; when poses are not metric (SfM), the
-scale is the median of the three ratios true / measured (the seed's is the height's).
+scale is the true height over the measured height (the seed's ratio; the hull of a box is
+wider than the box at its vertical edges, so width and depth are reported, not used).
 """
 
 from __future__ import annotations
@@ -36,8 +37,10 @@ class BlockFit:
 
     @property
     def scale(self) -> float:
-        """mm per cloud unit: median over (w, h, d) of true / measured."""
-        return float(np.median(np.asarray(self.true_size_mm) / self.size))
+        """mm per cloud unit: true height / measured height, the seed's ratio. Width and depth
+        are not used: a visual hull of a box from a ring of views is wider than the box at
+        its vertical edges (a few % at 24 views), while its top face and its foot are exact."""
+        return float(self.true_size_mm[1] / self.size[1])
 
     def check(self, scale: float = 1.0) -> dict:
         """The block measured at `scale` (mm per unit) against its true size."""

@@ -87,8 +87,9 @@ def test_estop_mid_move_reaches_the_wire_before_the_next_poll(rig_factory):
     rig.wait_lcd("view 3/6")
     wait_for(lambda: tt.motion.is_moving(rig.clock.now()), 60, "a move in progress")
     rig.panel.press("estop")
-    lcd = rig.wait_lcd("E-STOP")
-    assert "OK=acknowledge" in lcd
+    # the panel redraws line by line: wait for the whole e-stop screen, not its first line
+    lcd = rig.wait_lcd("OK=acknowledge")
+    assert "E-STOP" in lcd
     seen_at = rig.daemon.stop_key_at
     assert seen_at is not None
     after = [e for e in list(tt.wire_log) if e.wall_s >= seen_at]
@@ -150,7 +151,15 @@ def test_worker_killed_mid_job_is_retried(rig_factory):
 
     from e2e_rig import REPO
 
-    rig = rig_factory(views=12)
+    import dataclasses
+
+    from station.config import load_profile
+    from e2e_rig import PROFILE
+
+    # the rig has no calibration: without SfM the reconstruction refuses the scan at once, for good
+    prof = load_profile(PROFILE)
+    prof = dataclasses.replace(prof, reconstruct=dataclasses.replace(prof.reconstruct, sfm="never"))
+    rig = rig_factory(views=12, profile=prof)
     rig.panel.type_digits("8")
     rig.panel.press("start")
     rig.wait_lcd("Scan complete")
@@ -174,10 +183,11 @@ def test_worker_killed_mid_job_is_retried(rig_factory):
     def retried():
         r = subprocess.run(cmd + ["--once", "--lease", "30"], cwd=REPO, env=env, capture_output=True, timeout=120)
         assert r.returncode == 0, r.stderr
-        return q.job(job["id"])["status"] == "done"
-    wait_for(retried, 60, "the job retried to completion")
+        return q.job(job["id"])["status"] in ("done", "failed")
+    wait_for(retried, 60, "the job retried to its end")
     final = q.job(job["id"])
-    assert final["attempts"] == 2
+    assert final["attempts"] == 2 and final["status"] == "failed"
+    assert final["finished_stages"] == ["verify", "contact_sheet"] and "stage reconstruction" in final["last_error"]
     scan = ScanFolder.open(_scan_dirs(data)[0]).path
     verify = json.loads((scan / "stages" / "verify.json").read_text())
     assert (scan / "stages" / "contact_sheet.png").is_file()

@@ -63,6 +63,11 @@ def scan_sim(station, data_dir: Path, views: int, size=SCAN_SIZE, step_deg: floa
 @pytest.fixture(scope="module")
 def calibrated(tmp_path_factory):
     st = load_station(ROOT / "profiles" / "station-sim.yaml")
+    # the simulated lens has k1, k2 and tangential terms: this test is about one world, not
+    # about the model choice (tests/calibration), so the 22 cheap views solve the lens's own
+    # model (with `auto` they leave the oblique centre 3.6 px off at 480 px)
+    st = dataclasses.replace(st, calibration=dataclasses.replace(
+        st.calibration, intrinsics_model="focal+k1+k2+centre+tangential"))
     data = tmp_path_factory.mktemp("calibrated")
     before = needs_calibration(data, st)
     fig = calibrate_sim_station(st, data, size=(480, 344), turntable_size=(640, 458), poses=22,

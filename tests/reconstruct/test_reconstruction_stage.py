@@ -1,0 +1,132 @@
+"""The reconstruction stage on a real (small) simulated scan: outputs, record, bad input.
+
+One scan is made per module (24 views x 2 cameras at 480 x 344, calibrated from the
+simulator's true cameras, seed 23: not a seed the reconstruction was tuned on); each bad
+input case works on a copy of it, and the original folder must come out untouched.
+Accuracy is measured for real by `station bench process` on full scans; here the bounds
+only catch a pipeline that has gone wrong (a wrong frame, a wrong scale, a lost stem).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+
+sys.path.insert(0, str(Path(__file__).parent))
+from sim_scan import ROOT, sim_scan  # noqa: E402
+
+from station.scan.folder import ScanFolder  # noqa: E402
+from station.stages import STAGES, StageFailed, run_stage  # noqa: E402
+
+STAGE = STAGES["reconstruction"]
+
+
+def _hashes(path: Path) -> dict[str, str]:
+    return {str(p.relative_to(path)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(path.rglob("*")) if p.is_file() and "stages" not in p.parts}
+
+
+@pytest.fixture(scope="module")
+def scan(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("recon")
+    # at 480 px a pixel is about 1 mm at the axis, 1.7 % of the block's 60 mm height: the
+    # quality check's block tolerance is set for that, as a station with such cameras would
+    prof = yaml.safe_load((ROOT / "profiles/massoniana-1y.yaml").read_text())
+    prof["profile"]["reconstruct"] = {"qc": {"block_tolerance_rel": 0.06}}
+    (tmp / "profile.yaml").write_text(yaml.safe_dump(prof, sort_keys=False))
+    folder = sim_scan(tmp / "data", seed=23, views=24, size=(480, 344), profile_file=tmp / "profile.yaml")
+    return folder.path
+
+
+@pytest.fixture(scope="module")
+def processed(scan):
+    before = _hashes(scan)
+    rec = run_stage(ScanFolder.open(scan), STAGE)
+    return scan, rec, before
+
+
+def _copy(scan: Path, tmp_path: Path) -> Path:
+    dst = tmp_path / scan.name
+    shutil.copytree(scan, dst, ignore=shutil.ignore_patterns("stages"))
+    return dst
+
+
+def test_stage_writes_the_cloud_its_pictures_and_record(processed):
+    import open3d as o3d
+
+    scan, rec, before = processed
+    out = scan / "stages"
+    assert _hashes(scan) == before  # the stage writes under stages/ only
+    on_disk = json.loads((out / "reconstruction.json").read_text())
+    assert on_disk["status"] == "ok" and on_disk["qc"]["passed"] is True, on_disk["qc"]["reasons"]
+    for key in ("stages_s", "total_s", "points", "scale", "scale_source", "qc"):
+        assert key in on_disk
+    assert on_disk["scale"] == 1.0 and on_disk["scale_source"] == "calibration"
+    assert on_disk["poses"]["source"] == "calibrated"
+    assert on_disk["qc"]["mask_iou_min"] > 0.75 and on_disk["qc"]["views_checked"] == 48
+    cloud = o3d.io.read_point_cloud(str(out / "cloud.ply"))
+    raw = o3d.io.read_point_cloud(str(out / "cloud_raw.ply"))
+    assert cloud.has_colors() and cloud.has_normals() and len(cloud.points) == on_disk["points"]["clean"]
+    assert len(raw.points) == on_disk["points"]["raw"] >= len(cloud.points) > 10_000
+    P = np.asarray(cloud.points)
+    # the pot frame: the rim at y = 0 (the outermost points there at the rim's radius), the
+    # plant above it, the pot below
+    assert np.percentile(P[:, 1], 99.5) > 50 and P[:, 1].min() < -40
+    rim = on_disk["alignment"]["rim"]
+    ring = P[np.abs(P[:, 1]) < 1.0]
+    assert abs(np.percentile(np.hypot(ring[:, 0], ring[:, 2]), 99) - rim["radius"]) < 2.0
+    assert rim["inliers"] >= 0.8 * rim["samples"]
+    for view in ("front", "side"):
+        img = cv2.imread(str(out / f"cloud_{view}.png"))
+        assert img is not None and img.std() > 5
+    acc = on_disk["accuracy"]  # the simulator's truth travels with the scan
+    assert abs(acc["scale_rel_err"]) < 0.01 and abs(acc["height_rel_err"]) < 0.1
+    assert acc["stem_completeness_1mm"] > 0.3 and acc["median_dist_mm"] < 3.0
+
+
+def test_a_missing_and_a_corrupt_view_are_left_out_and_reported(scan, tmp_path):
+    bad = _copy(scan, tmp_path)
+    (bad / "images/front/view_003.png").unlink()
+    (bad / "images/oblique/view_010.png").write_bytes(b"\x89PNG\r\n\x1a\n not an image")
+    before = _hashes(bad)
+    rec = run_stage(ScanFolder.open(bad), STAGE)
+    left = {(p["camera"], p["view"]): p["reason"] for p in rec["dense"]["views_left_out"]}
+    assert set(left) == {("front", 3), ("oblique", 10)}
+    assert "view_003.png" in left[("front", 3)] and "view_010.png" in left[("oblique", 10)]
+    assert any("front/3" in m for m in rec["messages"]) and any("oblique/10" in m for m in rec["messages"])
+    assert rec["dense"]["views_used"] == 46
+    assert _hashes(bad) == before
+
+
+def test_an_empty_scene_is_a_clear_failure(scan, tmp_path):
+    bad = _copy(scan, tmp_path)
+    for img in (bad / "images").rglob("*.png"):
+        blank = np.zeros_like(cv2.imread(str(img)))
+        cv2.imwrite(str(img), blank)
+    with pytest.raises(StageFailed, match="empty scene"):
+        run_stage(ScanFolder.open(bad), STAGE)
+    rec = json.loads((bad / "stages/reconstruction.json").read_text())
+    assert rec["status"] == "failed" and rec["qc"]["passed"] is False
+
+
+def test_no_calibration_and_no_sfm_is_refused_with_what_to_do(scan, tmp_path):
+    bad = _copy(scan, tmp_path)
+    doc = json.loads((bad / "calibration.json").read_text())
+    for cam in doc["cameras"].values():
+        cam["id"] = None  # as a scan made before any calibration records it
+        cam.pop("file", None)
+        cam.pop("sha256", None)
+    (bad / "calibration.json").write_text(json.dumps(doc))
+    prof = yaml.safe_load((bad / "profile.yaml").read_text())
+    prof["profile"].setdefault("reconstruct", {})["sfm"] = "never"
+    (bad / "profile.yaml").write_text(yaml.safe_dump(prof, sort_keys=False))
+    with pytest.raises(StageFailed, match="station calibrate"):
+        run_stage(ScanFolder.open(bad), STAGE)
