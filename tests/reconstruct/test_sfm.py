@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
@@ -28,39 +27,14 @@ from firmware_sim.world.seedling import build_seedling
 from station.camera_model import CameraModel, Intrinsics, Pose, rotation_y
 from station.reconstruct import sfm
 from station.reconstruct.sfm import SfmError, compare_with_encoder, run_sfm, to_station_frame
+from sim_views import SimView as View  # noqa: E402  (the ViewCamera fields SfM reads)
+from sim_views import _Still as _Table  # noqa: E402  (a table standing still at one angle)
 
 W, H = 640, 458
 VIEWS = 12
 STEP = 5.0
 CAMERAS = ("front", "oblique")
 BACKGROUND = np.array([40, 45, 50])  # the seed paper's background threshold (RGB)
-
-
-@dataclass
-class View:
-    """The fields of station.scan.cameras.ViewCamera that SfM reads."""
-
-    camera: str
-    view: int
-    image_path: Path
-    encoder_deg: float
-    model: CameraModel
-    calibration_id: str = "sim-true"
-    source: str = "calibrated"
-    warnings: list = field(default_factory=list)
-
-
-class _Table:
-    """A turntable standing still at `angle` (the world reads angle_at / accel_segments)."""
-
-    def __init__(self) -> None:
-        self.angle = 0.0
-
-    def angle_at(self, t: float) -> float:
-        return self.angle
-
-    def accel_segments(self):
-        return []
 
 
 def _rig() -> dict[str, CameraModel]:
