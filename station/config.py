@@ -196,10 +196,14 @@ class TraitsConfig:
 
 @dataclass(frozen=True)
 class CleanConfig:
-    """Cloud cleaning (docs/config.md): the seed's background colour box and SOR k = 6."""
+    """Cloud cleaning (docs/config.md): background colour (the masks' box,
+    `reconstruct.background_*_rgb`), the hull's lid over the soil, SOR k = 6."""
 
-    background_rgb_min: tuple[int, int, int] = field(default=(0, 0, 0), metadata={"min": 0, "max": 255})
-    background_rgb_max: tuple[int, int, int] = field(default=(40, 45, 50), metadata={"min": 0, "max": 255})
+    # removed: the cleaning uses reconstruct.background_min_rgb / background_max_rgb; still
+    # read so that the profile copies in older scan folders load (they must then match)
+    background_rgb_min: tuple[int, int, int] | None = None
+    background_rgb_max: tuple[int, int, int] | None = None
+    drop_lid: bool = True  # remove the visual hull's lid over the soil inside the rim
     sor_neighbours: int = field(default=6, metadata={"min": 1, "max": 100})
     sor_std_ratio: float = field(default=2.0, metadata=_pos(0.1))
     voxel_mm: float = field(default=0.0, metadata=_pos(0.0))  # 0: no down-sampling
@@ -220,8 +224,17 @@ class ReconstructConfig:
     """Reconstruction (docs/reconstruction.md, docs/config.md): masks and carving, poses
     (SfM), cleaning, quality check."""
 
-    background_min_rgb: tuple[int, int, int] = (0, 0, 0)  # the seed's black-box range (masks)
-    background_max_rgb: tuple[int, int, int] = (40, 45, 50)
+    # the black box: a pixel (masks) or a cloud point (cleaning) with every channel in this
+    # range is background; (12, 12, 12) is the box's noise, the seed's (40, 45, 50) lost the
+    # shaded needles (docs/reconstruction.md)
+    background_min_rgb: tuple[int, int, int] = field(default=(0, 0, 0), metadata={"min": 0, "max": 255})
+    background_max_rgb: tuple[int, int, int] = field(default=(12, 12, 12), metadata={"min": 0, "max": 255})
+    # the platter: where a pixel's ray meets it (radius about the axis, top at y = 0), dark
+    # neutral grey is background too; 0 turns the rule off
+    platter_radius_mm: float = field(default=160.0, metadata={"min": 0.0, "max": 2000.0})
+    platter_thickness_mm: float = field(default=15.0, metadata={"min": 0.0, "max": 500.0})
+    platter_max_rgb: tuple[int, int, int] = field(default=(30, 30, 30), metadata={"min": 0, "max": 255})
+    platter_max_chroma: int = field(default=6, metadata={"min": 0, "max": 255})
     voxel_mm: float = field(default=1.0, metadata={"min": 0.05, "max": 50.0})
     mask_tolerance_px: float = field(default=0.4, metadata={"min": 0.0, "max": 5.0})
     allowed_misses: int = field(default=1, metadata={"min": 0, "max": 10})
@@ -231,6 +244,13 @@ class ReconstructConfig:
     sfm_neighbours: int = field(default=8, metadata={"min": 1, "max": 36})
     clean: CleanConfig = field(default_factory=CleanConfig)
     qc: QcConfig = field(default_factory=QcConfig)
+
+    def __post_init__(self) -> None:
+        for old, new in (("background_rgb_min", "background_min_rgb"), ("background_rgb_max", "background_max_rgb")):
+            v = getattr(self.clean, old)
+            if v is not None and tuple(v) != tuple(getattr(self, new)):
+                raise ValueError(f"reconstruct.clean.{old} = {list(v)}: this key is gone, the cleaning uses "
+                                 f"reconstruct.{new} (now {list(getattr(self, new))}); delete it or set {new}")
 
     @property
     def tolerance_px(self) -> float:  # the name station.reconstruct.dense.DenseParams uses

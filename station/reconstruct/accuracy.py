@@ -13,7 +13,10 @@ The figures are the ones issue 8 names:
 - stem_mean_dist_mm: the same over the cloud points nearest to a stem sample;
 - stem_completeness_1mm: share of the true stem samples with a cloud point within 1 mm;
 - stem_width_rel_err: stem width 20-50 mm above the soil (2 x median distance of the
-  points to their slice's fitted circle centre, 5 mm slices), cloud / truth - 1;
+  points to their slice's fitted circle centre, 5 mm slices), cloud / truth - 1, over
+  the cloud points whose nearest true surface is the stem (what a perfect segmentation
+  hands the traits; the needles that leave the stem there would otherwise widen it:
+  `stem_width_all_points_rel_err` keeps that figure, every point near the stem);
 - height_rel_err: (max y of the cloud - soil y) / (max y of the true plant - soil y) - 1;
 - scale_rel_err: the scale of the similarity (scale, rotation, translation) that best
   fits the cloud onto the true pot, stem and block surfaces (point-to-plane ICP), - 1.
@@ -135,11 +138,15 @@ def accuracy(points: np.ndarray, truth_points: np.ndarray, truth_labels: np.ndar
     if len(true_stem):
         ds, _ = cKDTree(P).query(true_stem, distance_upper_bound=completeness_mm)
         out["stem_completeness_1mm"] = float(np.isfinite(ds).mean())
-        wc, wt = stem_width(P, true_stem, soil_y_mm)
+        wc, wt = stem_width(P[stem_pts], true_stem, soil_y_mm)
         out["stem_width_mm"], out["stem_width_true_mm"] = wc, wt
         out["stem_width_rel_err"] = (wc / wt - 1.0) if (wc is not None and wt) else None
+        wa, _ = stem_width(P, true_stem, soil_y_mm)
+        out["stem_width_all_points_mm"] = wa
+        out["stem_width_all_points_rel_err"] = (wa / wt - 1.0) if (wa is not None and wt) else None
     else:
-        out.update(stem_completeness_1mm=None, stem_width_mm=None, stem_width_true_mm=None, stem_width_rel_err=None)
+        out.update(stem_completeness_1mm=None, stem_width_mm=None, stem_width_true_mm=None, stem_width_rel_err=None,
+                   stem_width_all_points_mm=None, stem_width_all_points_rel_err=None)
     if len(plant):
         h_c, h_t = float(P[:, 1].max() - soil_y_mm), float(plant[:, 1].max() - soil_y_mm)
         out.update(height_mm=h_c, height_true_mm=h_t, height_rel_err=h_c / h_t - 1.0)

@@ -1,8 +1,10 @@
-"""Cloud cleaning (issue 8, item 6): background colour, Statistical Outlier Removal, voxels.
+"""Cloud cleaning (issue 8, item 6): background colour, Statistical Outlier Removal, voxels,
+and, once the cloud is in the pot frame, the visual hull's lid over the soil.
 
 The seed paper removes every point whose colour lies in the box RGB (0,0,0)...(40,45,50)
 (the black box showing through), then runs Statistical Outlier Removal with k = 6
-neighbours. Each step here reports how many points it removed, so a stage can record
+neighbours. The station's box is the masks' (`reconstruct.background_*_rgb`, default
+(0,0,0)...(12,12,12)): the seed's box also removed shaded needles. Each step here reports how many points it removed, so a stage can record
 what cleaning did to a scan. Deterministic: same cloud in, same cloud out.
 """
 
@@ -79,7 +81,7 @@ def voxel_downsample(points: np.ndarray, colours: np.ndarray | None, voxel: floa
 
 
 def clean_cloud(points: np.ndarray, colours: np.ndarray | None = None, *, background_rgb_min=(0, 0, 0),
-                background_rgb_max=(40, 45, 50), sor_neighbours: int = 6, sor_std_ratio: float = 2.0,
+                background_rgb_max=(12, 12, 12), sor_neighbours: int = 6, sor_std_ratio: float = 2.0,
                 voxel_mm: float = 0.0) -> CleanResult:
     """Background colour (when colours are given), then SOR, then optional voxels.
 
@@ -111,8 +113,44 @@ def clean_cloud(points: np.ndarray, colours: np.ndarray | None = None, *, backgr
     return CleanResult(pts, col, kept, steps)
 
 
-def clean_with_config(points: np.ndarray, colours: np.ndarray | None, cfg) -> CleanResult:
-    """`clean_cloud` with a profile's `reconstruct.clean` section (station.config.CleanConfig)."""
-    return clean_cloud(points, colours, background_rgb_min=cfg.background_rgb_min,
-                       background_rgb_max=cfg.background_rgb_max, sor_neighbours=cfg.sor_neighbours,
-                       sor_std_ratio=cfg.sor_std_ratio, voxel_mm=cfg.voxel_mm)
+def clean_with_config(points: np.ndarray, colours: np.ndarray | None, cfg, background=None) -> CleanResult:
+    """`clean_cloud` with a profile's `reconstruct.clean` section (station.config.CleanConfig);
+    `background`: the (min, max) RGB box, the profile's `reconstruct.background_*_rgb`
+    (None: the section's old keys if set, else the default box)."""
+    if background is None:
+        lo = getattr(cfg, "background_rgb_min", None) or (0, 0, 0)
+        hi = getattr(cfg, "background_rgb_max", None) or (12, 12, 12)
+    else:
+        lo, hi = background
+    return clean_cloud(points, colours, background_rgb_min=tuple(lo), background_rgb_max=tuple(hi),
+                       sor_neighbours=cfg.sor_neighbours, sor_std_ratio=cfg.sor_std_ratio, voxel_mm=cfg.voxel_mm)
+
+
+def lid_points(points: np.ndarray, rim_radius_mm: float, cap_slope: float, *, wall_mm: float = 3.0,
+               margin_mm: float = 1.0, stem_band_mm: float = 10.0) -> tuple[np.ndarray, dict]:
+    """The visual hull's lid over the soil, in the pot frame (rim centre at the origin, y up).
+
+    Why: silhouettes cannot see into the pot, so the hull closes it with a cap over the
+    rim, 5-15 mm above the soil; its points are no surface of the plant or pot. From a
+    camera whose rays over the rim fall at slope `cap_slope` (tan of its elevation above
+    the rim plane, the lowest camera's), the cap at distance r from the axis is at most
+    (R - r) * slope above the rim. A point inside the wall (r < R - wall_mm), above the rim
+    plane (- 1.5 margin: the pot's wall below tapers inwards) and below that height
+    (+ margin) is the cap, except the stem's column: the points within the stem's
+    radius of its axis, found in the `stem_band_mm` just above the cap's top.
+    Returns (lid mask, figures)."""
+    P = np.asarray(points, np.float64)
+    R = float(rim_radius_mm)
+    r = np.hypot(P[:, 0], P[:, 2])
+    cap = (R - r) * float(cap_slope) + margin_mm
+    lid = (r < R - wall_mm) & (P[:, 1] < cap) & (P[:, 1] > -1.5 * margin_mm)
+    top = R * float(cap_slope) + margin_mm
+    band = (P[:, 1] >= top) & (P[:, 1] < top + stem_band_mm) & (r < 0.3 * R)
+    info = {"rim_radius_mm": R, "cap_slope": float(cap_slope), "cap_top_mm": top}
+    if band.sum() >= 10:
+        c = np.median(P[band][:, [0, 2]], axis=0)
+        rho = float(np.percentile(np.linalg.norm(P[band][:, [0, 2]] - c, axis=1), 90)) + 0.5
+        stem = np.linalg.norm(P[:, [0, 2]] - c, axis=1) <= rho
+        lid &= ~stem
+        info.update(stem_axis_xz_mm=[float(c[0]), float(c[1])], stem_column_radius_mm=rho)
+    return lid, info

@@ -35,7 +35,8 @@ import cv2
 import numpy as np
 
 from station.reconstruct.carve import CarveResult, GridSpec, Silhouette, carve
-from station.reconstruct.masks import SEED_BACKGROUND_MAX, SEED_BACKGROUND_MIN, foreground_mask
+from station.reconstruct.masks import (BACKGROUND_MAX, BACKGROUND_MIN, PLATTER_MAX, PLATTER_MAX_CHROMA,
+                                       foreground_mask, platter_region)
 from station.reconstruct.views import ViewError, load_view, pinhole, problem
 
 _FACE_DIRS = np.array([(-1, 0, 0), (1, 0, 0), (0, -1, 0), (0, 1, 0), (0, 0, -1), (0, 0, 1)], np.float64)
@@ -47,8 +48,13 @@ class DenseError(ValueError):
 
 @dataclass(frozen=True)
 class DenseParams:
-    background_min_rgb: tuple[int, int, int] = SEED_BACKGROUND_MIN
-    background_max_rgb: tuple[int, int, int] = SEED_BACKGROUND_MAX
+    background_min_rgb: tuple[int, int, int] = BACKGROUND_MIN
+    background_max_rgb: tuple[int, int, int] = BACKGROUND_MAX
+    # the platter: dark neutral grey where a pixel's ray meets it is background (masks.py)
+    platter_radius_mm: float = 160.0  # 0: no platter rule
+    platter_thickness_mm: float = 15.0
+    platter_max_rgb: tuple[int, int, int] = PLATTER_MAX
+    platter_max_chroma: int = PLATTER_MAX_CHROMA
     voxel_mm: float = 1.0
     tolerance_px: float = 0.4
     allowed_misses: int = 1
@@ -103,6 +109,14 @@ def _progress(cb, msg: str, frac: float) -> None:
         cb(msg, frac)
 
 
+def view_mask(image: np.ndarray, model, p: DenseParams) -> np.ndarray:
+    """The foreground of one undistorted view (pinhole `model`): the box's black and,
+    where the rays meet the platter, its dark grey are background (masks.py)."""
+    region = platter_region(model, p.platter_radius_mm, p.platter_thickness_mm) if p.platter_radius_mm > 0 else None
+    return foreground_mask(image, p.background_min_rgb, p.background_max_rgb, platter=region,
+                           platter_max=p.platter_max_rgb, platter_max_chroma=p.platter_max_chroma)
+
+
 def prepare_views(views, p: DenseParams, progress=None) -> tuple[list[_View], list[dict]]:
     """Load, undistort and mask every view; (usable views, problems)."""
     out, problems = [], []
@@ -112,7 +126,7 @@ def prepare_views(views, p: DenseParams, progress=None) -> tuple[list[_View], li
     for i, v in enumerate(views):
         try:
             lv = load_view(v)
-            mask = foreground_mask(lv.image, p.background_min_rgb, p.background_max_rgb)
+            mask = view_mask(lv.image, lv.model, p)
             if not mask.any():
                 raise ViewError(f"{lv.image_path}: no foreground at all (lights off, or nothing on the platter?)")
         except (ViewError, OSError, cv2.error) as e:

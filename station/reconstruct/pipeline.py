@@ -190,7 +190,8 @@ def reconstruct(folder, out_dir: Path, *, progress: Progress | None = None) -> R
 
     # --- cleaning ----------------------------------------------------------------------
     with timer("clean"):
-        cleaned = clean_with_config(dense.points, dense.colors, rc.clean)
+        cleaned = clean_with_config(dense.points, dense.colors, rc.clean,
+                                    background=(rc.background_min_rgb, rc.background_max_rgb))
     record["clean"] = cleaned.report()
     record["points"]["clean"] = int(len(cleaned.points))
     normals = dense.normals[cleaned.kept] if dense.normals is not None else None
@@ -219,11 +220,18 @@ def reconstruct(folder, out_dir: Path, *, progress: Progress | None = None) -> R
     record["scale_source"] = frame["scale_source"]
     record["transform"] = np.asarray(T).tolist()
     P = align_mod.apply_transform(T, cleaned.points)
+    colours, normals, world = cleaned.colours, _rotate_normals(T, normals), cleaned.points
+    if rc.clean.drop_lid:
+        with timer("lid"):
+            keep = _lid_keep(P, T, views, frame, record)
+        P, world = P[keep], world[keep]
+        colours = colours[keep] if colours is not None else None
+        normals = normals[keep] if normals is not None else None
 
     # --- quality check -----------------------------------------------------------------
     with timer("qc"):
         qc_views = ((model, sil.full_mask()) for model, sil in dense.silhouettes) if dense.silhouettes else None
-        record["qc"] = qc_mod.run_qc(views=qc_views, points_world=cleaned.points, points_aligned=P,
+        record["qc"] = qc_mod.run_qc(views=qc_views, points_world=world, points_aligned=P,
                                      pose_residuals_px=None, block_check=block_check, block_error=block_error,
                                      thresholds=qc_mod.QcThresholds.from_config(rc.qc))
     if pose_residuals is not None:
@@ -240,8 +248,26 @@ def reconstruct(folder, out_dir: Path, *, progress: Progress | None = None) -> R
         record["accuracy"] = acc
 
     record["total_s"] = round(sum(v for k, v in timer.s.items() if "." not in k), 3)
-    return Reconstruction(dense.points, dense.colors, dense.normals, P, cleaned.colours,
-                          _rotate_normals(T, normals), record, sfm_dir, messages)
+    return Reconstruction(dense.points, dense.colors, dense.normals, P, colours, normals, record, sfm_dir, messages)
+
+
+def _lid_keep(P, T, views, frame, record) -> np.ndarray:
+    """The points that are not the hull's lid over the soil (station.reconstruct.clean.
+    lid_points) in the aligned cloud; the step goes into the cleaning record."""
+    from station.reconstruct.align import apply_transform
+    from station.reconstruct.clean import lid_points
+
+    centres = apply_transform(T, np.array([v.model.pose.center for v in views]))
+    horiz = np.hypot(centres[:, 0], centres[:, 2])
+    slope = float(np.min(np.maximum(centres[:, 1], 0.0) / np.maximum(horiz, 1e-9)))
+    radius = float(frame["alignment"]["rim"]["radius"]) * float(frame.get("scale", 1.0))
+    lid, info = lid_points(P, radius, slope)
+    keep = ~lid
+    record["clean"]["steps"].append({"step": "lid_over_soil", "removed": int(lid.sum()), "remaining": int(keep.sum()),
+                                     **info})
+    record["clean"]["output"] = int(keep.sum())
+    record["points"]["clean"] = int(keep.sum())
+    return keep
 
 
 def accuracy_if_simulated(scan_path: Path, points_pot_frame: np.ndarray, scale_source: str) -> dict | None:

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from station.camera_model import CameraModel, Intrinsics, Pose
-from station.reconstruct.masks import MaskError, background_colour, foreground_mask
+from station.reconstruct.masks import (SEED_BACKGROUND_MAX, SEED_BACKGROUND_MIN, MaskError, background_colour,
+                                      foreground_mask, platter_region)
 from station.reconstruct.views import load_view, load_views
 
 
@@ -28,9 +29,32 @@ class View:
 
 def test_seed_background_range_is_inclusive_per_channel():
     im = np.array([[[0, 0, 0], [40, 45, 50], [41, 45, 50], [40, 46, 50], [40, 45, 51], [200, 10, 10]]], np.uint8)
-    assert foreground_mask(im).tolist() == [[False, False, True, True, True, True]]
+    assert foreground_mask(im, SEED_BACKGROUND_MIN, SEED_BACKGROUND_MAX).tolist() == [[False, False, True, True, True, True]]
     assert background_colour(im[0]).tolist() == [True, True, False, False, False, False]
     assert foreground_mask(im, (10, 10, 10), (255, 255, 255)).tolist() == [[True, False, False, False, False, False]]
+
+
+def test_default_box_keeps_shaded_needles():
+    """Shaded needles (dark green, under the seed's (40, 45, 50)) are foreground; the box's noise is not."""
+    im = np.array([[[3, 4, 2], [12, 12, 12], [13, 30, 11], [20, 38, 14], [30, 30, 30]]], np.uint8)
+    assert foreground_mask(im).tolist() == [[False, False, True, True, True]]
+
+
+def test_platter_grey_is_background_only_where_the_rays_meet_the_platter():
+    # a camera 1 m in front of the axis, 200 mm up, looking at the platter's centre
+    cam = CameraModel(Intrinsics(160, 120, 150.0, 150.0, 79.5, 59.5, (0.0,) * 5),
+                      Pose.look_at((0.0, 200.0, -1000.0), (0.0, 0.0, 0.0)))
+    region = platter_region(cam, 150.0, 12.0)
+    u, v = cam.project(np.array([[0.0, 0.0, 0.0], [0.0, 300.0, 0.0]])).round().astype(int)
+    assert region[u[1], u[0]] and not region[v[1], v[0]]  # the centre is on the platter, 300 mm above is not
+    im = np.zeros((120, 160, 3), np.uint8)
+    im[:, :] = (21, 21, 22)  # the platter's grey everywhere ...
+    im[u[1], u[0] + 2] = (14, 30, 10)  # ... and a shaded needle in front of it
+    m = foreground_mask(im, platter=region)
+    assert not m[u[1], u[0]]  # grey on the platter: background
+    assert m[u[1], u[0] + 2]  # green on the platter: foreground
+    assert m[v[1], v[0]]  # the same grey above the platter (off its region): foreground
+    assert foreground_mask(im)[u[1], u[0]]  # without the region, grey is not background
 
 
 @pytest.mark.parametrize("bad", [np.zeros((4, 4), np.uint8), np.zeros((4, 4, 4), np.uint8)])
