@@ -165,22 +165,25 @@ class SimulatedStation:
         return self.station
 
     def devices(self, clock: Clock | None = None, frame_interval_s: float = 0.05):
-        """The daemon's Devices over this simulator (real drivers on its links)."""
+        """The daemon's Devices over this simulator: real drivers on its links, and its
+        cameras (`SimCamera`s at the true poses and lenses) for the `sim` entries."""
         from firmware_sim.camera import SimCamera
         from station.hardware.factory import build_devices
 
         if self.station is None:
             raise RuntimeError("SimulatedStation.devices(): call start() first")
-        devices = build_devices(self.station, clock or self.clock, world=self.world, seed=self.seed,
-                                frame_interval_s=frame_interval_s)
-        for name, cam in devices.cameras.items():  # the factory's sim cameras stand at the true poses
-            if not isinstance(cam, SimCamera):
+        clock = clock or self.clock
+        cameras = {}
+        for i, cc in enumerate(self.station.cameras):
+            if cc.driver != "sim":
                 continue
-            true = self.true_cameras[name]
-            cc = self.station.camera(name)
+            true = self.true_cameras[cc.name]
+            cam = SimCamera(cc.name, self.world, true.at_size(cc.width, cc.height), true.pose, clock,
+                            exposure_us=cc.exposure_us or 20_000.0, frame_interval_s=frame_interval_s,
+                            seed=self.seed + i)
             cam.native = true.intrinsics
-            cam.intrinsics = true.at_size(cc.width, cc.height)
-            cam.pose = true.pose
+            cameras[cc.name] = cam
+        devices = build_devices(self.station, clock, sim_cameras=cameras)
         devices.scan_files.append(self.scan_files)
         return devices
 

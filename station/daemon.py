@@ -22,14 +22,15 @@ import math
 import queue
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
 from station.capture import Capturer
 from station.clock import Clock, RealClock
 from station.config import Profile, StationConfig
-from station.hardware.protocols import Camera, FrontPanel, HardwareError, TurntableFault
+from station.hardware.devices import Devices
+from station.hardware.protocols import HardwareError, TurntableFault
 from station.machine import CommandRefused, StationMachine
 from station.panel_ui import Command, PanelUI
 from station.scan.folder import ScanFolder, ScanFolderError, ScanWriteError, find_interrupted
@@ -44,30 +45,6 @@ class ScanInterrupted(Exception):
     def __init__(self, kind: str, message: str):
         self.kind = kind
         super().__init__(message)
-
-
-@dataclass
-class Devices:
-    """What the daemon drives; built by station.hardware.factory."""
-
-    turntable: object  # Turntable + Lights (+ clear_fault, close)
-    cameras: dict[str, Camera]
-    panel: FrontPanel | None = None
-    closers: list[Callable[[], None]] = field(default_factory=list)
-    # files every new scan folder gets at creation ({relative path: bytes}), e.g. the
-    # simulator's ground_truth.json: the daemon adds them without knowing what they are
-    scan_files: list[Callable[[], dict[str, bytes]]] = field(default_factory=list)
-
-    def close(self) -> None:
-        for c in [*self.cameras.values(), self.panel, self.turntable]:
-            close = getattr(c, "close", None)
-            if close is not None:
-                try:
-                    close()
-                except (HardwareError, OSError) as e:
-                    log.warning("closing %s: %s", type(c).__name__, e)
-        for fn in self.closers:
-            fn()
 
 
 @dataclass

@@ -1,16 +1,21 @@
-"""Build the station's devices from its station file: real drivers or the simulator's.
+"""Build the station's devices from its station file: real drivers, and the simulator's
+cameras where it hands them in.
 
 The daemon does not know whether it talks to a simulator except by the URLs in its
 config: the turntable is always `ModbusTurntable` (over a serial port or the
 simulator's pty / socket), the panel always `SerialFrontPanel`. Only cameras differ by
-driver: `genicam` opens a GenTL device; `sim` needs the synthetic world, which only a
-running `SimulatedStation` (firmware_sim/station.py) can hand in.
+driver: `genicam` opens a GenTL device; `sim` cameras are built by a running
+`SimulatedStation` (firmware_sim/station.py) and handed in as `sim_cameras`, so this
+module never imports the simulator.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+
 from station.clock import Clock
 from station.config import CameraConfig, StationConfig
+from station.hardware.devices import Devices
 from station.hardware.protocols import Camera
 
 
@@ -45,33 +50,24 @@ def camera_selector(cc: CameraConfig) -> int | str:
     return int(cc.device) if cc.device.isdigit() else cc.device
 
 
-def build_camera(cc: CameraConfig, clock: Clock, world=None, seed: int = 0,
-                 frame_interval_s: float = 0.05) -> Camera:
+def build_camera(cc: CameraConfig, clock: Clock, sim_cameras: Mapping[str, Camera] | None = None) -> Camera:
+    """The camera of a station-file entry: a GenICam device, or the simulator's (`sim`)."""
     if cc.driver == "genicam":
         from station.hardware.genicam_camera import GenICamCamera
 
         return GenICamCamera(cc.name, str(cc.cti), camera_selector(cc), clock)
-    if world is None:
+    if sim_cameras is None or cc.name not in sim_cameras:
         raise DeviceConfigError(f"camera {cc.name!r}: driver 'sim' needs the simulator "
                                 f"(run with --sim, or use a station file with genicam cameras)")
-    from firmware_sim.camera import SimCamera
-
-    # the simulator's cameras are the true ones (lens distortion the station must calibrate)
-    return SimCamera(cc.name, world, cc.sim_true_intrinsics(), cc.nominal_pose(), clock,
-                     exposure_us=cc.exposure_us or 20_000.0, frame_interval_s=frame_interval_s,
-                     seed=seed)
+    return sim_cameras[cc.name]
 
 
-def build_devices(st: StationConfig, clock: Clock, world=None, seed: int = 0,
-                  frame_interval_s: float = 0.05):
+def build_devices(st: StationConfig, clock: Clock, sim_cameras: Mapping[str, Camera] | None = None) -> Devices:
     """Turntable (+ lights), panel (opened, or None), cameras (not yet opened) -> Devices."""
-    from station.daemon import Devices
-
     turntable = build_turntable(st, clock)
     panel = None
     try:
-        cameras = {cc.name: build_camera(cc, clock, world, seed + i, frame_interval_s)
-                   for i, cc in enumerate(st.cameras)}
+        cameras = {cc.name: build_camera(cc, clock, sim_cameras) for cc in st.cameras}
         panel = build_panel(st, clock)
     except BaseException:
         turntable.close()
