@@ -11,7 +11,7 @@ every simulated scan at its creation (ground_truth.json).
 
 One world: the true cameras (`true_cameras`) are the station file's nominal poses moved
 by a small perturbation seeded by the station file's `sim_seed`, with the configured
-true lens; `station calibrate --sim` (station/calibration/sim_rig.py) and the scans
+true lens; `station calibrate --sim` (firmware_sim/calibration_rig.py) and the scans
 here use the same ones, so a simulated scan's calibration is its cameras'. Frames
 smaller than the station file's sensor are that sensor binned, as on the calibration rig.
 """
@@ -32,7 +32,7 @@ from firmware_sim.world.population import draw_spec
 from firmware_sim.world.scene import BlockSpec, StationWorld
 from firmware_sim.world.seedling import build_seedling
 from firmware_sim.world.spec import load_spec
-from station.camera_model import Intrinsics, Pose
+from station.camera_model import Intrinsics, Pose, rotation
 from station.clock import Clock
 from station.config import CameraConfig, StationConfig
 
@@ -43,19 +43,10 @@ TRUE_POSE_SHIFT_MM = 3.0  # how far the true cameras stand from the station file
 TRUE_POSE_TURN_DEG = 0.4
 
 
-def _rot(axis: int, deg: float) -> np.ndarray:
-    a = np.deg2rad(deg)
-    c, s = np.cos(a), np.sin(a)
-    i, j = [(1, 2), (2, 0), (0, 1)][axis]
-    R = np.eye(3)
-    R[i, i], R[i, j], R[j, i], R[j, j] = c, -s, s, c
-    return R
-
-
 def perturbed_pose(nominal: Pose, rng: np.random.Generator, shift_mm: float, turn_deg: float) -> Pose:
     """The nominal camera moved by up to `shift_mm` and turned by up to `turn_deg`."""
-    dR = _rot(0, rng.uniform(-turn_deg, turn_deg)) @ _rot(1, rng.uniform(-turn_deg, turn_deg)) \
-        @ _rot(2, rng.uniform(-turn_deg, turn_deg))
+    dR = rotation("x", rng.uniform(-turn_deg, turn_deg)) @ rotation("y", rng.uniform(-turn_deg, turn_deg)) \
+        @ rotation("z", rng.uniform(-turn_deg, turn_deg))
     c = nominal.center + rng.uniform(-shift_mm, shift_mm, 3)
     R = dR @ nominal.R
     return Pose(R, -R @ c)

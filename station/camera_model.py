@@ -21,6 +21,19 @@ def rotation_y(deg: float) -> np.ndarray:
     return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
 
 
+def rotation(axis: str, deg: float) -> np.ndarray:
+    """The right-handed rotation by `deg` about "x", "y" or "z"."""
+    a = np.deg2rad(deg)
+    c, s = np.cos(a), np.sin(a)
+    if axis == "x":
+        return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+    if axis == "y":
+        return rotation_y(deg)
+    if axis == "z":
+        return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    raise ValueError(f"rotation axis must be x, y or z, got {axis!r}")
+
+
 @dataclass
 class Intrinsics:
     width: int

@@ -247,8 +247,8 @@ def _board(args, st):
 
 def _run_sim(args, st, data_dir: Path) -> dict:
     from station.calibration import routines
-    from station.calibration.sim_rig import build_sim_rig, nominal_for, place_board_upright
-    from station.calibration.sim_technician import SimTechnician
+    from firmware_sim.calibration_rig import build_sim_rig, nominal_for, place_board_upright
+    from firmware_sim.technician import SimTechnician
 
     w, h = (args.width, args.height) if args.width and args.height else (None, None)
     board = _board(args, st)

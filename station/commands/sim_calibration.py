@@ -41,8 +41,8 @@ def calibrate_sim_station(station, data_dir: Path, *, size: tuple[int, int] | No
     camera routine's frames cheaper. Returns the routines' figures (with the sim errors).
     Raises CalibrationError when a routine refuses its result."""
     from station.calibration import routines
-    from station.calibration.sim_rig import build_sim_rig, nominal_for, place_board_upright
-    from station.calibration.sim_technician import SimTechnician
+    from firmware_sim.calibration_rig import build_sim_rig, nominal_for, place_board_upright
+    from firmware_sim.technician import SimTechnician
     from station.calibration.store import latest_calibration
 
     if scale and turntable_size is not None and turntable_size != size:

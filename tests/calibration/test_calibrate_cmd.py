@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import yaml
 
-from station.calibration.sim_technician import technician_poses
+from firmware_sim.technician import technician_poses
 from station.calibration.turntable_axis import board_corners_object
 from station.calibration.store import latest_calibration, load_calibration
 from station.cli import main

@@ -101,7 +101,8 @@ def test_rendered_asymmetric_board_keeps_its_own_corner_order():
     corners in `inner_corners_board()` order: the turntable fit needs one order."""
     from firmware_sim.world.chessboard import Chessboard
     from firmware_sim.world.scene import StationWorld
-    from station.calibration.sim_technician import _rot, board_pose_in_world
+    from firmware_sim.technician import board_pose_in_world
+    from station.camera_model import rotation
     from station.camera_model import CameraModel
 
     board = Chessboard(5, 4, 20.0, 10.0)
@@ -111,7 +112,7 @@ def test_rendered_asymmetric_board_keeps_its_own_corner_order():
     cam = Pose.look_at((0.0, 0.0, -500.0), (0.0, 0.0, 0.0))
     centre = np.array([50.0, 40.0, 0.0])
     for roll in (0.0, 100.0, 180.0, 260.0):
-        R = _rot("z", roll) @ _rot("y", 20.0)
+        R = rotation("z", roll) @ rotation("y", 20.0)
         held = Pose(R, np.array([0.0, 0.0, 450.0]) - R @ centre)
         world.set_board(board, board_pose_in_world(cam, held))
         img = world.render(CameraModel(intr, cam), gain=3.0)

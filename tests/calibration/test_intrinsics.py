@@ -11,7 +11,7 @@ import pytest
 from station.calibration.corners import Detection
 from station.calibration.errors import CameraMoved, CalibrationRejected, NotEnoughPoses
 from station.calibration.intrinsics import IntrinsicsLimits, solve_intrinsics
-from station.calibration.sim_technician import technician_poses
+from firmware_sim.technician import technician_poses
 from station.calibration.turntable_axis import board_corners_object
 from station.camera_model import Intrinsics
 

@@ -20,8 +20,8 @@ import yaml
 
 from station.calibration import routines
 from station.calibration.errors import BoardNotFound, NotEnoughPoses
-from station.calibration.sim_rig import build_sim_rig, nominal_for, place_board_upright
-from station.calibration.sim_technician import SimTechnician
+from firmware_sim.calibration_rig import build_sim_rig, nominal_for, place_board_upright
+from firmware_sim.technician import SimTechnician
 from station.calibration.store import latest_calibration, list_calibrations, save_calibration
 from station.cli import main
 from station.config import load_station

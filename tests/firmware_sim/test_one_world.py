@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from firmware_sim.station import SimulatedStation, true_cameras
-from station.calibration.sim_rig import build_sim_rig
+from firmware_sim.calibration_rig import build_sim_rig
 from station.calibration.store import latest_calibration
 from station.camera_model import CameraModel, Intrinsics, Pose
 from station.clock import VirtualClock

@@ -13,17 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from station.camera_model import Intrinsics, Pose
-
-
-def _rot(axis: str, deg: float) -> np.ndarray:
-    a = np.deg2rad(deg)
-    c, s = np.cos(a), np.sin(a)
-    if axis == "x":
-        return np.array([[1, 0, 0], [0, c, -s], [0, s, c]])
-    if axis == "y":
-        return np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-    return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+from station.camera_model import Intrinsics, Pose, rotation
 
 
 @dataclass
@@ -70,7 +60,7 @@ def technician_poses(intr: Intrinsics, object_points: np.ndarray, n: int, rng: n
         mag = rng.uniform(TILT_DEG[0], TILT_DEG[1])
         ry = {"left": -mag, "right": mag}.get(tilt, rng.uniform(-8, 8))
         rx = {"up": -mag, "down": mag}.get(tilt, rng.uniform(-8, 8))
-        R = _rot("z", rng.uniform(-25, 25)) @ _rot("y", ry) @ _rot("x", rx)
+        R = rotation("z", rng.uniform(-25, 25)) @ rotation("y", ry) @ rotation("x", rx)
         xy = intr.undistort_pixels(np.array([[u, v]]))[0]
         P = np.array([xy[0], xy[1], 1.0]) * depth
         t = P - R @ centre
