@@ -13,7 +13,6 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from firmware_sim.faults import ALWAYS, Fault, FaultMenu
 from station.clock import Clock, RealClock
 
 
@@ -26,6 +25,7 @@ class Served:
 
 
 def _start_turntable(args, clock: Clock, port: int) -> Served:
+    from firmware_sim.faults import ALWAYS
     from firmware_sim.turntable import SimTurntable
 
     sim = SimTurntable(clock, unit_id=args.unit)
@@ -59,7 +59,10 @@ DEVICES: tuple[tuple[str, Callable[..., Served]], ...] = (
 )
 
 
-def _fault_arg(text: str) -> tuple[Fault, float]:
+def _fault_arg(text: str):
+    """`--fault NAME[=VALUE]` -> (Fault, value); the simulator is loaded only when asked."""
+    from firmware_sim.faults import ALWAYS, Fault, FaultMenu
+
     name, _, value = text.partition("=")
     try:
         fault = Fault(name.strip().lower())
