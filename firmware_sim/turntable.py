@@ -1,8 +1,8 @@
-"""The simulated turntable controller: a pymodbus RTU slave with motion, encoder, faults.
+"""The simulated turntable controller: a Modbus RTU slave with motion, encoder, faults.
 
 It speaks the register map of station/hardware/registers.py over a pty link or a
-socket:// listener (firmware_sim/pty_link.py), served by pymodbus in a background
-thread. Its state is a pure function of the injected clock: a move is planned in a
+socket:// listener (firmware_sim/pty_link.py), framed by firmware_sim/rtu_slave.py in
+a background thread (its own unit id only, as a slave on a shared bus must). Its state is a pure function of the injected clock: a move is planned in a
 `MotionPlan` when the command arrives, and status, encoder, homing completion and
 stalls are worked out from `clock.now()` whenever a register is read, so a
 `VirtualClock` runs a 72-view scan in seconds. The synthetic world reads `motion`
@@ -14,18 +14,17 @@ Test hooks: `faults` (the FaultMenu, acting both on the wire and in the motor) a
 
 from __future__ import annotations
 
-import asyncio
 import collections
 import logging
+import struct
 import threading
 import time
 from dataclasses import dataclass
 
-from pymodbus.constants import ExcCodes
-
 from firmware_sim.faults import Fault, FaultMenu
 from firmware_sim.motion import MotionPlan
 from firmware_sim.pty_link import PtyLink, SocketLink
+from firmware_sim.rtu_slave import RtuSlave
 from station.clock import Clock
 from station.hardware import registers as R
 
@@ -33,6 +32,11 @@ log = logging.getLogger(__name__)
 
 MAX_SPEED_DPS = 360.0
 HOMING_FAIL_TURNS = 1.5  # how far a homing run searches for the index before giving up
+_FUNCTIONS = frozenset({1, 3, 4, 5, 6, 15, 16})  # the contract's function codes; others: exception 01
+_COILS_READABLE = 16  # coils 0..15 read (4..15 as 0); writes stop at LIGHT_CHANNELS
+_HOLDING = frozenset([*range(R.Holding.SPEED, R.Holding.HOMING_SPEED + 1),
+                      *range(R.Holding.CMD_CODE, R.Holding.CMD_ARG_LO + 1),
+                      *range(R.Holding.SHAPER_COUNT, R.Holding.SHAPER_COUNT + R.SHAPER_BLOCK_COUNT)])
 
 
 @dataclass(frozen=True)
@@ -78,8 +82,9 @@ class SimTurntable:
         self._shaper_words = [0] * R.SHAPER_BLOCK_COUNT  # SHAPER_COUNT + table, as written
         self._shaper: tuple[tuple[float, float], ...] = ()
         self._last_seq = 0
+        self._cmd_words = [0] * R.CMD_BLOCK_COUNT  # CMD_CODE..CMD_ARG_LO as last accepted
         self._link: PtyLink | SocketLink | None = None
-        self._server_thread: _ServerThread | None = None
+        self._slave: RtuSlave | None = None
 
     # --- what the world and tests read ----------------------------------------------
 
@@ -174,7 +179,7 @@ class SimTurntable:
         if self._fault != R.FaultCode.NONE or not self._homed:
             return R.Exc.REFUSED
         target = self._target + arg if code == R.Command.MOVE_REL else arg
-        if not R.INT32_MIN <= target <= R.INT32_MAX:
+        if not -R.TARGET_LIMIT_COUNTS <= target <= R.TARGET_LIMIT_COUNTS:
             return R.Exc.ILLEGAL_VALUE
         self._start_move(t, target, accel, self._shaper if code == R.Command.MOVE_SHAPED else ())
         return None
@@ -247,19 +252,17 @@ class SimTurntable:
         self._shaper_words = words
         return None
 
-    def _write_command(self, fc: int, address: int, values: list[int],
-                       t: float) -> tuple[R.Exc | None, str | None, bool]:
-        """A write into the command block: (exception, command name, replay)."""
-        block = dict(zip(range(address, address + len(values)), values))
+    def _write_command(self, block: dict[int, int], t: float) -> tuple[R.Exc | None, str | None, bool]:
+        """A write into the command block ({address: value}): (exception, command, replay)."""
         if R.Holding.CMD_CODE not in block:
             return None, None, False  # staging SEQ/ARG only: stored, nothing runs
         try:
             code = R.Command(block[R.Holding.CMD_CODE])
         except ValueError:
             return R.Exc.ILLEGAL_VALUE, f"unknown {block[R.Holding.CMD_CODE]}", False
+        if code not in R.IDEMPOTENT_COMMANDS and len(block) < R.CMD_BLOCK_COUNT:
+            return R.Exc.ILLEGAL_VALUE, code.name, False  # HOME and moves: the whole block at once
         seq = block.get(R.Holding.CMD_SEQ)
-        if seq is None and code not in R.IDEMPOTENT_COMMANDS:
-            return R.Exc.ILLEGAL_VALUE, code.name, False  # moves need SEQ and ARG
         arg = 0
         if R.Holding.CMD_ARG_HI in block and R.Holding.CMD_ARG_LO in block:
             arg = R.join_int32(block[R.Holding.CMD_ARG_HI], block[R.Holding.CMD_ARG_LO])
@@ -270,54 +273,107 @@ class SimTurntable:
             self._last_seq = seq
         return exc, code.name, False
 
-    def handle(self, fc: int, address: int, count: int,
-               values: list | None) -> tuple[list[int] | None, R.Exc | None]:
-        """One register access: (input registers to present, exception)."""
+    def _write_holding(self, address: int, values: list[int],
+                       t: float) -> tuple[R.Exc | None, str | None, bool]:
+        """Function 6 or 16: the registers must all be mapped (one block: the blocks are
+        apart); all or nothing."""
+        if any(a not in _HOLDING for a in range(address, address + len(values))):
+            return R.Exc.ILLEGAL_ADDRESS, None, False
+        if address <= R.Holding.HOMING_SPEED:
+            return self._write_params(address, values), None, False
+        if address >= R.Holding.SHAPER_COUNT:
+            return self._write_shaper(address, values), None, False
+        block = dict(zip(range(address, address + len(values)), values))
+        exc, name, replay = self._write_command(block, t)
+        if exc is None:
+            for a, v in block.items():
+                self._cmd_words[a - R.Holding.CMD_CODE] = v
+        return exc, name, replay
+
+    def _read_holding(self, address: int, count: int) -> list[int] | R.Exc:
+        regs = {R.Holding.SPEED: self._speed, R.Holding.ACCEL: self._accel,
+                R.Holding.HOMING_SPEED: self._homing_speed,
+                **{R.Holding.CMD_CODE + i: v for i, v in enumerate(self._cmd_words)},
+                **{R.Holding.SHAPER_COUNT + i: v for i, v in enumerate(self._shaper_words)}}
+        out = [regs.get(a) for a in range(address, address + count)]
+        return R.Exc.ILLEGAL_ADDRESS if None in out else out
+
+    def handle_pdu(self, pdu: bytes) -> bytes:
+        """One request PDU addressed to this unit -> the reply PDU (the wire contract of
+        docs/turntable-modbus.md: functions 1, 3, 4, 5, 6, 15, 16; any other: exception 01)."""
+        fc = pdu[0]
         with self._lock:
             t = self.clock.now()
             self._update(t)
-            exc, name, replay = None, None, False
-            present = None
-            if fc == 4:
-                present = self._read_inputs(t)
-            elif fc in (1, 3) or (fc in (5, 6, 15, 16) and values is None):
-                pass  # reads (and pymodbus's read-back after a single write)
-            elif fc in (6, 16) and address >= R.Holding.SHAPER_COUNT:
-                if address + len(values) > R.Holding.SHAPER_COUNT + R.SHAPER_BLOCK_COUNT:
-                    exc = R.Exc.ILLEGAL_ADDRESS
-                else:
-                    exc = self._write_shaper(address, list(values))
-            elif fc in (6, 16):
-                params = [v for i, v in enumerate(values)
-                          if address + i <= R.Holding.HOMING_SPEED]
-                if params:
-                    exc = self._write_params(address, params)
-                if exc is None and address + len(values) > R.Holding.CMD_CODE:
-                    exc, name, replay = self._write_command(fc, address, list(values), t)
-            elif fc in (5, 15):
-                if address + len(values) > R.LIGHT_CHANNELS:
-                    exc = R.Exc.ILLEGAL_ADDRESS
-                else:
-                    self._lights[address:address + len(values)] = [bool(v) for v in values]
-            else:
-                exc = R.Exc.ILLEGAL_ADDRESS  # discrete inputs are not part of the map
-            if values is not None or fc in (1, 2, 3, 4):
-                self.wire_log.append(WireEntry(time.monotonic(), t, fc, address, count,
-                                               name, replay, int(exc or 0)))
-            return present, exc
+            reply, exc, entry = self._dispatch(fc, pdu[1:], t)
+            if entry is not None:
+                address, count, name, replay = entry
+                self.wire_log.append(WireEntry(time.monotonic(), t, fc, address, count, name, replay,
+                                               int(exc or 0)))
+        if exc is not None:
+            return bytes((fc | 0x80, int(exc)))
+        return reply
 
-    async def _action(self, fc, start_address, address, count, registers, values):
-        present, exc = self.handle(fc, address, count, values)
-        if present is not None:
-            registers[0:len(present)] = present  # input block starts at wire address 0
-        if fc == 3 and address >= R.Holding.SHAPER_COUNT:
-            off, at = address - R.Holding.SHAPER_COUNT, address - start_address
-            registers[at:at + count] = self._shaper_words[off:off + count]
-        elif fc == 3:
-            registers[R.Holding.SPEED:R.Holding.HOMING_SPEED + 1] = [
-                self._speed, self._accel, self._homing_speed]
-        # pymodbus recognises only its own enum as "answer with an exception"
-        return ExcCodes(int(exc)) if exc else None
+    def _dispatch(self, fc: int, data: bytes, t: float):
+        """(reply PDU, exception, (address, count, command, replay) for the wire log)."""
+        if fc not in _FUNCTIONS:
+            return b"", R.Exc.ILLEGAL_FUNCTION, (0, 0, None, False)
+        if len(data) < 4:
+            return b"", R.Exc.ILLEGAL_VALUE, (0, 0, None, False)
+        address, word = struct.unpack(">HH", data[:4])
+        if fc in (1, 3, 4):
+            count = word
+            entry = (address, count, None, False)
+            limit = 2000 if fc == 1 else 125
+            if not 1 <= count <= limit:
+                return b"", R.Exc.ILLEGAL_VALUE, entry
+            if fc == 1:
+                if address + count > _COILS_READABLE:
+                    return b"", R.Exc.ILLEGAL_ADDRESS, entry
+                bits = [self._lights[a] if a < R.LIGHT_CHANNELS else False
+                        for a in range(address, address + count)]
+                packed = bytes(sum(1 << k for k, b in enumerate(bits[i:i + 8]) if b)
+                               for i in range(0, count, 8))
+                return bytes((fc, len(packed))) + packed, None, entry
+            if fc == 4:
+                inputs = self._read_inputs(t)
+                words = inputs[address:address + count] if address + count <= len(inputs) else R.Exc.ILLEGAL_ADDRESS
+            else:
+                words = self._read_holding(address, count)
+            if isinstance(words, R.Exc):
+                return b"", words, entry
+            return bytes((fc, 2 * count)) + struct.pack(f">{count}H", *words), None, entry
+        if fc == 5:
+            entry = (address, 1, None, False)
+            if word not in (0xFF00, 0x0000):
+                return b"", R.Exc.ILLEGAL_VALUE, entry
+            if address >= R.LIGHT_CHANNELS:
+                return b"", R.Exc.ILLEGAL_ADDRESS, entry
+            self._lights[address] = word == 0xFF00
+            return bytes((fc,)) + data[:4], None, entry
+        if fc == 6:
+            exc, name, replay = self._write_holding(address, [word], t)
+            return bytes((fc,)) + data[:4], exc, (address, 1, name, replay)
+        # 15, 16: address, count, byte count, values
+        count = word
+        entry = (address, count, None, False)
+        nbytes = data[4] if len(data) >= 5 else -1
+        payload = data[5:]
+        if fc == 15:
+            if not 1 <= count <= 1968 or nbytes != (count + 7) // 8 or len(payload) != nbytes:
+                return b"", R.Exc.ILLEGAL_VALUE, entry
+            if address + count > R.LIGHT_CHANNELS:
+                return b"", R.Exc.ILLEGAL_ADDRESS, entry
+            for k in range(count):
+                self._lights[address + k] = bool(payload[k // 8] >> (k % 8) & 1)
+        else:
+            if not 1 <= count <= 123 or nbytes != 2 * count or len(payload) != nbytes:
+                return b"", R.Exc.ILLEGAL_VALUE, entry
+            exc, name, replay = self._write_holding(address, list(struct.unpack(f">{count}H", payload)), t)
+            entry = (address, count, name, replay)
+            if exc is not None:
+                return b"", exc, entry
+        return bytes((fc,)) + data[:4], None, entry
 
     # --- serving --------------------------------------------------------------------
 
@@ -332,21 +388,19 @@ class SimTurntable:
             link = SocketLink(port, host, tap=self.faults)
         else:
             raise ValueError(f"transport must be 'pty' or 'socket', got {transport!r}")
-        thread = _ServerThread(R.build_sim_device(self.unit_id, self._action),
-                               link.device_path, self.baudrate)
         try:
-            thread.start()
+            slave = RtuSlave(link.device_path, self.unit_id, self.handle_pdu, self.baudrate).start()
         except Exception:
             link.close()
             raise
-        self._link, self._server_thread = link, thread
+        self._link, self._slave = link, slave
         log.info("simulated turntable (unit %d) on %s", self.unit_id, link.url)
         return link.url
 
     def close(self) -> None:
-        if self._server_thread is not None:
-            self._server_thread.stop()
-            self._server_thread = None
+        if self._slave is not None:
+            self._slave.close()
+            self._slave = None
         if self._link is not None:
             self._link.close()
             self._link = None
@@ -368,51 +422,3 @@ def _time_to_travel(move, distance: float) -> float:
         else:
             hi = mid
     return hi
-
-
-class _ServerThread:
-    """pymodbus's asyncio serial server, on its own loop in a daemon thread."""
-
-    def __init__(self, device, port_path: str, baudrate: int) -> None:
-        self._device = device
-        self._path = port_path
-        self._baudrate = baudrate
-        self._loop = asyncio.new_event_loop()
-        self._server = None
-        self._thread = threading.Thread(target=self._run, name="sim-turntable-modbus",
-                                        daemon=True)
-
-    def _run(self) -> None:
-        asyncio.set_event_loop(self._loop)
-        self._loop.run_forever()
-        self._loop.close()
-
-    async def _listen(self):
-        from pymodbus.framer import FramerType
-        from pymodbus.server import ModbusSerialServer
-
-        server = ModbusSerialServer(self._device, port=self._path, framer=FramerType.RTU,
-                                    baudrate=self._baudrate)
-        await server.serve_forever(background=True)
-        return server
-
-    def start(self) -> None:
-        self._thread.start()
-        fut = asyncio.run_coroutine_threadsafe(self._listen(), self._loop)
-        try:
-            self._server = fut.result(timeout=5.0)
-        except Exception:
-            self.stop()
-            raise
-
-    def stop(self) -> None:
-        if self._server is not None and self._loop.is_running():
-            fut = asyncio.run_coroutine_threadsafe(self._server.shutdown(), self._loop)
-            try:
-                fut.result(timeout=2.0)
-            except (TimeoutError, asyncio.TimeoutError):
-                log.warning("simulated turntable: server shutdown timed out")
-            self._server = None
-        if self._loop.is_running():
-            self._loop.call_soon_threadsafe(self._loop.stop)
-        self._thread.join(timeout=2.0)

@@ -4,14 +4,11 @@ The driver (station/hardware/turntable.py) and the simulated controller
 (firmware_sim/turntable.py) import every address, unit, bit and code from here, so
 they cannot drift apart; docs/turntable-modbus.md is this module written out for the
 firmware author. Addresses are *wire* addresses (the 0-based number in the Modbus
-PDU). This module also absorbs the pymodbus API differences we care about:
-
-- 3.10 renamed the unit keyword `slave=` to `device_id=` (`unit_kwargs`);
-- 3.16 made the legacy datastore 1-based (`ModbusSequentialDataBlock(address=1)` is
-  wire address 0) and introduced `SimData`/`SimDevice`, whose addresses *are* wire
-  addresses. The simulator builds its datastore only through `build_sim_device`,
-  which uses `SimData`, so no off-by-one can creep in (a test reads every register
-  at its documented wire address through a real client).
+PDU). This module also absorbs the pymodbus client API difference we care about:
+3.10 renamed the unit keyword `slave=` to `device_id=` (`unit_kwargs`). The simulator
+does not use pymodbus's server or datastore (firmware_sim/rtu_slave.py frames the
+wire itself), so no datastore numbering can shift an address (a test reads every
+register at its documented wire address through a real client).
 
 Angles are signed 32-bit counts of 0.01 degree ("centidegrees"), high word first;
 speeds 0.01 deg/s and accelerations 0.01 deg/s^2, unsigned 16-bit.
@@ -134,6 +131,9 @@ EXC_MEANING = {
 # --- value codecs ---------------------------------------------------------------------
 
 INT32_MIN, INT32_MAX = -(1 << 31), (1 << 31) - 1
+# the targets a move accepts: within 100 turns of the index (a larger one is a caller's bug,
+# a move of days); beyond: exception 03
+TARGET_LIMIT_COUNTS = 100 * 360 * COUNTS_PER_DEG
 
 
 def deg_to_counts(deg: float) -> int:
@@ -293,26 +293,3 @@ UNIT_KEYWORD = _unit_keyword()
 def unit_kwargs(unit: int) -> dict[str, int]:
     """The unit-id keyword for client calls: device_id= (>= 3.10) or slave= (older)."""
     return {UNIT_KEYWORD: unit}
-
-
-def build_sim_device(unit: int, action):
-    """A pymodbus SimDevice holding exactly this map, at wire addresses.
-
-    `action` is the async hook pymodbus calls on every access (before the reply is
-    built): the simulator computes input registers from its clock there and executes
-    commands. Requires pymodbus >= 3.16 (SimData/SimDevice).
-    """
-    try:
-        from pymodbus.simulator import DataType, SimData, SimDevice
-    except ImportError as e:  # pragma: no cover - depends on the installed pymodbus
-        raise RuntimeError("the simulated turntable needs pymodbus >= 3.16 (SimDevice)") from e
-
-    def regs(address: int, count: int) -> SimData:
-        return SimData(address, count=count, values=0, datatype=DataType.REGISTERS)
-
-    coils = [SimData(Coil.LIGHT_0, count=LIGHT_CHANNELS, values=False, datatype=DataType.BITS)]
-    discrete = [SimData(0, count=16, values=False, datatype=DataType.BITS)]  # unused
-    holding = [regs(Holding.SPEED, PARAM_COUNT), regs(Holding.CMD_CODE, CMD_BLOCK_COUNT),
-               regs(Holding.SHAPER_COUNT, SHAPER_BLOCK_COUNT)]
-    inputs = [regs(Input.STATUS, INPUT_COUNT)]
-    return SimDevice(unit, simdata=(coils, discrete, holding, inputs), action=action)
