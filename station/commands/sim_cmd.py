@@ -3,6 +3,10 @@
 It prints the URL of each device, the strings a person puts in a station file (the
 daemon cannot tell a simulator from hardware except by these URLs). Each device is one
 entry of DEVICES: a name and a function that starts it and returns what it serves.
+`station sim` plays the devices' side (the turntable slave, the panel); the station
+(or an integrator's client) opens the URLs. The panel's keys are pressed from outside
+through the panel control port it prints (firmware_sim/panel_control.py), e.g.
+`station sim panel tcp://127.0.0.1:PORT press start`.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ class Served:
     url: str
     config: str  # the station-file lines for it
     close: Callable[[], None]
+    extra: tuple[tuple[str, str], ...] = ()  # further (name, url) it serves, e.g. the panel control
 
 
 def _start_turntable(args, clock: Clock, port: int) -> Served:
@@ -37,19 +42,31 @@ def _start_turntable(args, clock: Clock, port: int) -> Served:
 
 def _start_panel(args, clock: Clock, port: int) -> Served:
     from firmware_sim.panel import SimulatedPanel
+    from firmware_sim.panel_control import PanelControlServer
 
     panel = SimulatedPanel(clock).start()
-    if args.socket is None:
-        return Served("panel", panel.url, f"panel: {{url: {panel.url}}}", panel.close)
-    from firmware_sim.tcp_bridge import PtyTcpBridge
+    closers: list[Callable[[], None]] = [panel.close]
+    try:
+        url = panel.url
+        if args.socket is not None:
+            from firmware_sim.tcp_bridge import PtyTcpBridge
 
-    bridge = PtyTcpBridge(panel.url, args.host, port)
+            bridge = PtyTcpBridge(panel.url, args.host, port)
+            closers.insert(0, bridge.close)
+            url = bridge.url
+        # the operator's hand, for clients outside this process: the port after the devices
+        control = PanelControlServer(panel, args.host, args.socket + len(DEVICES) if args.socket else 0).start()
+        closers.insert(0, control.close)
+    except BaseException:
+        for c in closers:
+            c()
+        raise
 
     def close() -> None:
-        bridge.close()
-        panel.close()
+        for c in closers:
+            c()
 
-    return Served("panel", bridge.url, f"panel: {{url: {bridge.url}}}", close)
+    return Served("panel", url, f"panel: {{url: {url}}}", close, extra=(("panel control", control.url),))
 
 
 # (name, start(args, clock, port) -> Served); with --socket PORT the i-th device gets PORT+i
@@ -95,6 +112,26 @@ def register(sub) -> None:
     from station.commands.sim_seedling import register_seedling
 
     register_seedling(what)
+    pp = what.add_parser("panel", help="press keys on a running `station sim`'s panel, read its LCD")
+    pp.add_argument("url", help="the panel control URL `station sim` printed (tcp://HOST:PORT)")
+    pp.add_argument("words", nargs="+", metavar="COMMAND",
+                    help="press KEY | type DIGITS | lcd | keys | ignore-acks on|off | mute on|off | reboot | stats")
+    pp.set_defaults(func=_panel)
+
+
+def _panel(args) -> int:
+    """One command to the simulated panel; prints its JSON answer."""
+    import json
+
+    from firmware_sim.panel_control import send
+
+    try:
+        answer = send(args.url, " ".join(args.words))
+    except (OSError, ValueError) as e:
+        print(f"station sim panel: {args.url}: {e}", file=sys.stderr)
+        return 1
+    print(json.dumps(answer))
+    return 0 if answer.get("ok") else 1
 
 
 def _run(args) -> int:
@@ -111,6 +148,9 @@ def _run(args) -> int:
                 return 1
         for s in served:
             print(f"{s.name}: {s.url}", flush=True)
+        for s in served:
+            for name, url in s.extra:
+                print(f"{name}: {url}", flush=True)
         print("station file:", flush=True)
         for s in served:
             print(f"  {s.config}", flush=True)

@@ -34,3 +34,48 @@ def test_panel_is_served_over_tcp_next_to_the_turntable():
     finally:
         proc.send_signal(signal.SIGINT)
         assert proc.wait(timeout=10) == 0
+
+
+def test_keys_pressed_through_the_panel_control_port_reach_the_station_once():
+    """An integrator's view: `station sim` plays the panel; its control port presses keys
+    the station side sees once each and acknowledges; nothing debug goes to stdout."""
+    from firmware_sim.panel_control import send
+    from station.hardware.turntable import ModbusTurntable
+
+    proc = subprocess.Popen([sys.executable, "-m", "station.cli", "sim", "--socket", "0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        lines = [proc.stdout.readline().strip() for _ in range(3)]
+        urls = dict(line.split(": ", 1) for line in lines)
+        assert urls["panel control"].startswith("tcp://127.0.0.1:"), lines
+        tt = ModbusTurntable(urls["turntable"], 1, clock=RealClock())
+        tt.status()  # a Modbus exchange: the simulator must not print frames
+        tt.close()
+        panel = SerialFrontPanel(urls["panel"], RealClock())
+        panel.open()
+        try:
+            seqs = [send(urls["panel control"], f"press {k}")["seq"] for k in ("start", "1", "ok")]
+            got, deadline = [], time.monotonic() + 5.0
+            while len(got) < 3 and time.monotonic() < deadline:
+                got += [k.key for k in panel.poll_keys()]
+                time.sleep(0.02)
+            assert got == ["start", "1", "ok"]
+            deadline = time.monotonic() + 5.0
+            while send(urls["panel control"], "keys")["pending"] and time.monotonic() < deadline:
+                time.sleep(0.02)
+            keys = send(urls["panel control"], "keys")
+            assert keys["pending"] == [] and set(seqs) <= set(keys["acked"])
+            panel.show(["hello from", "the station"])
+            deadline = time.monotonic() + 5.0
+            while send(urls["panel control"], "lcd")["lines"][1].strip() != "the station" \
+                    and time.monotonic() < deadline:
+                time.sleep(0.02)
+            assert send(urls["panel control"], "lcd")["lines"][:2] == ["hello from".ljust(20), "the station".ljust(20)]
+            assert send(urls["panel control"], "press nokey")["ok"] is False
+        finally:
+            panel.close()
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=10)
+        assert proc.returncode == 0
+    assert ">>>>>" not in out and "send:" not in out
