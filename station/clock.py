@@ -33,6 +33,18 @@ class RealClock:
             time.sleep(seconds)
 
 
+class WallClock:
+    """Wall time (time.time): for times compared across processes and restarts, such as
+    the job queue's leases; not monotonic, so never for measuring intervals."""
+
+    def now(self) -> float:
+        return time.time()
+
+    def sleep(self, seconds: float) -> None:
+        if seconds > 0:
+            time.sleep(seconds)
+
+
 class VirtualClock:
     """Simulated time that moves only when someone sleeps (or `advance` is called).
 

@@ -5,17 +5,17 @@ while it works; a worker that dies (SIGKILL, power loss) stops renewing, the lea
 out and another worker claims the job again. Finished stages are recorded as they
 finish, so the retry continues from the last finished stage. Every change is one SQLite
 transaction (BEGIN IMMEDIATE), so two workers never hold the same job.
-Lease times are wall-clock (time.time) so they stay comparable across processes.
+Lease times are wall-clock (station.clock.WallClock) so they stay comparable across processes.
 """
 
 from __future__ import annotations
 
 import json
 import os
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from station.clock import WallClock
 from station.registry import Database
 
 JOB_STATUSES = ("queued", "running", "done", "failed")
@@ -23,15 +23,6 @@ JOB_STATUSES = ("queued", "running", "done", "failed")
 
 class LeaseLost(RuntimeError):
     """This worker no longer holds the job (its lease ran out and another worker took it)."""
-
-
-class _WallClock:
-    def now(self) -> float:
-        return time.time()
-
-    def sleep(self, seconds: float) -> None:
-        if seconds > 0:
-            time.sleep(seconds)
 
 
 @dataclass
@@ -50,7 +41,7 @@ class JobQueue(Database):
     def __init__(self, path: str | os.PathLike, clock=None, max_attempts: int = 3,
                  retry_delay_s: float = 5.0):
         super().__init__(path)
-        self.clock = clock or _WallClock()
+        self.clock = clock or WallClock()
         self.max_attempts = max_attempts
         self.retry_delay_s = retry_delay_s
 
@@ -135,9 +126,11 @@ class JobQueue(Database):
             c.execute("UPDATE jobs SET lease_until = ?, updated_at = ? WHERE id = ?",
                       (now + lease_s, now, job_id))
 
-    def finish_stage(self, job_id: int, stage: str, timings: dict) -> None:
+    def finish_stage(self, job_id: int, stage: str, timings: dict, *, worker_id: str) -> None:
+        """Record a finished stage; LeaseLost if `worker_id` no longer holds the job (a worker
+        whose lease ran out must not mark stages of the job another worker now runs)."""
         with self._tx() as c:
-            row = self._row(c, job_id)
+            row = self._owned(c, job_id, worker_id)
             done = json.loads(row["finished_stages"])
             if stage not in done:
                 done.append(stage)

@@ -96,7 +96,7 @@ def process_job(queue: JobQueue, job: Job, lease_s: float, stages: Mapping[str, 
                 log.warning("job %d: %s; abandoning it", job.id, beat.lost)
                 return "lost"
             queue.finish_stage(job.id, name, {"wall_s": record["wall_s"], "cpu_s": record["cpu_s"],
-                                              "attempt": job.attempts, "worker": wid})
+                                              "attempt": job.attempts, "worker": wid}, worker_id=wid)
         queue.complete(job.id, wid)
     except LeaseLost as e:
         log.warning("job %d: %s", job.id, e)

@@ -90,17 +90,29 @@ def test_a_job_that_keeps_killing_its_worker_fails_after_max_attempts(q, clock, 
 def test_finish_stage_is_kept_across_a_retry(q, clock, tmp_path):
     jid = q.enqueue(tmp_path / "s")
     q.claim("w1", 5)
-    q.finish_stage(jid, "verify", {"wall_s": 0.4})
+    q.finish_stage(jid, "verify", {"wall_s": 0.4}, worker_id="w1")
     clock.advance(6)
     job = q.claim("w2", 5)
     assert job.finished_stages == ["verify"] and job.timings == {"verify": {"wall_s": 0.4}}
 
 
+def test_a_worker_that_lost_its_lease_cannot_finish_a_stage(q, clock, tmp_path):
+    jid = q.enqueue(tmp_path / "s")
+    q.claim("w1", 5)
+    clock.advance(6)
+    q.claim("w2", 5)  # w1's lease ran out: w2 runs the job now
+    with pytest.raises(LeaseLost, match="no longer held by worker 'w1'"):
+        q.finish_stage(jid, "verify", {"wall_s": 9.9}, worker_id="w1")
+    assert q.job(jid)["finished_stages"] == [] and q.job(jid)["timings"] == {}
+    q.finish_stage(jid, "verify", {"wall_s": 0.4}, worker_id="w2")
+    assert q.job(jid)["finished_stages"] == ["verify"]
+
+
 def test_release_and_requeue(q, tmp_path):
     jid = q.enqueue(tmp_path / "s")
     q.claim("w", 5)
-    q.finish_stage(jid, "verify", {})
-    q.finish_stage(jid, "contact_sheet", {})
+    q.finish_stage(jid, "verify", {}, worker_id="w")
+    q.finish_stage(jid, "contact_sheet", {}, worker_id="w")
     q.release(jid, "w")
     j = q.job(jid)
     assert j["status"] == "queued" and j["attempts"] == 0
