@@ -130,6 +130,13 @@ class SerialFrontPanel:
                     self._send(LcdLine(i, text))
                     self._shown[i] = text
 
+    @property
+    def shown(self) -> list[str]:
+        """The whole screen as last sent (padded lines), never a half-sent update: a
+        client that sees these lines on the LCD sees the screen the station meant."""
+        with self._display_lock:
+            return list(self._shown)
+
     def set_led(self, state: str) -> None:
         if state not in LED_STATES:
             raise ValueError(f"LED state {state!r} is not one of {', '.join(LED_STATES)}")

@@ -62,13 +62,17 @@ class Rig:
     def lcd(self) -> str:
         return "\n".join(self.panel.lcd_lines())
 
-    def wait_lcd(self, text: str, timeout_s: float = 90.0) -> str:
+    def wait_lcd(self, *texts: str, timeout_s: float = 90.0) -> str:
+        """Wait until the LCD shows every one of `texts` on a whole screen: the station
+        sends one frame per changed line, so a screen is read only once all the lines
+        the station last sent (`SerialFrontPanel.shown`) have arrived."""
         def seen():
             if self.error is not None:
                 raise AssertionError(f"daemon died: {self.error!r}")
-            return text in self.lcd()
-        wait_for(seen, timeout_s, f"LCD to show {text!r} (shows {self.lcd()!r})")
-        return self.lcd()
+            lines = self.panel.lcd_lines()
+            screen = "\n".join(lines)
+            return screen if all(t in screen for t in texts) and lines == self.devices.panel.shown else None
+        return wait_for(seen, timeout_s, f"LCD to show {texts!r} (shows {self.lcd()!r})")
 
     def start(self) -> "Rig":
         self.thread.start()

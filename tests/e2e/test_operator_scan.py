@@ -32,10 +32,8 @@ def test_full_scan_with_plant_id(rig_factory):
     rig.panel.type_digits("0042")
     rig.wait_lcd("Plant ID: P0042_")
     rig.panel.press("start")
-    during = rig.wait_lcd("WARN camera front")  # no calibration: said on the panel during the scan
-    assert "Scan P0042" in during
-    lcd = rig.wait_lcd("Scan complete")
-    assert "P0042 6/6 views" in lcd and "queued job" in lcd
+    rig.wait_lcd("Scan P0042", "WARN camera front")  # no calibration: said on the panel during the scan
+    rig.wait_lcd("Scan complete", "P0042 6/6 views", "queued job")
     [scan] = _scan_dirs(rig.data_dir)
     folder = ScanFolder.open(scan)
     doc = folder.status()
@@ -50,7 +48,7 @@ def test_full_scan_with_plant_id(rig_factory):
     # handed over: registered and queued, never reconstructed here
     assert [s["status"] for s in Registry(rig.data_dir).scans()] == ["complete"]
     jobs = JobQueue(rig.data_dir).jobs()
-    assert len(jobs) == 1 and jobs[0]["status"] in ("queued", "ready", "pending")
+    assert len(jobs) == 1 and jobs[0]["status"] == "queued"  # no worker here: nobody took it
     assert not (scan / "stages").exists()
     # no calibration in this data directory: warned, and recorded with the scan
     cal = json.loads((scan / "calibration.json").read_text())
@@ -67,8 +65,7 @@ def test_stop_mid_scan(rig_factory):
     rig.panel.press("start")
     rig.wait_lcd("view 4/12")
     rig.panel.press("stop")
-    lcd = rig.wait_lcd("Scan stopped")
-    assert "marked incomplete" in lcd
+    rig.wait_lcd("Scan stopped", "marked incomplete")
     [scan] = _scan_dirs(rig.data_dir)
     folder = ScanFolder.open(scan)
     assert folder.status()["status"] == "incomplete"
@@ -88,8 +85,7 @@ def test_estop_mid_move_reaches_the_wire_before_the_next_poll(rig_factory):
     wait_for(lambda: tt.motion.is_moving(rig.clock.now()), 60, "a move in progress")
     rig.panel.press("estop")
     # the panel redraws line by line: wait for the whole e-stop screen, not its first line
-    lcd = rig.wait_lcd("OK=acknowledge")
-    assert "E-STOP" in lcd
+    rig.wait_lcd("E-STOP", "OK=acknowledge")
     seen_at = rig.daemon.stop_key_at
     assert seen_at is not None
     after = [e for e in list(tt.wire_log) if e.wall_s >= seen_at]
@@ -118,7 +114,7 @@ def test_fault_during_scan_shown_acknowledged_resumed(rig_factory):
     tt.faults.arm(Fault.STALL, times=1, value=2.0)
     lcd = rig.wait_lcd("FAULT")
     assert "stall" in lcd.lower() and "OK=acknowledge" in lcd
-    assert rig.panel.led == "red"
+    wait_for(lambda: rig.panel.led == "red", 10, "the red LED")  # its own frame, after the lines
     assert rig.daemon.machine.state == "fault"
     # nothing but OK leaves the fault screen; a start is refused in words
     rig.panel.press("back")

@@ -63,7 +63,7 @@ def test_daemon_killed_mid_scan_is_found_and_resumed(tmp_path):
                 return False
             dirs = [d for d in scans.iterdir() if not d.name.startswith(".")]
             return dirs and len(ScanFolder(dirs[0]).manifest()) >= 5
-        wait_for(some_views, 120, "a few views written")
+        wait_for(some_views, 300, "a few views written")  # generous: a loaded CI machine
         p.send_signal(signal.SIGKILL)
         p.wait(10)
     finally:
@@ -81,7 +81,7 @@ def test_daemon_killed_mid_scan_is_found_and_resumed(tmp_path):
                  str(REPO / "profiles" / "massoniana-1y.yaml"), "--data-dir", str(data),
                  "--resume-policy", "resume", "--socket", str(sock), "--views", "8", "--seed", "2", "--settle-width", "160")
     try:
-        wait_for(lambda: ScanFolder(scan).status()["status"] == "complete", 120, "the resumed scan to complete")
+        wait_for(lambda: ScanFolder(scan).status()["status"] == "complete", 300, "the resumed scan to complete")
         st = wait_for(lambda: (s := _status_or_none(sock)) and s["state"] == "idle" and s, 20,
                       "the daemon idle again (status socket)")
         assert st["last_status"] == "complete" and st["last_scan"] == scan.name
@@ -114,7 +114,7 @@ def test_sigterm_mid_scan_checkpoints_and_exits_cleanly(tmp_path):
     try:
         wait_for(lambda: (data / "scans").is_dir() and any(
             len(ScanFolder(d).manifest()) >= 4 for d in (data / "scans").iterdir() if not d.name.startswith(".")),
-            120, "views written")
+            300, "views written")
         p.send_signal(signal.SIGTERM)
         out, _ = p.communicate(timeout=60)
     finally:
