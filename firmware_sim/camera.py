@@ -173,8 +173,9 @@ class SimCamera:
         angle, sway = self.world.state_at(t0 + exposure_s / 2)
         meta = {"index": self._index, "exposure_us": self.exposure_us, "gain_db": self.gain_db,
                 "width": self.intrinsics.width, "height": self.intrinsics.height,
-                "turntable_deg": angle, "sway_mm": [float(x) for x in sway],
-                "sub_instants": instants, "simulated": True}
+                # simulator truth: sim_ keys (they reach the manifest; a real camera has none)
+                "sim_turntable_deg": angle, "sim_sway_mm": [float(x) for x in sway],
+                "sim_sub_instants": instants}
         self._index += 1
         self.sim_last_result = result
         self.clock.sleep(max(self.frame_interval_s, exposure_s))

@@ -119,7 +119,7 @@ def test_settle_sees_the_same_frames_and_decides_the_same():
         clock.sleep(move.t_end - 0.15 - clock.now())  # from the end of the move: blurred frames first
         res = wait_settled(cams, clock, threshold_px=0.3, consecutive=3, frame_interval_s=0.05, max_wait_s=3.0,
                            full_width=[640, 640])
-        return res, [f.image for f in frames], [f.meta["sub_instants"] for f in frames]
+        return res, [f.image for f in frames], [f.meta["sim_sub_instants"] for f in frames]
 
     fast, fast_frames, fast_sub = settle(Renderer)
     ref, ref_frames, ref_sub = settle(ReferenceRenderer)

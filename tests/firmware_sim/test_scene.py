@@ -199,11 +199,11 @@ def test_the_real_seedling_sways_after_a_move_and_settles():
     end = motion.plan(clock.now(), 5.0, 60.0, 300.0).t_end
     clock.sleep(end - clock.now() + 0.1)
     swaying = cam.grab(1.0)
-    assert np.linalg.norm(swaying.meta["sway_mm"]) > 1.0 and swaying.meta["sub_instants"] == 3
+    assert np.linalg.norm(swaying.meta["sim_sway_mm"]) > 1.0 and swaying.meta["sim_sub_instants"] == 3
     clock.sleep(60.0)
     settled = cam.grab(1.0)
-    assert settled.meta["sub_instants"] == 1
-    assert settled.meta["turntable_deg"] == pytest.approx(swaying.meta["turntable_deg"])
+    assert settled.meta["sim_sub_instants"] == 1
+    assert settled.meta["sim_turntable_deg"] == pytest.approx(swaying.meta["sim_turntable_deg"])
     # same table angle: the bent crown differs, the block does not
     lab = cam.sim_last_result.labels
     crown = np.isin(lab, [LABEL_STEM, 2])  # stem, needles

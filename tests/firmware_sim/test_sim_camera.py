@@ -77,11 +77,11 @@ def test_frames_during_a_move_are_blurred_and_at_rest_are_sharp():
     cam, world, motion, clock = _rig(noise=0.0, ref_exposure_us=100_000.0)  # gain 1 at 100 ms
     cam.configure(CameraSettings(exposure_us=100_000.0))
     rest = cam.grab(1.0)
-    assert rest.meta["sub_instants"] == 1
+    assert rest.meta["sim_sub_instants"] == 1
     motion.plan(clock.now(), 90.0, 90.0, 300.0)
     clock.sleep(0.5)  # cruising at 90 deg/s: 9 deg across the exposure
     moving = cam.grab(1.0)
-    assert moving.meta["sub_instants"] == 3
+    assert moving.meta["sim_sub_instants"] == 3
     t = moving.timestamp
     mid = world.render(cam.camera_model, t + 0.05, gain=1.0)
     block_at = [world.render_result(cam.camera_model, t + dt).labels == LABEL_BLOCK
@@ -93,10 +93,10 @@ def test_frames_during_a_move_are_blurred_and_at_rest_are_sharp():
     assert lum(moving.image, ghost) < lum(mid, block_at[1]) - 30  # fainter than the block
     clock.sleep(2.0)
     after = cam.grab(1.0)
-    assert after.meta["sub_instants"] == 1
+    assert after.meta["sim_sub_instants"] == 1
     sharp = world.render(cam.camera_model, after.timestamp, gain=1.0)
     assert np.array_equal(after.image, sharp)
-    assert after.meta["turntable_deg"] == pytest.approx(90.0)
+    assert after.meta["sim_turntable_deg"] == pytest.approx(90.0)
 
 
 def test_timeouts_and_a_lost_device_are_typed():
