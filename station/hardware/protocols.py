@@ -8,6 +8,7 @@ routines know only these protocols.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from collections.abc import Callable
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -68,9 +69,11 @@ class Turntable(Protocol):
     def start_move_by(self, delta_deg: float) -> float:
         """Start a relative move without waiting; returns the commanded target angle."""
 
-    def wait_arrived(self, target_deg: float) -> float:
+    def wait_arrived(self, target_deg: float, on_poll: Callable[[], None] | None = None) -> float:
         """Wait for the move to end and verify the encoder against the target (retrying
-        a short correction on missed steps); returns the encoder angle."""
+        a short correction on missed steps); returns the encoder angle. `on_poll` runs
+        between status polls while the table moves: the caller's abort hook (it stops
+        the motor itself and raises to leave the wait)."""
 
     def move_by(self, delta_deg: float) -> float:
         """start_move_by + wait_arrived."""

@@ -322,7 +322,10 @@ class ModbusTurntable:
             self._target = target
         return target
 
-    def wait_arrived(self, target_deg: float) -> float:
+    def wait_arrived(self, target_deg: float, on_poll: Callable[[], None] | None = None) -> float:
+        """Poll until the move ends, verify the encoder, correct missed steps. `on_poll`
+        runs between polls while the table moves (the daemon reads the stop keys there;
+        whatever it raises leaves the wait)."""
         self._ensure_identified()
         doing = f"moving to {target_deg:.2f} deg"
         corrections = 0
@@ -349,6 +352,8 @@ class ModbusTurntable:
                               what=f"correct to {target_deg:.2f} deg")
                 deadline = self.clock.now() + self.move_timeout_s
                 continue
+            if on_poll is not None:
+                on_poll()
             if self.clock.now() >= deadline:
                 self.stop()
                 raise TurntableFault(f"{self._where()}: {doing}: still moving after "
