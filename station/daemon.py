@@ -1,10 +1,9 @@
-"""The scan daemon: owns the hardware, runs the state machine, the scan loop and the panel.
+"""The scan daemon: owns the hardware, runs the state machine, the service loop and the panel.
 
-Why the scan loop polls by hand instead of calling `turntable.move_by`: stop and e-stop
-must reach the motor at once, ahead of anything queued. So a step is `start_move_by`,
-then a loop of (panel keys, turntable status, clock sleep); the moment a stop or e-stop
-key is read, `turntable.stop()` / `estop()` goes on the wire, before the next status
-poll. The settle wait checks the keys between its frames the same way.
+The run of one scan (step, settle, capture, how it ended) is station/scan_run.py's
+`ScanRun`; the daemon creates or resumes the folder, hands the run its devices and
+itself as the `ScanHost` (operator commands, faults, lights, registry, queue), and
+keeps the outcome.
 
 What the daemon never does: reconstruct. A finished scan is registered and queued
 (SQLite); `station worker` does the rest. A scan that is interrupted (fault, e-stop,
@@ -16,44 +15,28 @@ be written (disk full) ends it as failed.
 
 from __future__ import annotations
 
-import errno
 import logging
-import math
 import queue
 import threading
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
+from station.calibration.check import calibration_for_scan
 from station.capture import Capturer
-from station.clock import Clock, RealClock
+from station.clock import Clock
 from station.config import Profile, StationConfig
 from station.hardware.devices import Devices
-from station.hardware.protocols import HardwareError, TurntableFault
+from station.hardware.protocols import HardwareError
 from station.machine import CommandRefused, StationMachine
 from station.panel_ui import Command, PanelUI
 from station.scan.folder import ScanFolder, ScanFolderError, ScanWriteError, find_interrupted
 from station.scan.resume import begin_resume, cleanup_staging, close_incomplete
+from station.scan_run import ScanInterrupted, ScanOutcome, ScanRun
+
+__all__ = ["Daemon", "Devices", "ScanInterrupted", "ScanOutcome"]  # Devices, Scan*: their old home
 
 log = logging.getLogger("station.daemon")
-
-
-class ScanInterrupted(Exception):
-    """The scan loop was left early: `kind` is "stop", "estop" or "shutdown"."""
-
-    def __init__(self, kind: str, message: str):
-        self.kind = kind
-        super().__init__(message)
-
-
-@dataclass
-class ScanOutcome:
-    folder: ScanFolder
-    status: str  # "complete", "incomplete", "failed", "interrupted"
-    message: str
-    job_id: int | None = None
-    views_done: int = 0
 
 
 class Daemon:
@@ -92,10 +75,10 @@ class Daemon:
         self._last_tick = time.monotonic()  # the main loop's last sign of life (the watchdog's view)
         self._commanded_deg = 0.0
         self.current: ScanFolder | None = None
-        self.current_view = 0
+        self._run: ScanRun | None = None  # the scan being run, if any
         self.last_outcome: ScanOutcome | None = None
         self.last_fault = ""
-        self.stop_key_at: float | None = None  # time.monotonic() when a stop/e-stop key was read
+        self._stop_key_at: float | None = None  # time.monotonic() when a stop/e-stop key was read
         self.timings = {"rotate": 0.0}
         self._registry = None
         self._queue = None
@@ -201,22 +184,6 @@ class Daemon:
                 break
         return cmds
 
-    def _check_operator(self, moving: bool) -> None:
-        """During a scan: act on stop / e-stop at once (on the wire now), refuse the rest."""
-        for cmd in self._commands():
-            if cmd.name == "estop":
-                self.stop_key_at = time.monotonic()
-                self.devices.turntable.estop()
-                raise ScanInterrupted("estop", "e-stop pressed")
-            if cmd.name == "stop":
-                self.stop_key_at = time.monotonic()
-                if moving:
-                    self.devices.turntable.stop()
-                    self._wait_at_rest()
-                raise ScanInterrupted("stop", "stopped by the operator")
-            self.ui.flash(str(CommandRefused({"start": "start_scan", "ack": "acknowledge"}.get(cmd.name, cmd.name),
-                                             self.machine.state)))
-
     # --- start-up -------------------------------------------------------------------
     def start_up(self) -> list[ScanFolder]:
         """Open the cameras, home the turntable, look for interrupted scans; returns them."""
@@ -246,9 +213,7 @@ class Daemon:
 
     def _home(self, why: str) -> None:
         self.ui.show_booting("homing")
-        clear = getattr(self.devices.turntable, "clear_fault", None)
-        if clear is not None:
-            clear()
+        self.devices.turntable.clear_fault()
         self.devices.turntable.home()
         self._commanded_deg = 0.0
         self.machine.fire("homed", f"homed ({why})")
@@ -263,7 +228,7 @@ class Daemon:
         if self.resume_policy == "close":
             for f in interrupted:
                 close_incomplete(f, "closed at start-up (policy close)")
-                self._register(f)
+                self.register(f)
             self.ui.show_idle(f"closed {len(interrupted)} unfinished")
             return None
         doc = folder.status()
@@ -293,9 +258,7 @@ class Daemon:
                         done += 1
                 if max_scans is not None and done >= max_scans:
                     break
-                self.clock.sleep(self.idle_poll_s)
-                if not isinstance(self.clock, RealClock):
-                    time.sleep(0.002)  # a simulated clock: let the simulators' threads run
+                self.clock.sleep(self.idle_poll_s)  # a VirtualClock's real_pause_s lets simulators run
         finally:
             self.notifier.stopping()
             if self.watchdog is not None:
@@ -309,7 +272,7 @@ class Daemon:
             if cmd.name == "start":
                 return self.scan(cmd.arg or "")
             if cmd.name == "estop":
-                self.stop_key_at = time.monotonic()
+                self._stop_key_at = time.monotonic()
                 self.machine.fire("emergency_stop", "e-stop pressed")
                 self.ui.show_fault("e-stop pressed", estop=True)
             elif cmd.name == "ack":
@@ -320,7 +283,7 @@ class Daemon:
             elif cmd.name == "close":
                 folder = self._interrupted_named(cmd.arg)
                 close_incomplete(folder, "closed by the operator")
-                self._register(folder)
+                self.register(folder)
                 self._offer_or_apply(find_interrupted(self.data_dir))
             elif cmd.name == "stop":
                 self.ui.flash("no scan running")
@@ -374,7 +337,8 @@ class Daemon:
         if not self.machine.allowed("start_scan"):
             raise CommandRefused("start_scan", self.machine.state)
         n = int(views or self.views)
-        cal, files = self._calibration()
+        cal, files = calibration_for_scan(self.data_dir, [c.name for c in self.station.cameras],
+                                          self.profile.calibration_max_age_days, self.calibration_now())
         for hook in self.devices.scan_files:
             files.update(hook())
         folder = ScanFolder.create(self.data_dir, plant_id, self.profile, self.station, cal,
@@ -382,219 +346,80 @@ class Daemon:
                                    files=files)
         for w in cal.get("warnings", []):
             folder.append_event({"event": "warning", "message": w})
-        self._register(folder)
+        self.register(folder)
         log.info("scan %s started (%d views)", folder.path.name, n)
-        return self._scan_loop(folder, 0, "new scan")
+        return self._run_scan(folder, 0, "new scan")
 
     def resume(self, folder: ScanFolder) -> ScanOutcome:
         """Continue an interrupted scan from its first missing view (the table is homed)."""
         rep = begin_resume(folder, "resumed by the daemon")
         if rep.first_missing_view is None:
             self.machine.fire("start_scan", f"resume {folder.path.name}: nothing missing")
-            return self._hand_over(folder, folder.status()["views"])
+            run = self._new_run(folder, 0)
+            return self._ended(run, run.hand_over(folder.status()["views"]))
         log.info("resuming %s from view %d", folder.path.name, rep.first_missing_view)
-        return self._scan_loop(folder, rep.first_missing_view, f"resume from view {rep.first_missing_view}")
+        return self._run_scan(folder, rep.first_missing_view, f"resume from view {rep.first_missing_view}")
 
-    def _calibration(self) -> tuple[dict, dict[str, bytes]]:
-        """Which calibration each camera uses, warnings (none / too old), and the copies of
-        those versions for the scan folder (station.scan.folder.calibration_record)."""
-        from station.scan.folder import calibration_record
+    def _new_run(self, folder: ScanFolder, start_view: int) -> ScanRun:
+        run = ScanRun(folder, start_view, devices=self.devices, capturer=self.capturer, machine=self.machine,
+                      ui=self.ui, clock=self.clock, profile=self.profile, host=self, poll_s=self.poll_s,
+                      move_timeout_s=self.move_timeout_s, commanded_deg=self._commanded_deg)
+        self.current, self._run = folder, run
+        return run
 
-        doc, files = calibration_record(self.data_dir, [c.name for c in self.station.cameras],
-                                        self.profile.calibration_max_age_days, self.calibration_now())
-        for w in doc["warnings"]:
-            log.warning("calibration: %s", w)
-        return doc, files
+    def _run_scan(self, folder: ScanFolder, start_view: int, why: str) -> ScanOutcome:
+        run = self._new_run(folder, start_view)
+        return self._ended(run, run.run(why))
 
-    def _register(self, folder: ScanFolder) -> None:
+    def _ended(self, run: ScanRun, outcome: ScanOutcome) -> ScanOutcome:
+        self.timings["rotate"] += run.rotate_s
+        self._commanded_deg = run.commanded_deg
+        if run.stop_key_at is not None:
+            self._stop_key_at = run.stop_key_at
+        self.current, self._run = None, None
+        self.last_outcome = outcome
+        self._update_status()
+        return outcome
+
+    @property
+    def current_view(self) -> int:
+        return self._run.view if self._run is not None else 0
+
+    @property
+    def stop_key_at(self) -> float | None:
+        """time.monotonic() when the last stop / e-stop key was read (in a scan or not)."""
+        run = self._run
+        return run.stop_key_at if run is not None and run.stop_key_at is not None else self._stop_key_at
+
+    # --- ScanHost: what a scan run asks of the station ---------------------------------
+    def commands(self) -> list[Command]:
+        return self._commands()
+
+    def put_back(self, command: Command) -> None:
+        self._requests.put(command)
+
+    def fault(self, message: str, estop: bool = False) -> None:
+        self._fault(message, estop=estop)
+
+    def lights(self, on: bool) -> None:
+        self._lights(on)
+
+    def register(self, folder: ScanFolder) -> None:
         try:
             self.registry.register_scan(folder)
         except Exception as e:  # noqa: BLE001 - the index must never stop a scan; the folder is the truth
             log.error("registry: cannot register %s: %s", folder.path.name, e)
 
-    def _scan_loop(self, folder: ScanFolder, start_view: int, why: str) -> ScanOutcome:
-        doc = folder.status()
-        views, step = int(doc["views"]), float(doc["step_deg"])
-        self.current, self.current_view = folder, start_view
-        self.machine.fire("start_scan", f"{folder.path.name}: {why}")
-        plant = doc["plant_id"]
-        warn = self._calibration_warnings(folder)
-        self.ui.note = f"WARN {warn[0]}" if warn else ""
-        try:
-            set_motion = getattr(self.devices.turntable, "set_motion", None)
-            if set_motion is not None:
-                set_motion(self.profile.scan.speed_dps, self.profile.scan.accel_dps2)
-            self._shape_moves(folder, None)
-            self._lights(True)
-            # only images whose bytes match their manifest line are kept (recovery set the others aside)
-            have = folder.captured()
-            for view in range(start_view, views):
-                self.current_view = view
-                done = frozenset(c for c, v in have if v == view)
-                if done >= set(self.devices.cameras):
-                    continue  # captured before an interruption: never redone
-                self.ui.show_scanning(plant, view + 1, views, "rotating")
-                self._progress(view, views, "rotating")
-                self.machine.fire("rotate", f"view {view + 1}/{views}")
-                encoder = self._move_to(view * step)
-                self.machine.fire("settle", f"view {view + 1}/{views} arrived at {encoder:.2f} deg")
-                self.ui.show_scanning(plant, view + 1, views, "settling")
-                res = self.capturer.settle(should_abort=self._abort_requested)
-                self._shape_moves(folder, view, res)
-                if res.warning == "aborted":
-                    self._check_operator(moving=False)
-                if res.warning:
-                    folder.append_event({"event": "warning", "view": view, "message": res.warning})
-                    self.ui.show_scanning(plant, view + 1, views, "settle", "WARN")
-                self.machine.fire("capture", f"view {view + 1}/{views} settled in {res.settle_time_s:.2f} s")
-                self.capturer.capture(folder, view, view * step, encoder, res, skip=done)
-                self._progress(view + 1, views, "captured")
-                self._tick()
-                if self._terminate.is_set() and view + 1 < views:
-                    raise ScanInterrupted("shutdown", f"shutdown requested after view {view + 1}/{views}")
-            return self._hand_over(folder, views)
-        except ScanInterrupted as e:
-            return self._interrupted(folder, e)
-        except ScanWriteError as e:
-            return self._write_failed(folder, e)
-        except HardwareError as e:
-            self._fault(str(e))
-            return self._ended(ScanOutcome(folder, "interrupted", str(e), views_done=self.current_view))
+    def enqueue(self, folder: ScanFolder) -> int | None:
+        return self.job_queue.enqueue(folder.path) if self.queue_jobs else None
 
-    def _write_failed(self, folder: ScanFolder, e: ScanWriteError) -> ScanOutcome:
-        """A scan file could not be written (disk full, I/O error): the scan ends "failed"
-        (docs/scan-format.md), what was written stays valid. The folder's state is made
-        durable before the operator is told: whoever reads the panel's FAULT finds the
-        scan already closed (the reserve released by the failing write leaves room)."""
-        full = e.errno in (errno.ENOSPC, errno.EDQUOT)
-        reason = "disk full" if full else "write failed"
-        try:
-            folder.set_status("failed", message=str(e), reason=reason)
-        except (ScanWriteError, ScanFolderError) as e2:
-            log.error("cannot mark %s failed: %s", folder.path.name, e2)
-        self._fault(f"{reason}: scan failed: {e}")
-        self._register(folder)
-        return self._ended(ScanOutcome(folder, "failed", str(e), views_done=self.current_view))
+    def tick(self) -> None:
+        self._tick()
 
-    def _shape_moves(self, folder: ScanFolder, view: int | None, res=None) -> None:
-        """Input shaping (profile scan.shaper): at a scan's start (view None) forget the last
-        seedling and go back to plain moves; once this one's sway is identified (the
-        predictive settle of its first step), shape every later move for it."""
-        set_shaper = getattr(self.devices.turntable, "set_shaper", None)
-        if view is None:
-            self.capturer.reset_sway()
-            if set_shaper is not None and self.profile.scan.shaper != "none":
-                set_shaper(None)
-            return
-        sway = self.capturer.sway
-        if res is None or sway is None or self.capturer.identification is not res:
-            return
-        impulses = self.capturer.new_shaper() if set_shaper is not None else None
-        if set_shaper is not None and self.profile.scan.shaper != "none":
-            set_shaper(impulses)  # None: this seedling needs no shaping (or no longer)
-        folder.append_event({"event": "sway_identified", "view": view, "sway_freq_hz": round(sway.freq_hz, 4),
-                             "sway_damping": round(sway.damping_ratio, 4), "shaper": self.profile.scan.shaper,
-                             "impulses": [[round(t, 5), round(a, 5)] for t, a in impulses] if impulses else None})
+    def terminating(self) -> bool:
+        return self._terminate.is_set()
 
-    def _calibration_warnings(self, folder: ScanFolder) -> list[str]:
-        cal = folder.status().get("calibration") or {}
-        return [str(w) for w in cal.get("warnings", [])] if isinstance(cal, dict) else []
-
-    def _progress(self, done: int, views: int, phase: str) -> None:
+    def progress(self, done: int, views: int, phase: str) -> None:
         self._update_status()
         if self.on_progress is not None:
             self.on_progress(done, views, phase)
-
-    def _abort_requested(self) -> bool:
-        """Settle-loop hook (every frame pair): the loop is alive; peek for stop / e-stop."""
-        self._tick()
-        cmds = self._commands()
-        stop = [c for c in cmds if c.name in ("stop", "estop")]
-        for c in cmds:
-            if c not in stop:
-                self.ui.flash("scan running")
-        for c in stop:
-            self._requests.put(c)
-        return bool(stop)
-
-    def _move_to(self, target_deg: float) -> float:
-        """Step to an absolute angle, watching the panel between status polls."""
-        tt = self.devices.turntable
-        delta = target_deg - self._commanded_deg
-        t0 = self.clock.now()
-        if abs(delta) < 1e-9:
-            return float(tt.status().position_deg)
-        target = tt.start_move_by(delta)
-        self._commanded_deg = target_deg
-        try:
-            while True:
-                self._check_operator(moving=True)
-                st = tt.status()
-                if st.fault or st.stalled:
-                    raise TurntableFault(f"turntable: {'stalled' if st.stalled else 'fault'} during the move "
-                                         f"to {target_deg:.2f} deg (fault code {st.fault_code}, "
-                                         f"at {st.position_deg:.2f} deg)")
-                if not st.moving:
-                    break
-                if self.clock.now() - t0 > self.move_timeout_s:
-                    raise TurntableFault(f"turntable: move to {target_deg:.2f} deg not finished after "
-                                         f"{self.move_timeout_s:g} s (at {st.position_deg:.2f} deg)")
-                self._tick()
-                self.clock.sleep(self.poll_s)
-            encoder = tt.wait_arrived(target)
-        finally:
-            self.timings["rotate"] += self.clock.now() - t0
-        return float(encoder)
-
-    def _wait_at_rest(self) -> None:
-        """After a stop: poll until the table has decelerated to rest (e-stop still works)."""
-        t0 = self.clock.now()
-        while self.devices.turntable.status().moving and self.clock.now() - t0 < self.move_timeout_s:
-            for cmd in self._commands():
-                if cmd.name == "estop":
-                    self.stop_key_at = time.monotonic()
-                    self.devices.turntable.estop()
-                    raise ScanInterrupted("estop", "e-stop pressed")
-            self.clock.sleep(self.poll_s)
-
-    def _interrupted(self, folder: ScanFolder, e: ScanInterrupted) -> ScanOutcome:
-        if e.kind == "estop":
-            self._fault(str(e), estop=True)
-            return self._ended(ScanOutcome(folder, "interrupted", str(e), views_done=self.current_view))
-        if e.kind == "shutdown":
-            folder.append_event({"event": "checkpoint", "message": str(e), "next_view": self.current_view + 1})
-            self._lights(False)
-            self.machine.fire("stop_scan", str(e))
-            return self._ended(ScanOutcome(folder, "interrupted", str(e), views_done=self.current_view + 1))
-        self._lights(False)
-        folder.append_event({"event": "stopped", "message": str(e), "view": self.current_view})
-        folder.set_status("incomplete", message=str(e), reason="stopped")
-        self._register(folder)
-        self.machine.fire("stop_scan", str(e))
-        self.ui.show_result("Scan stopped", f"{folder.status()['plant_id']} at view {self.current_view + 1}",
-                            "marked incomplete")
-        return self._ended(ScanOutcome(folder, "incomplete", str(e), views_done=self.current_view))
-
-    def _hand_over(self, folder: ScanFolder, views: int) -> ScanOutcome:
-        self.machine.fire("hand_over", f"{folder.path.name}: all {views} views captured")
-        self._lights(False)
-        missing = folder.missing()  # complete means every image matches its hash
-        status = "complete" if not missing else "incomplete"
-        folder.set_status(status, message=None if not missing else f"{len(missing)} images missing")
-        self._register(folder)
-        job_id = None
-        if self.queue_jobs and status == "complete":
-            job_id = self.job_queue.enqueue(folder.path)
-        self.machine.fire("handed_over", f"{folder.path.name} {status}" + (f", job {job_id}" if job_id else ""))
-        plant = folder.status()["plant_id"]
-        self.ui.show_result("Scan complete" if status == "complete" else "Scan incomplete",
-                            f"{plant} {views - len({v for _, v in missing})}/{views} views",
-                            f"queued job {job_id}" if job_id else "")
-        log.info("scan %s %s%s", folder.path.name, status, f", queued as job {job_id}" if job_id else "")
-        return self._ended(ScanOutcome(folder, status, "", job_id, views))
-
-    def _ended(self, outcome: ScanOutcome) -> ScanOutcome:
-        self.current = None
-        self.last_outcome = outcome
-        self._update_status()
-        return outcome

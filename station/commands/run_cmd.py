@@ -32,7 +32,7 @@ def _run(args) -> int:
     from station.hardware.protocols import HardwareError
 
     try:
-        st, prof, clock, devices, sim = open_station(args, args.data_dir)
+        st, prof, clock, devices, sim = open_station(args, args.data_dir, real_pause_s=0.002)
     except (ConfigError, HardwareError, ValueError, OSError) as e:
         print(f"station run: {e}", file=sys.stderr)
         return 2

@@ -68,8 +68,10 @@ class ProgressBar:
         self.stream.flush()
 
 
-def open_station(args, data_dir: Path | None):
-    """(station config, profile, clock, devices, simulated station or None)."""
+def open_station(args, data_dir: Path | None, real_pause_s: float = 0.0):
+    """(station config, profile, clock, devices, simulated station or None). `real_pause_s`:
+    the simulated clock's real yield per sleep (a service loop that polls on a simulated
+    clock must let the simulators' threads run)."""
     from station.clock import RealClock, VirtualClock
     from station.config import load_profile, load_station
     from station.hardware.factory import build_devices
@@ -79,7 +81,7 @@ def open_station(args, data_dir: Path | None):
     if args.sim:
         from firmware_sim.station import SimulatedStation
 
-        clock = RealClock() if args.real_time else VirtualClock(start=time.time())
+        clock = RealClock() if args.real_time else VirtualClock(start=time.time(), real_pause_s=real_pause_s)
         sim = SimulatedStation(st, clock, seedling_spec=args.seedling, seed=args.seed, data_dir=data_dir)
         sst = sim.start()
         try:

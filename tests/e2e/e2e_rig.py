@@ -36,7 +36,7 @@ def wait_for(cond, timeout_s: float = 60.0, what: str = "condition"):
 
 class Rig:
     def __init__(self, data_dir: Path, views: int = 6, seed: int = 3, profile=None, resume_policy="ask"):
-        self.clock = VirtualClock()
+        self.clock = VirtualClock(real_pause_s=0.002)  # the idle loop polls: let the simulators run
         self.sim = SimulatedStation(load_station(STATION), self.clock, seed=seed, camera_size=SIZE,
                                     data_dir=data_dir)
         self.station = self.sim.start()
