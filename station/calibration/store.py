@@ -16,7 +16,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 
 from station.atomic import write_bytes_new
-from station.camera_model import Intrinsics, Pose, rotation_y
+from station.camera_model import Intrinsics, Pose
 
 log = logging.getLogger(__name__)
 
@@ -79,7 +79,7 @@ class StoredCalibration:
         if p is None:
             raise CalibrationFileError(f"{self.path}: turntable: camera {self.data.get('camera')} has no "
                                        f"turntable calibration; run `station calibrate turntable`")
-        return Pose(p.R @ rotation_y(self.angle_sign * encoder_deg), p.t.copy())
+        return p.compose_turntable(self.angle_sign * encoder_deg)
 
 
 def _require(d: dict, key: str, typ, path: Path, prefix: str = ""):

@@ -20,28 +20,31 @@ def register(sub) -> None:
 
 def _run(args) -> int:
     from station.scan.folder import ScanFolder, ScanFolderError
-    from station.stages import STAGES, StageFailed, run_stage, stage_order
+    from station.stages import StageFailed, run_stages, stage_order
 
     try:
         folder = ScanFolder.open(args.scan)
     except ScanFolderError as e:
         print(f"process: {e}", file=sys.stderr)
         return 2
-    names = stage_order(args.only)
-    if args.from_stage:
-        if args.from_stage not in names:
-            print(f"process: --from {args.from_stage} is not among {names}", file=sys.stderr)
-            return 2
-        names = names[names.index(args.from_stage):]
-    for name in names:
-        try:
-            rec = run_stage(folder, STAGES[name])
-        except StageFailed as e:
-            print(f"{name:>14}: FAILED: {e}  (see {folder.path / 'stages' / (name + '.json')})",
-                  file=sys.stderr)
-            return 1
+    if args.from_stage and args.from_stage not in stage_order(args.only):
+        print(f"process: --from {args.from_stage} is not among {stage_order(args.only)}", file=sys.stderr)
+        return 2
+    current = [""]
+
+    def show(name: str, rec: dict | None) -> None:
+        current[0] = name
+        if rec is None:
+            return
         counts = ", ".join(f"{k} {v}" for k, v in rec.get("counts", {}).items())
         print(f"{name:>14}: ok in {rec['wall_s']:.2f} s  {counts}")
         for m in rec.get("messages", []):
             print(f"{'':>16}{m}")
+
+    try:
+        run_stages(folder, from_stage=args.from_stage, only=args.only, on_stage=show)
+    except StageFailed as e:
+        name = current[0]
+        print(f"{name:>14}: FAILED: {e}  (see {folder.path / 'stages' / (name + '.json')})", file=sys.stderr)
+        return 1
     return 0

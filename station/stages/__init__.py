@@ -106,15 +106,25 @@ def stage_order(names: list[str] | None = None, stages: Mapping[str, Stage] | No
 
 
 def run_stages(folder: ScanFolder, from_stage: str | None = None, only: list[str] | None = None,
-               stages: Mapping[str, Stage] | None = None) -> list[dict]:
-    """Run the stages in order (from `from_stage` on, or just `only`); stops at the first failure."""
+               stages: Mapping[str, Stage] | None = None,
+               on_stage: Callable[[str, dict | None], None] | None = None) -> list[dict]:
+    """Run the stages in order (from `from_stage` on, or just `only`); stops at the first
+    failure. `on_stage(name, None)` is told before each stage runs and `on_stage(name,
+    record)` after it succeeded (a command's progress)."""
     stages = STAGES if stages is None else stages
     names = stage_order(only, stages)
     if from_stage is not None:
         if from_stage not in names:
             raise KeyError(f"unknown stage {from_stage!r}; stages are: {', '.join(names)}")
         names = names[names.index(from_stage):]
-    return [run_stage(folder, stages[n]) for n in names]
+    out = []
+    for n in names:
+        if on_stage is not None:
+            on_stage(n, None)
+        out.append(run_stage(folder, stages[n]))
+        if on_stage is not None:
+            on_stage(n, out[-1])
+    return out
 
 
 def _registry() -> dict[str, Stage]:
