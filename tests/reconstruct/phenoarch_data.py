@@ -1,8 +1,7 @@
 """Loader for the PhenoArch cabin's silhouettes and calibration (test data, not station code).
 
-Source: openalea/phenomenal `test/data/plant_1` (CeCILL-C, tests/data/phenoarch/LICENSE.txt),
-copied from shared/data/real/phenoarch-maize-silhouettes/. The projection follows
-shared/data/real/README.md ("PhenoArch calibration: how a world point reaches a pixel"):
+Source: openalea/phenomenal `test/data/plant_1` (CeCILL-C, tests/data/phenoarch/LICENSE.txt;
+what each file holds: tests/data/phenoarch/README.md). The projection is Phenomenal's:
 mirror x, turn about z by the view's angle, into the camera by R = A Rx Ry Rz, pinhole
 without distortion. Phenomenal's pixels span [i, i+1); the station's carve module puts
 pixel centres at integers, so the projection here subtracts half a pixel.
