@@ -194,7 +194,7 @@ class Daemon:
             self.machine.fire("booted", "devices open")
             self._home("start-up")
         except HardwareError as e:
-            self._fault(f"start-up: {e}")
+            self._fault(f"start-up: {e.for_operator()}")
             if self.notifier is not None:
                 self.notifier.ready()  # up, showing the fault: the operator acknowledges
             return []
@@ -295,7 +295,7 @@ class Daemon:
         except ScanWriteError as e:  # e.g. the disk is full before the first image
             self._fault(str(e))
         except HardwareError as e:  # e.g. homing after an acknowledge
-            self._fault(str(e))
+            self._fault(e.for_operator())
         return None
 
     def _interrupted_named(self, name: str | None) -> ScanFolder:
@@ -313,7 +313,7 @@ class Daemon:
                 self._open_devices()
             self._home("after acknowledge")
         except HardwareError as e:
-            self._fault(f"homing failed: {e}")
+            self._fault(f"homing failed: {e.for_operator()}")
             return None
         return self._offer_or_apply(find_interrupted(self.data_dir))
 

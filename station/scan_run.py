@@ -142,7 +142,7 @@ class ScanRun:
         except ScanWriteError as e:
             return self._write_failed(e)
         except HardwareError as e:
-            self.host.fault(str(e))
+            self.host.fault(e.for_operator())
             return ScanOutcome(folder, "interrupted", str(e), views_done=self.view)
 
     def hand_over(self, views: int) -> ScanOutcome:
@@ -183,7 +183,7 @@ class ScanRun:
             try:
                 return float(tt.wait_arrived(target, on_poll=between_polls))
             except TurntableFault as e:
-                raise TurntableFault(f"{self._what_happened(target_deg)} ({e})") from e
+                raise TurntableFault(str(e), summary=self._what_happened(target_deg)) from e
         finally:
             self.rotate_s += self.clock.now() - t0
 

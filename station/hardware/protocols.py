@@ -17,7 +17,18 @@ import numpy as np
 # --- errors ---------------------------------------------------------------------------
 
 class HardwareError(Exception):
-    """A device failed; the message says which device, what and what to check."""
+    """A device failed; the message says which device, what and what to check.
+
+    `summary` is the operator's first words (what the panel's two lines can hold, e.g.
+    "turntable: no index mark"); the message keeps every detail for the log."""
+
+    def __init__(self, message: str, summary: str | None = None):
+        super().__init__(message)
+        self.summary = summary
+
+    def for_operator(self) -> str:
+        """The summary first (the panel shows the start), then the whole message."""
+        return f"{self.summary} ({self})" if self.summary else str(self)
 
 
 class TurntableError(HardwareError):

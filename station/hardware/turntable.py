@@ -177,7 +177,8 @@ class ModbusTurntable:
         summary = problems[-1] if len(set(problems)) == 1 else "; ".join(problems)
         raise TurntableCommError(
             f"{self._where()}: {what} ({register}): {summary}, {attempts} attempt(s) "
-            f"with a {self.timeout_s:g} s timeout: check the cable, power, baud rate and unit id")
+            f"with a {self.timeout_s:g} s timeout: check the cable, power, baud rate and unit id",
+            summary="turntable: no answer")
 
     @staticmethod
     def _is_exception(rsp) -> bool:
@@ -258,8 +259,8 @@ class ModbusTurntable:
         with self._state:
             self._target = None
         if st.fault_code == R.FaultCode.HOMING_FAILED:
-            raise HomingError(f"{self._where()}: {doing}: no index mark found "
-                              f"(fault {name}); check the index sensor and its cable")
+            raise HomingError(f"{self._where()}: {doing}: no index mark found (fault {name}); "
+                              "check the index sensor and its cable", summary="turntable: no index mark")
         if st.status & R.StatusBit.STALL:
             raise TurntableFault(f"{self._where()}: {doing}: the motor stalled at {pos:.2f} deg "
                                  f"(fault {name}): check for an obstruction, then "
@@ -294,7 +295,7 @@ class ModbusTurntable:
                 except HomingError:
                     raise
                 except TurntableFault as e:
-                    raise HomingError(str(e)) from None
+                    raise HomingError(str(e), summary=e.summary) from None
             if not st.status & R.StatusBit.HOMING:
                 if not st.status & R.StatusBit.HOMED:
                     raise HomingError(f"{self._where()}: homing ended without the HOMED bit "
