@@ -8,6 +8,7 @@ routines know only these protocols.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from collections.abc import Callable
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -16,7 +17,18 @@ import numpy as np
 # --- errors ---------------------------------------------------------------------------
 
 class HardwareError(Exception):
-    """A device failed; the message says which device, what and what to check."""
+    """A device failed; the message says which device, what and what to check.
+
+    `summary` is the operator's first words (what the panel's two lines can hold, e.g.
+    "turntable: no index mark"); the message keeps every detail for the log."""
+
+    def __init__(self, message: str, summary: str | None = None):
+        super().__init__(message)
+        self.summary = summary
+
+    def for_operator(self) -> str:
+        """The summary first (the panel shows the start), then the whole message."""
+        return f"{self.summary} ({self})" if self.summary else str(self)
 
 
 class TurntableError(HardwareError):
@@ -68,9 +80,11 @@ class Turntable(Protocol):
     def start_move_by(self, delta_deg: float) -> float:
         """Start a relative move without waiting; returns the commanded target angle."""
 
-    def wait_arrived(self, target_deg: float) -> float:
+    def wait_arrived(self, target_deg: float, on_poll: Callable[[], None] | None = None) -> float:
         """Wait for the move to end and verify the encoder against the target (retrying
-        a short correction on missed steps); returns the encoder angle."""
+        a short correction on missed steps); returns the encoder angle. `on_poll` runs
+        between status polls while the table moves: the caller's abort hook (it stops
+        the motor itself and raises to leave the wait)."""
 
     def move_by(self, delta_deg: float) -> float:
         """start_move_by + wait_arrived."""
@@ -158,3 +172,5 @@ class FrontPanel(Protocol):
         """"off", "green", "amber", "red", or "blink-red"."""
 
     def beep(self, ms: int = 100) -> None: ...
+
+    def close(self) -> None: ...
