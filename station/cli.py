@@ -16,6 +16,7 @@ COMMAND_MODULES = (
     "station.commands.config_cmd",
     "station.commands.sim_cmd",
     "station.commands.worker_cmd",
+    "station.commands.handover_cmd",
     "station.commands.process_cmd",
     "station.commands.status_cmd",
     "station.commands.bench_cmd",

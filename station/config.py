@@ -119,6 +119,26 @@ class CalibrationConfig:
                              f"+tangential, +k2, got {self.intrinsics_model!r}")
 
 
+def _processing_url(kind: str):
+    from station.processing import urls
+
+    if kind == "queue":
+        return ("a processing queue URL", urls.queue_url_problem)
+    return ("a shared storage path or s3:// URL", urls.storage_url_problem)
+
+
+@dataclass(frozen=True)
+class ProcessingConfig:
+    """Where processing runs (docs/processing-farm.md): the local SQLite queue, or a farm."""
+    queue: str = field(default="sqlite://", metadata={"check": _processing_url("queue")})
+    storage: str | None = field(default=None, metadata={"check": _processing_url("storage")})
+
+    def __post_init__(self) -> None:
+        if self.queue.startswith("celery") and not self.storage:
+            raise ValueError("processing.storage: required with a celery queue (a path every machine "
+                             "mounts, or s3://BUCKET/PREFIX): the farm's workers read the scans there")
+
+
 @dataclass(frozen=True)
 class StationConfig:
     name: str
@@ -132,6 +152,7 @@ class StationConfig:
     # The simulator's seed for its true camera poses (nominal + up to 3 mm / 0.4 deg), the
     # same for calibration and scanning (firmware_sim.station.true_cameras).
     sim_seed: int = field(default=0, metadata=_pos(0))
+    processing: ProcessingConfig = field(default_factory=ProcessingConfig)
 
     def __post_init__(self) -> None:
         if not self.cameras:

@@ -176,6 +176,11 @@ class _Loader:
             problem = url_problem(value)
             if problem:
                 self.err(node, path, f"expected a serial URL ({problem}), got {value!r}")
+        if meta.get("check"):  # (what is expected, function -> problem or None), e.g. processing URLs
+            expected, check = meta["check"]
+            problem = check(value)
+            if problem:
+                self.err(node, path, f"expected {expected} ({problem}), got {_short(value)}")
         return value
 
     def dataclass(self, node: yaml.Node, cls: type, path: str) -> Any:

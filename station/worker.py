@@ -83,7 +83,8 @@ def process_job(queue: JobQueue, job: Job, lease_s: float, stages: Mapping[str, 
                 queue.release(job.id, wid)
                 return "released"
             try:
-                record = run_stage(folder, stages[name])
+                record = run_stage(folder, stages[name], attempt={"job": job.id, "attempt": job.attempts,
+                                                                  "worker": wid})
             except StageFailed as e:
                 queue.fail(job.id, wid, f"stage {name}: {e}", retry=False)
                 return "failed"

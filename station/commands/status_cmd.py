@@ -14,6 +14,8 @@ def register(sub) -> None:
                         "else <data-dir>/station.sock)")
     p.add_argument("--data-dir", type=Path, default=None, help="data directory (for --queue)")
     p.add_argument("--queue", action="store_true", help="also list the scans and processing jobs")
+    p.add_argument("--station", type=Path, default=None,
+                   help="station file: its processing: back-end (a farm's broker too) for --queue")
     p.add_argument("--json", action="store_true", help="print JSON")
     p.add_argument("--timeout", type=float, default=2.0, metavar="S")
     p.set_defaults(func=_run)
@@ -28,17 +30,17 @@ def _print_mapping(d: dict, indent: str = "") -> None:
             print(f"{indent}{k}: {v}")
 
 
-def _queue(data_dir: Path) -> dict:
-    from station.queue import JobQueue
+def _queue(data_dir: Path, processing=None) -> dict:
+    from station.processing import open_queue
     from station.registry import Registry, db_path
 
     if not db_path(data_dir).exists():
         return {"error": f"no station database in {data_dir}"}
-    reg, q = Registry(data_dir), JobQueue(data_dir)
-    return {"counts": q.counts(),
+    reg, q = Registry(data_dir), open_queue(processing, data_dir)
+    keys = ("id", "scan_id", "status", "attempts", "finished_stages", "last_error")
+    return {"backend": q.describe(), "counts": q.counts(),
             "scans": [{k: s[k] for k in ("scan_id", "status", "job_status")} for s in reg.scans()],
-            "jobs": [{k: j[k] for k in ("id", "scan_id", "status", "attempts", "finished_stages", "last_error")}
-                     for j in q.jobs()]}
+            "jobs": [{k: j.get(k) for k in keys + (("farm",) if "farm" in j else ())} for j in q.jobs()]}
 
 
 def _run(args) -> int:
@@ -56,7 +58,16 @@ def _run(args) -> int:
     except ControlError as e:
         out["daemon"], rc = {"running": None, "error": str(e)}, 4
     if args.queue:
-        out["queue"] = _queue(data_dir)
+        processing = None
+        if args.station is not None:
+            from station.config import ConfigError, load_station
+
+            try:
+                processing = load_station(args.station).processing
+            except ConfigError as e:
+                print(e, file=sys.stderr)
+                return 2
+        out["queue"] = _queue(data_dir, processing)
     if args.json:
         print(json.dumps(out, indent=2, default=str))
     else:
@@ -70,9 +81,18 @@ def _run(args) -> int:
             if "error" in qd:
                 print(f"queue: {qd['error']}")
             else:
-                print("queue: " + ", ".join(f"{k} {v}" for k, v in qd["counts"].items()))
+                b = qd["backend"]
+                print("queue: " + ", ".join(f"{k} {v}" for k, v in qd["counts"].items())
+                      + f"  [{b['backend']}: {b['queue']}]")
+                if b["backend"] == "celery":
+                    if b.get("reachable"):
+                        print(f"  farm: broker reachable, {b.get('waiting', 0)} waiting, "
+                              f"{b.get('unacked', 0)} delivered, workers: {', '.join(b.get('workers', [])) or 'none'}")
+                    else:
+                        print(f"  farm: broker NOT reachable ({b.get('error')}); scans queue here")
                 for j in qd["jobs"]:
                     err = f"  ({j['last_error']})" if j["last_error"] else ""
+                    farm = f", farm: {j['farm'].get('state')}" if j.get("farm") else ""
                     print(f"  job {j['id']:>4} {j['scan_id']}: {j['status']}, attempt {j['attempts']}, "
-                          f"done {','.join(j['finished_stages']) or '-'}{err}")
+                          f"done {','.join(j['finished_stages']) or '-'}{farm}{err}")
     return rc

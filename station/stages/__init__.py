@@ -72,8 +72,10 @@ def _cpu_s() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def run_stage(folder: ScanFolder, stage: Stage) -> dict:
-    """Run one stage and write stages/<name>.json (also when it fails). Returns the record."""
+def run_stage(folder: ScanFolder, stage: Stage, attempt: dict | None = None) -> dict:
+    """Run one stage and write stages/<name>.json (also when it fails). Returns the record.
+
+    `attempt` (which job attempt / farm task delivery runs it) goes into the JSON as is."""
     ctx = StageContext(folder)
     started, t0, c0 = time.time(), time.perf_counter(), _cpu_s()
     status, error = "ok", None
@@ -89,6 +91,8 @@ def run_stage(folder: ScanFolder, stage: Stage) -> dict:
               "pid": os.getpid(), **result}
     if error:
         record["error"] = error
+    if attempt is not None:
+        record["attempt"] = attempt
     write_json_atomic(ctx.out_dir / f"{stage.name}.json", record)
     log.info("stage %s on %s: %s in %.2f s", stage.name, folder.path.name, status, record["wall_s"])
     if raise_after is not None:

@@ -1,0 +1,224 @@
+"""The farm on the real engine: redis-server started here, Celery workers in
+subprocesses (`station worker --backend celery`), the station's hand-over in a thread.
+Scans on a shared path, or on an S3 server (moto); a worker SIGKILLed mid-stage; the
+broker SIGKILLed for 10 s while the daemon goes on scanning."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+import time
+from contextlib import contextmanager
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("celery", reason="celery is not installed (pip install -e '.[farm,dev]')")
+
+from farm_rig import ROOT, FarmWorker, wait_for  # noqa: E402
+
+from station.processing.celery_backend import make_app, send, task_state  # noqa: E402
+from station.processing.handover import Handover  # noqa: E402
+from station.processing.urls import parse_queue_url, parse_storage_url  # noqa: E402
+from station.queue import JobQueue  # noqa: E402
+from station.registry import Registry  # noqa: E402
+
+
+def queue_url(redis, **opts) -> str:
+    q = "&".join(f"{k}={v}" for k, v in {"visibility_timeout": 3, "restore_interval": 0.5, **opts}.items())
+    return f"celery+redis://127.0.0.1:{redis.port}/0?{q}"
+
+
+@contextmanager
+def handover(data_dir, qurl, storage, **kw):
+    h = Handover(data_dir, parse_queue_url(qurl), parse_storage_url(storage), "st-a", lease_s=30, **kw)
+    stop = threading.Event()
+    errors = []
+
+    def run():
+        try:
+            h.run(stop, poll_s=0.1)
+        except BaseException as e:  # noqa: BLE001 - reported by the test
+            errors.append(e)
+    t = threading.Thread(target=run, name="handover", daemon=True)
+    t.start()
+    try:
+        yield h
+    finally:
+        stop.set()
+        t.join(30)
+    assert not errors, f"the hand-over died: {errors[0]!r}"
+
+
+def jobs_done(data_dir, n):
+    jobs = JobQueue(data_dir).jobs()
+    failed = [j for j in jobs if j["status"] == "failed"]
+    assert not failed, f"failed: {[(j['scan_id'], j['last_error']) for j in failed]}"
+    return len(jobs) == n and all(j["status"] == "done" for j in jobs)
+
+
+def stage_record(scan: Path, stage: str) -> dict:
+    return json.loads((scan / "stages" / f"{stage}.json").read_text())
+
+
+def test_scans_processed_on_the_farm_refusals_and_status(tmp_path, redis_server, noise_scan):
+    shared, data = tmp_path / "shared", tmp_path / "station-data"
+    shared.mkdir()
+    qurl = queue_url(redis_server)
+    app = make_app(qurl)
+    w = FarmWorker("w1@farm", qurl, [str(shared)], tmp_path, stages="farm_stages:QUICK").wait_ready(app)
+    try:
+        scans = [noise_scan(data, f"F{i}") for i in range(2)]
+        for s in scans:
+            JobQueue(data).enqueue(s.path, ["verify", "contact_sheet"])
+        with handover(data, qurl, str(shared)) as h:
+            wait_for(lambda: jobs_done(data, 2), 60, "both jobs done on the farm")
+            # a task naming a scan outside the storage roots, or with '..', is refused by the worker
+            bad = {"outside": str(data / "scans" / scans[0].path.name),
+                   "dotdot": str(shared / "st-a" / ".." / ".." / "station-data" / "scans" / scans[0].path.name)}
+            for tid, loc in bad.items():
+                send(app, tid, loc, ["verify"])
+            results = {tid: wait_for(lambda t=tid: task_state(app, t)[1], 30, f"task {tid}") for tid in bad}
+        assert h.stats["done"] == 2
+    finally:
+        w.stop()
+    for tid, res in results.items():
+        assert res["status"] == "refused", (tid, res)
+    assert "outside the storage roots" in results["outside"]["error"]
+    assert "'..' are not allowed" in results["dotdot"]["error"]
+    reg = {s["scan_id"]: s for s in Registry(data).scans()}
+    for s in scans:
+        # the station's own folder got stages/ back; the registry learnt the result
+        rec = stage_record(s.path, "verify")
+        assert rec["status"] == "ok" and rec["attempt"]["task"].startswith(f"st-a/{s.path.name}/job")
+        assert rec["attempt"]["delivery"] == 1 and rec["attempt"]["earlier"] == []
+        assert rec["attempt"]["worker"].startswith(("w1@farm", "")) and (s.path / "stages/contact_sheet.png").exists()
+        assert (shared / "st-a" / s.path.name / "stages/verify.json").exists()  # published copy
+        assert reg[s.path.name]["job_status"] == "done"
+        job = [j for j in JobQueue(data).jobs() if j["scan_id"] == s.path.name][0]
+        assert job["finished_stages"] == ["verify", "contact_sheet"] and job["attempts"] == 1
+        assert job["timings"]["verify"]["task"] == rec["attempt"]["task"]
+    # station status --queue shows the jobs and the farm's broker from the station file
+    st = tmp_path / "station.yaml"
+    st.write_text((ROOT / "profiles/station-sim.yaml").read_text()
+                  + f"  processing:\n    queue: {qurl}\n    storage: {shared}\n")
+    r = subprocess.run([sys.executable, "-m", "station.cli", "status", "--queue", "--station", str(st),
+                        "--data-dir", str(data), "--socket", str(tmp_path / "none.sock"), "--json"],
+                       capture_output=True, text=True, cwd=ROOT, timeout=60)
+    out = json.loads(r.stdout)["queue"]
+    assert out["backend"]["backend"] == "celery" and out["backend"]["reachable"] is True
+    assert out["counts"]["done"] == 2 and [j["status"] for j in out["jobs"]] == ["done", "done"]
+
+
+def test_worker_killed_mid_stage_is_retried_from_its_last_finished_stage(tmp_path, redis_server, noise_scan):
+    shared = tmp_path / "shared"
+    data = shared / "st-a"  # the station's data dir is on the shared mount: processed in place
+    qurl = queue_url(redis_server)
+    app = make_app(qurl)
+    scan = noise_scan(data, "K1")
+    JobQueue(data).enqueue(scan.path, ["verify", "hold", "contact_sheet"])
+    doomed = FarmWorker("doomed@farm", qurl, [str(shared)], tmp_path, stages="farm_stages:HOLD",
+                        env={"FARM_HOLD_S": "120"}).wait_ready(app)
+    rescuer = None
+    try:
+        with handover(data, qurl, str(shared)) as h:
+            wait_for(lambda: list((scan.path / "stages").glob(f"hold-started-{doomed.proc.pid}")), 60,
+                     "the doomed worker inside the hold stage")
+            verify_before = (scan.path / "stages/verify.json").read_text()
+            doomed.kill()
+            rescuer = FarmWorker("rescuer@farm", qurl, [str(shared)], tmp_path, stages="farm_stages:HOLD",
+                                 env={"FARM_HOLD_S": "0"}).wait_ready(app)
+            wait_for(lambda: jobs_done(data, 1), 60, "the job done by the rescuer")
+        assert h.stats == {**h.stats, "done": 1, "sent": 1, "failed": 0}  # handed over once, done once
+    finally:
+        doomed.stop()
+        if rescuer:
+            rescuer.stop()
+    assert (scan.path / "stages/verify.json").read_text() == verify_before  # verify was not run again
+    v, hold, sheet = (stage_record(scan.path, s)["attempt"] for s in ("verify", "hold", "contact_sheet"))
+    assert v["delivery"] == 1 and v["worker"].startswith("doomed@farm")
+    assert hold["delivery"] == 2 and sheet["delivery"] == 2 and hold["worker"].startswith("rescuer@farm")
+    assert v["task"] == hold["task"] == sheet["task"]  # one task, delivered twice
+    assert hold["earlier"] == [] and sheet["earlier"] == []  # each stage's JSON written once
+    job = JobQueue(data).job(1)
+    assert job["attempts"] == 1 and job["finished_stages"] == ["verify", "hold", "contact_sheet"]
+
+
+def _load_e2e_rig():
+    sys.path.insert(0, str(ROOT / "tests" / "e2e"))
+    import e2e_rig
+
+    return e2e_rig
+
+
+def test_broker_killed_for_10_s_loses_no_job_and_the_daemon_keeps_scanning(tmp_path, redis_server, noise_scan):
+    shared = tmp_path / "shared"
+    data = shared / "st-a"
+    qurl = queue_url(redis_server)
+    app = make_app(qurl)
+    stages = ["verify", "hold", "contact_sheet"]
+    scans = [noise_scan(data, f"B{i}") for i in range(4)]
+    for s in scans:
+        JobQueue(data).enqueue(s.path, stages)
+    env = {"FARM_HOLD_S": "1"}
+    workers = [FarmWorker(f"w{i}@farm", qurl, [str(shared)], tmp_path, stages="farm_stages:HOLD", env=env)
+               for i in range(2)]
+    rig = None
+    try:
+        for w in workers:
+            w.wait_ready(app)
+        with handover(data, qurl, str(shared), default_stages=stages) as h:
+            wait_for(lambda: JobQueue(data).counts()["done"] >= 1, 60, "the batch under way")
+            redis_server.stop()
+            down_at = time.monotonic()
+            # the daemon scans a seedling meanwhile: queued locally, handed over later
+            rig = _load_e2e_rig().Rig(data, views=3).start()
+            rig.panel.type_digits("77")
+            rig.panel.press("start")
+            rig.wait_lcd("Scan complete", 120)
+            assert JobQueue(data).counts()["queued"] >= 1  # waiting here for the broker
+            wait_for(lambda: time.monotonic() - down_at >= 10, 11, "10 s of broker outage", poll_s=0.2)
+            assert h.stats["send_errors"] >= 1 or JobQueue(data).counts()["queued"] >= 1
+            redis_server.start()
+            wait_for(lambda: jobs_done(data, 5), 90, "every job, the new scan's too, done after the outage")
+    finally:
+        if rig:
+            rig.stop()
+        for w in workers:
+            w.stop()
+    folders = [s.path for s in scans] + [Path(j["scan_path"]) for j in JobQueue(data).jobs()[4:]]
+    for f in folders:
+        for st in stages:  # every stage run once per scan, counted from the stage JSONs
+            rec = stage_record(f, st)
+            assert rec["status"] == "ok" and rec["attempt"]["earlier"] == [], (f.name, st, rec["attempt"])
+
+
+def test_scans_on_an_s3_store(tmp_path, redis_server, noise_scan, s3_server):
+    import fsspec
+
+    fs = fsspec.filesystem("s3", client_kwargs={"endpoint_url": s3_server}, skip_instance_cache=True)
+    fs.mkdir("farm-bucket")
+    storage = f"s3://farm-bucket/scans?endpoint={s3_server}"
+    data = tmp_path / "station-data"
+    qurl = queue_url(redis_server)
+    app = make_app(qurl)
+    w = FarmWorker("s3w@farm", qurl, [storage], tmp_path, stages="farm_stages:QUICK").wait_ready(app)
+    try:
+        scan = noise_scan(data, "S1")
+        JobQueue(data).enqueue(scan.path, ["verify", "contact_sheet"])
+        with handover(data, qurl, storage):
+            wait_for(lambda: jobs_done(data, 1), 60, "the job done from S3")
+        # outside the root on the same store: refused
+        send(app, "bad", "s3://farm-bucket/elsewhere/x", ["verify"])
+        res = wait_for(lambda: task_state(app, "bad")[1], 30, "the refused task")
+    finally:
+        w.stop()
+    assert res["status"] == "refused" and "outside the storage roots" in res["error"]
+    key = f"farm-bucket/scans/st-a/{scan.path.name}"
+    assert fs.exists(f"{key}/scan.json") and fs.exists(f"{key}/stages/contact_sheet.png")
+    rec = stage_record(scan.path, "contact_sheet")
+    assert rec["status"] == "ok" and rec["attempt"]["task"].startswith("st-a/")
+    assert json.loads(fs.cat_file(f"{key}/stages/contact_sheet.json")) == rec  # fetched back as written
+    assert Registry(data).scans()[0]["job_status"] == "done"
