@@ -67,7 +67,7 @@ def _farm(args) -> int:
     if args.stages:
         mod, _, name = args.stages.partition(":")
         registry = getattr(importlib.import_module(mod), name or "STAGES")
-    return run_worker(make_app(q, roots, registry), args.worker_id)
+    return run_worker(make_app(q, roots, registry, worker=True), args.worker_id)
 
 
 def _run(args) -> int:

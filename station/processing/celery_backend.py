@@ -26,8 +26,10 @@ log = logging.getLogger(__name__)
 TASK_NAME = "station.process_scan"
 
 
-def make_app(queue: QueueURL | str, roots: list[StorageURL] | None = None, registry: Mapping | None = None):
-    """A Celery app for this farm. `roots` and `registry` matter only in a worker."""
+def make_app(queue: QueueURL | str, roots: list[StorageURL] | None = None, registry: Mapping | None = None,
+             worker: bool = False):
+    """A Celery app for this farm. `roots` and `registry` matter only in a worker; a worker
+    waits out a broker outage to store its result, the station's side never blocks on one."""
     from celery import Celery
 
     q = parse_queue_url(queue) if isinstance(queue, str) else queue
@@ -50,8 +52,8 @@ def make_app(queue: QueueURL | str, roots: list[StorageURL] | None = None, regis
         broker_connection_max_retries=None,  # a worker waits out a broker restart
         broker_connection_timeout=3,
         redis_socket_timeout=5, redis_socket_connect_timeout=3,
-        result_backend_transport_options={"retry_policy": {"max_retries": 60, "interval_start": 0.2,
-                                                           "interval_step": 0.5, "interval_max": 2}},
+        result_backend_transport_options={"retry_policy": {
+            "max_retries": 60 if worker else 1, "interval_start": 0.2, "interval_step": 0.5, "interval_max": 2}},
         task_publish_retry_policy={"max_retries": 2, "interval_start": 0, "interval_step": 0.2,
                                    "interval_max": 0.5},
         worker_hijack_root_logger=False,
@@ -65,8 +67,11 @@ def make_app(queue: QueueURL | str, roots: list[StorageURL] | None = None, regis
     def process_scan(self, location: str, stages: list[str]) -> dict:
         from station.processing.task import run_task
 
+        import os
+
         delivery = _count_delivery(self.app, self.request.id)
-        return run_task(location, stages, self.app.conf.station_roots, self.request.id, delivery, registry)
+        return run_task(location, stages, self.app.conf.station_roots, self.request.id, delivery, registry,
+                        worker=f"{self.request.hostname}:{os.getpid()}")
 
     return app
 

@@ -40,7 +40,7 @@ def _old_record(path) -> dict:
 
 
 def run_task(location: str, stages: list[str], roots: list[StorageURL] | list[str], task_id: str,
-             delivery: int = 1, registry: Mapping | None = None) -> dict:
+             delivery: int = 1, registry: Mapping | None = None, worker: str | None = None) -> dict:
     """Run `stages` on the scan at `location`; returns {status, stages: {name: {...}}, ...}.
 
     status is "done", or "failed" when a stage found the scan unusable (StageFailed: no
@@ -51,7 +51,7 @@ def run_task(location: str, stages: list[str], roots: list[StorageURL] | list[st
 
     registry = STAGES if registry is None else registry
     roots = [r if isinstance(r, StorageURL) else roots_from([r])[0] for r in roots]
-    out = {"task": task_id, "location": location, "delivery": delivery, "worker": worker_name(),
+    out = {"task": task_id, "location": location, "delivery": delivery, "worker": worker or worker_name(),
            "stages": {}, "skipped": []}
     if not isinstance(stages, list) or not all(isinstance(s, str) for s in stages):
         return {**out, "status": "refused", "error": f"stages must be a list of names, got {stages!r}"}

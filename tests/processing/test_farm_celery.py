@@ -6,7 +6,6 @@ broker SIGKILLed for 10 s while the daemon goes on scanning."""
 from __future__ import annotations
 
 import json
-import subprocess
 import sys
 import threading
 import time
@@ -63,7 +62,7 @@ def stage_record(scan: Path, stage: str) -> dict:
     return json.loads((scan / "stages" / f"{stage}.json").read_text())
 
 
-def test_scans_processed_on_the_farm_refusals_and_status(tmp_path, redis_server, noise_scan):
+def test_scans_processed_on_the_farm_refusals_and_status(tmp_path, redis_server, noise_scan, capsys):
     shared, data = tmp_path / "shared", tmp_path / "station-data"
     shared.mkdir()
     qurl = queue_url(redis_server)
@@ -94,7 +93,7 @@ def test_scans_processed_on_the_farm_refusals_and_status(tmp_path, redis_server,
         rec = stage_record(s.path, "verify")
         assert rec["status"] == "ok" and rec["attempt"]["task"].startswith(f"st-a/{s.path.name}/job")
         assert rec["attempt"]["delivery"] == 1 and rec["attempt"]["earlier"] == []
-        assert rec["attempt"]["worker"].startswith(("w1@farm", "")) and (s.path / "stages/contact_sheet.png").exists()
+        assert rec["attempt"]["worker"].startswith("w1@farm:") and (s.path / "stages/contact_sheet.png").exists()
         assert (shared / "st-a" / s.path.name / "stages/verify.json").exists()  # published copy
         assert reg[s.path.name]["job_status"] == "done"
         job = [j for j in JobQueue(data).jobs() if j["scan_id"] == s.path.name][0]
@@ -104,10 +103,12 @@ def test_scans_processed_on_the_farm_refusals_and_status(tmp_path, redis_server,
     st = tmp_path / "station.yaml"
     st.write_text((ROOT / "profiles/station-sim.yaml").read_text()
                   + f"  processing:\n    queue: {qurl}\n    storage: {shared}\n")
-    r = subprocess.run([sys.executable, "-m", "station.cli", "status", "--queue", "--station", str(st),
-                        "--data-dir", str(data), "--socket", str(tmp_path / "none.sock"), "--json"],
-                       capture_output=True, text=True, cwd=ROOT, timeout=60)
-    out = json.loads(r.stdout)["queue"]
+    from station.cli import main
+
+    capsys.readouterr()
+    assert main(["status", "--queue", "--station", str(st), "--data-dir", str(data),
+                 "--socket", str(tmp_path / "none.sock"), "--json"]) == 3  # no daemon here, said so
+    out = json.loads(capsys.readouterr().out)["queue"]
     assert out["backend"]["backend"] == "celery" and out["backend"]["reachable"] is True
     assert out["counts"]["done"] == 2 and [j["status"] for j in out["jobs"]] == ["done", "done"]
 
@@ -167,6 +168,7 @@ def test_broker_killed_for_10_s_loses_no_job_and_the_daemon_keeps_scanning(tmp_p
                for i in range(2)]
     rig = None
     try:
+        rig = _load_e2e_rig().Rig(data, views=3).start()  # the daemon, ready while the workers start
         for w in workers:
             w.wait_ready(app)
         with handover(data, qurl, str(shared), default_stages=stages) as h:
@@ -174,13 +176,13 @@ def test_broker_killed_for_10_s_loses_no_job_and_the_daemon_keeps_scanning(tmp_p
             redis_server.stop()
             down_at = time.monotonic()
             # the daemon scans a seedling meanwhile: queued locally, handed over later
-            rig = _load_e2e_rig().Rig(data, views=3).start()
             rig.panel.type_digits("77")
             rig.panel.press("start")
             rig.wait_lcd("Scan complete", 120)
-            assert JobQueue(data).counts()["queued"] >= 1  # waiting here for the broker
+            # the hand-over tried, could not reach the broker, and kept the job queued here
+            wait_for(lambda: h.stats["send_errors"] >= 1, 20, "a hand-over attempt refused by the dead broker")
+            assert JobQueue(data).counts()["queued"] == 1
             wait_for(lambda: time.monotonic() - down_at >= 10, 11, "10 s of broker outage", poll_s=0.2)
-            assert h.stats["send_errors"] >= 1 or JobQueue(data).counts()["queued"] >= 1
             redis_server.start()
             wait_for(lambda: jobs_done(data, 5), 90, "every job, the new scan's too, done after the outage")
     finally:
@@ -222,3 +224,4 @@ def test_scans_on_an_s3_store(tmp_path, redis_server, noise_scan, s3_server):
     assert rec["status"] == "ok" and rec["attempt"]["task"].startswith("st-a/")
     assert json.loads(fs.cat_file(f"{key}/stages/contact_sheet.json")) == rec  # fetched back as written
     assert Registry(data).scans()[0]["job_status"] == "done"
+
