@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Installs what the station needs on a fresh Debian/Ubuntu machine, idempotently:
 # the system libraries that wheels load (open3d: libusb-1.0), systemd-analyze for the
-# unit-file tests, a virtual environment in .venv, and the package with its test extras.
+# unit-file tests, redis-server for the farm's tests, a virtual environment in .venv, and
+# the package with its test and farm extras.
 # Safe to run again; fast when nothing changed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -11,6 +12,8 @@ ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0' || need_apt+=(libusb-1.0-0)
 ldconfig -p 2>/dev/null | grep -q 'libgomp.so.1' || need_apt+=(libgomp1)
 # systemd-analyze verifies the unit files in the tests (tests/test_systemd_units.py)
 command -v systemd-analyze >/dev/null 2>&1 || need_apt+=(systemd)
+# the farm's tests start a real Redis broker (tests/processing, docs/processing-farm.md)
+command -v redis-server >/dev/null 2>&1 || need_apt+=(redis-server)
 if [ ${#need_apt[@]} -gt 0 ]; then
     echo "setup: installing system packages: ${need_apt[*]}" >&2
     SUDO=""
@@ -30,6 +33,6 @@ want=$(sha256sum pyproject.toml | cut -d' ' -f1)
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     echo "setup: installing the station package and its dependencies into .venv" >&2
     .venv/bin/python -m pip install -q --upgrade pip
-    .venv/bin/python -m pip install -q -e '.[dev]'
+    .venv/bin/python -m pip install -q -e '.[dev,farm]'
     echo "$want" > "$stamp"
 fi
