@@ -1,6 +1,6 @@
 """The farm on the real engine: redis-server started here, Celery workers in
 subprocesses (`station worker --backend celery`), the station's hand-over in a thread.
-Scans on a shared path, or on an S3 server (moto); a worker SIGKILLed mid-stage; the
+Two stations, one with its scans on a shared path, one on an S3 server (moto); a worker SIGKILLed mid-stage; the
 broker SIGKILLed for 10 s while the daemon goes on scanning."""
 
 from __future__ import annotations
@@ -31,8 +31,8 @@ def queue_url(redis, **opts) -> str:
 
 
 @contextmanager
-def handover(data_dir, qurl, storage, **kw):
-    h = Handover(data_dir, parse_queue_url(qurl), parse_storage_url(storage), "st-a", lease_s=30, **kw)
+def handover(data_dir, qurl, storage, station="st-a", **kw):
+    h = Handover(data_dir, parse_queue_url(qurl), parse_storage_url(storage), station, lease_s=30, **kw)
     stop = threading.Event()
     errors = []
 
@@ -62,43 +62,62 @@ def stage_record(scan: Path, stage: str) -> dict:
     return json.loads((scan / "stages" / f"{stage}.json").read_text())
 
 
-def test_scans_processed_on_the_farm_refusals_and_status(tmp_path, redis_server, noise_scan, capsys):
-    shared, data = tmp_path / "shared", tmp_path / "station-data"
+def test_two_stations_one_farm_path_and_s3_refusals_and_status(tmp_path, redis_server, noise_scan, s3_server,
+                                                               capsys):
+    """Station st-a keeps its scans on a shared path, st-b on an S3 store; one worker
+    serves both; a task outside the storage roots or with '..' is refused."""
+    import fsspec
+
+    fs = fsspec.filesystem("s3", client_kwargs={"endpoint_url": s3_server}, skip_instance_cache=True)
+    fs.mkdir("farm-bucket")
+    shared, s3 = tmp_path / "shared", f"s3://farm-bucket/scans?endpoint={s3_server}"
     shared.mkdir()
+    data_a, data_b = tmp_path / "station-a", tmp_path / "station-b"
     qurl = queue_url(redis_server)
     app = make_app(qurl)
-    w = FarmWorker("w1@farm", qurl, [str(shared)], tmp_path, stages="farm_stages:QUICK").wait_ready(app)
+    w = FarmWorker("w1@farm", qurl, [str(shared), s3], tmp_path, stages="farm_stages:QUICK")
+    scans = [noise_scan(data_a, f"F{i}") for i in range(2)]
+    for sc in scans:
+        JobQueue(data_a).enqueue(sc.path, ["verify", "contact_sheet"])
+    scan_b = noise_scan(data_b, "S1")
+    JobQueue(data_b).enqueue(scan_b.path, ["verify", "contact_sheet"])
+    w.wait_ready(app)
     try:
-        scans = [noise_scan(data, f"F{i}") for i in range(2)]
-        for s in scans:
-            JobQueue(data).enqueue(s.path, ["verify", "contact_sheet"])
-        with handover(data, qurl, str(shared)) as h:
-            wait_for(lambda: jobs_done(data, 2), 60, "both jobs done on the farm")
-            # a task naming a scan outside the storage roots, or with '..', is refused by the worker
-            bad = {"outside": str(data / "scans" / scans[0].path.name),
-                   "dotdot": str(shared / "st-a" / ".." / ".." / "station-data" / "scans" / scans[0].path.name)}
+        with handover(data_a, qurl, str(shared)) as ha, handover(data_b, qurl, s3, station="st-b") as hb:
+            wait_for(lambda: jobs_done(data_a, 2) and jobs_done(data_b, 1), 60, "every job done on the farm")
+            bad = {"outside": str(data_a / "scans" / scans[0].path.name),
+                   "dotdot": f"{shared}/st-a/../../station-a/scans/{scans[0].path.name}",
+                   "s3-outside": "s3://farm-bucket/elsewhere/x"}
             for tid, loc in bad.items():
                 send(app, tid, loc, ["verify"])
             results = {tid: wait_for(lambda t=tid: task_state(app, t)[1], 30, f"task {tid}") for tid in bad}
-        assert h.stats["done"] == 2
+        assert ha.stats["done"] == 2 and hb.stats["done"] == 1
     finally:
         w.stop()
     for tid, res in results.items():
         assert res["status"] == "refused", (tid, res)
     assert "outside the storage roots" in results["outside"]["error"]
+    assert "outside the storage roots" in results["s3-outside"]["error"]
     assert "'..' are not allowed" in results["dotdot"]["error"]
-    reg = {s["scan_id"]: s for s in Registry(data).scans()}
-    for s in scans:
+    reg = {sc["scan_id"]: sc for sc in Registry(data_a).scans()}
+    for sc in scans:
         # the station's own folder got stages/ back; the registry learnt the result
-        rec = stage_record(s.path, "verify")
-        assert rec["status"] == "ok" and rec["attempt"]["task"].startswith(f"st-a/{s.path.name}/job")
+        rec = stage_record(sc.path, "verify")
+        assert rec["status"] == "ok" and rec["attempt"]["task"].startswith(f"st-a/{sc.path.name}/job")
         assert rec["attempt"]["delivery"] == 1 and rec["attempt"]["earlier"] == []
-        assert rec["attempt"]["worker"].startswith("w1@farm:") and (s.path / "stages/contact_sheet.png").exists()
-        assert (shared / "st-a" / s.path.name / "stages/verify.json").exists()  # published copy
-        assert reg[s.path.name]["job_status"] == "done"
-        job = [j for j in JobQueue(data).jobs() if j["scan_id"] == s.path.name][0]
+        assert rec["attempt"]["worker"].startswith("w1@farm:") and (sc.path / "stages/contact_sheet.png").exists()
+        assert (shared / "st-a" / sc.path.name / "stages/verify.json").exists()  # the published copy
+        assert reg[sc.path.name]["job_status"] == "done"
+        job = [j for j in JobQueue(data_a).jobs() if j["scan_id"] == sc.path.name][0]
         assert job["finished_stages"] == ["verify", "contact_sheet"] and job["attempts"] == 1
         assert job["timings"]["verify"]["task"] == rec["attempt"]["task"]
+    # st-b: the scan went up to S3, the stages came back exactly as the worker put them
+    key = f"farm-bucket/scans/st-b/{scan_b.path.name}"
+    assert fs.exists(f"{key}/scan.json") and fs.exists(f"{key}/stages/contact_sheet.png")
+    rec = stage_record(scan_b.path, "contact_sheet")
+    assert rec["status"] == "ok" and rec["attempt"]["task"].startswith("st-b/")
+    assert json.loads(fs.cat_file(f"{key}/stages/contact_sheet.json")) == rec
+    assert Registry(data_b).scans()[0]["job_status"] == "done"
     # station status --queue shows the jobs and the farm's broker from the station file
     st = tmp_path / "station.yaml"
     st.write_text((ROOT / "profiles/station-sim.yaml").read_text()
@@ -106,7 +125,7 @@ def test_scans_processed_on_the_farm_refusals_and_status(tmp_path, redis_server,
     from station.cli import main
 
     capsys.readouterr()
-    assert main(["status", "--queue", "--station", str(st), "--data-dir", str(data),
+    assert main(["status", "--queue", "--station", str(st), "--data-dir", str(data_a),
                  "--socket", str(tmp_path / "none.sock"), "--json"]) == 3  # no daemon here, said so
     out = json.loads(capsys.readouterr().out)["queue"]
     assert out["backend"]["backend"] == "celery" and out["backend"]["reachable"] is True
@@ -181,7 +200,8 @@ def test_broker_killed_for_10_s_loses_no_job_and_the_daemon_keeps_scanning(tmp_p
             rig.wait_lcd("Scan complete", 120)
             # the hand-over tried, could not reach the broker, and kept the job queued here
             wait_for(lambda: h.stats["send_errors"] >= 1, 20, "a hand-over attempt refused by the dead broker")
-            assert JobQueue(data).counts()["queued"] == 1
+            new_job = JobQueue(data).jobs()[-1]
+            assert new_job["id"] == 5 and new_job["status"] in ("queued", "running") and 5 not in h.in_flight
             wait_for(lambda: time.monotonic() - down_at >= 10, 11, "10 s of broker outage", poll_s=0.2)
             redis_server.start()
             wait_for(lambda: jobs_done(data, 5), 90, "every job, the new scan's too, done after the outage")
@@ -195,33 +215,3 @@ def test_broker_killed_for_10_s_loses_no_job_and_the_daemon_keeps_scanning(tmp_p
         for st in stages:  # every stage run once per scan, counted from the stage JSONs
             rec = stage_record(f, st)
             assert rec["status"] == "ok" and rec["attempt"]["earlier"] == [], (f.name, st, rec["attempt"])
-
-
-def test_scans_on_an_s3_store(tmp_path, redis_server, noise_scan, s3_server):
-    import fsspec
-
-    fs = fsspec.filesystem("s3", client_kwargs={"endpoint_url": s3_server}, skip_instance_cache=True)
-    fs.mkdir("farm-bucket")
-    storage = f"s3://farm-bucket/scans?endpoint={s3_server}"
-    data = tmp_path / "station-data"
-    qurl = queue_url(redis_server)
-    app = make_app(qurl)
-    w = FarmWorker("s3w@farm", qurl, [storage], tmp_path, stages="farm_stages:QUICK").wait_ready(app)
-    try:
-        scan = noise_scan(data, "S1")
-        JobQueue(data).enqueue(scan.path, ["verify", "contact_sheet"])
-        with handover(data, qurl, storage):
-            wait_for(lambda: jobs_done(data, 1), 60, "the job done from S3")
-        # outside the root on the same store: refused
-        send(app, "bad", "s3://farm-bucket/elsewhere/x", ["verify"])
-        res = wait_for(lambda: task_state(app, "bad")[1], 30, "the refused task")
-    finally:
-        w.stop()
-    assert res["status"] == "refused" and "outside the storage roots" in res["error"]
-    key = f"farm-bucket/scans/st-a/{scan.path.name}"
-    assert fs.exists(f"{key}/scan.json") and fs.exists(f"{key}/stages/contact_sheet.png")
-    rec = stage_record(scan.path, "contact_sheet")
-    assert rec["status"] == "ok" and rec["attempt"]["task"].startswith("st-a/")
-    assert json.loads(fs.cat_file(f"{key}/stages/contact_sheet.json")) == rec  # fetched back as written
-    assert Registry(data).scans()[0]["job_status"] == "done"
-

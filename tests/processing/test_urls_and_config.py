@@ -76,3 +76,14 @@ def test_station_file_processing_errors_name_file_line_and_key(tmp_path):
     f = _station_with(tmp_path, "  processing:\n    queue: celery+redis://farm:6379/0\n")
     with pytest.raises(ConfigError, match="processing.storage: required with a celery queue"):
         load_station(f)
+
+
+def test_farm_commands_say_what_is_missing(tmp_path, capsys):
+    from station.cli import main
+
+    assert main(["handover", "--station", str(ROOT / "profiles/station-sim.yaml")]) == 2
+    assert "processing.queue is sqlite://: the station's own `station worker` processes it" in capsys.readouterr().err
+    assert main(["worker", "--backend", "celery", "--storage", "/srv/farm"]) == 2
+    assert "needs --queue URL and --storage ROOT" in capsys.readouterr().err
+    assert main(["worker", "--backend", "celery", "--queue", "celery+redis://b/0", "--storage", "srv"]) == 2
+    assert "an absolute path every machine mounts" in capsys.readouterr().err
