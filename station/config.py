@@ -229,11 +229,12 @@ class ReconstructConfig:
     # shaded needles (docs/reconstruction.md)
     background_min_rgb: tuple[int, int, int] = field(default=(0, 0, 0), metadata={"min": 0, "max": 255})
     background_max_rgb: tuple[int, int, int] = field(default=(12, 12, 12), metadata={"min": 0, "max": 255})
-    # the platter: where a pixel's ray meets it (radius about the axis, top at y = 0), dark
-    # neutral grey is background too; 0 turns the rule off
+    # the platter: where a pixel's ray meets it (radius about the axis, top at y = 0), neutral
+    # grey (chroma <= platter_max_chroma) up to the platter's grey + platter_tolerance is
+    # background too; radius 0 turns the rule off
     platter_radius_mm: float = field(default=160.0, metadata={"min": 0.0, "max": 2000.0})
     platter_thickness_mm: float = field(default=15.0, metadata={"min": 0.0, "max": 500.0})
-    platter_max_rgb: tuple[int, int, int] = field(default=(30, 30, 30), metadata={"min": 0, "max": 255})
+    platter_tolerance: int = field(default=8, metadata={"min": 0, "max": 255})  # above its grey (found per view)
     platter_max_chroma: int = field(default=6, metadata={"min": 0, "max": 255})
     voxel_mm: float = field(default=1.0, metadata={"min": 0.05, "max": 50.0})
     mask_tolerance_px: float = field(default=0.4, metadata={"min": 0.0, "max": 5.0})

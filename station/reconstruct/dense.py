@@ -35,7 +35,7 @@ import cv2
 import numpy as np
 
 from station.reconstruct.carve import CarveResult, GridSpec, Silhouette, carve
-from station.reconstruct.masks import (BACKGROUND_MAX, BACKGROUND_MIN, PLATTER_MAX, PLATTER_MAX_CHROMA,
+from station.reconstruct.masks import (BACKGROUND_MAX, BACKGROUND_MIN, PLATTER_MAX_CHROMA, PLATTER_TOLERANCE,
                                        foreground_mask, platter_region)
 from station.reconstruct.views import ViewError, load_view, pinhole, problem
 
@@ -53,12 +53,17 @@ class DenseParams:
     # the platter: dark neutral grey where a pixel's ray meets it is background (masks.py)
     platter_radius_mm: float = 160.0  # 0: no platter rule
     platter_thickness_mm: float = 15.0
-    platter_max_rgb: tuple[int, int, int] = PLATTER_MAX
+    platter_tolerance: int = PLATTER_TOLERANCE  # grey levels above the platter's own (found per view)
     platter_max_chroma: int = PLATTER_MAX_CHROMA
     voxel_mm: float = 1.0
     tolerance_px: float = 0.4
+    # where the snapped surface sits relative to the mask's edge (px, + outwards): the low
+    # black-box threshold counts a pixel from ~20 % coverage, so the mask is ~0.3 px fat
+    snap_tolerance_px: float = 0.4
     allowed_misses: int = 1
-    box_lo_mm: tuple[float, float, float] = (-160.0, 0.0, -160.0)  # the platter's cylinder and above
+    # above the platter: its top (y = 0) and the marks printed on it (flat, neutral, brighter
+    # than its grey) are left out of the box, 1 mm of it
+    box_lo_mm: tuple[float, float, float] = (-160.0, 1.0, -160.0)
     box_hi_mm: tuple[float, float, float] = (160.0, 700.0, 160.0)
     min_views: int = 8
     snap: bool = True
@@ -114,7 +119,8 @@ def view_mask(image: np.ndarray, model, p: DenseParams) -> np.ndarray:
     where the rays meet the platter, its dark grey are background (masks.py)."""
     region = platter_region(model, p.platter_radius_mm, p.platter_thickness_mm) if p.platter_radius_mm > 0 else None
     return foreground_mask(image, p.background_min_rgb, p.background_max_rgb, platter=region,
-                           platter_max=p.platter_max_rgb, platter_max_chroma=p.platter_max_chroma)
+                           platter_max_chroma=p.platter_max_chroma,
+                           platter_tolerance=p.platter_tolerance)
 
 
 def prepare_views(views, p: DenseParams, progress=None) -> tuple[list[_View], list[dict]]:
@@ -187,7 +193,7 @@ def snap_to_hull(pts: np.ndarray, normals: np.ndarray, views: list[_View], p: De
     n = len(pts)
     best = np.full(n, np.inf, np.float64)
     best_dir = np.zeros((n, 3), np.float64)
-    margin = int(math.ceil(p.tolerance_px)) + 4
+    margin = int(math.ceil(max(p.tolerance_px, p.snap_tolerance_px))) + 4
     for k, vw in enumerate(views):
         sd, ro, co = _signed_distance(vw.sil, margin)
         u, v, z = _project(vw.model, pts)
@@ -196,7 +202,7 @@ def snap_to_hull(pts: np.ndarray, normals: np.ndarray, views: list[_View], p: De
         inside_map = (x >= 0) & (y >= 0) & (x < sd.shape[1] - 1) & (y < sd.shape[0] - 1) & ok
         s = np.full(n, -1e6, np.float32)
         s[inside_map] = _sample(sd, x[inside_map], y[inside_map])
-        s += np.float32(p.tolerance_px)
+        s += np.float32(p.snap_tolerance_px)
         f = 0.5 * (vw.model.intrinsics.fx + vw.model.intrinsics.fy)
         mm = s.astype(np.float64) * np.where(ok, z, 0.0) / f
         cand = (s > -1.0) & (mm < best)  # s <= -1 px: this view is one of the point's misses

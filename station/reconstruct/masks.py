@@ -12,9 +12,10 @@ Two rules now make a pixel background:
 - the platter's grey, told apart by geometry and colour: where a pixel's ray meets the
   platter (a disc of `platter_radius_mm` on the plane y = 0 of the plant frame, known
   from the turntable calibration, and its rim down to `platter_thickness_mm`), a pixel
-  no brighter than `platter_max_rgb` whose channels differ by at most
-  `platter_max_chroma` is the dark neutral platter. Needles (green) and bark (brown)
-  are not neutral, so they stay foreground even where they hide the platter.
+  whose channels differ by at most `platter_max_chroma` and that is no brighter than the
+  platter's grey level (found in each view, since lighting varies) + `platter_tolerance`
+  is the dark neutral platter. Needles (green) and bark (brown) are not neutral, so
+  they stay foreground even where they hide the platter.
 
 docs/reconstruction.md ("Views and masks") and docs/config.md describe the keys.
 """
@@ -28,8 +29,8 @@ SEED_BACKGROUND_MIN = (0, 0, 0)
 SEED_BACKGROUND_MAX = (40, 45, 50)  # the seed's cloud-cleaning box (its point colours)
 BACKGROUND_MIN = (0, 0, 0)
 BACKGROUND_MAX = (12, 12, 12)  # the black box's noise in the images
-PLATTER_MAX = (30, 30, 30)
 PLATTER_MAX_CHROMA = 6
+PLATTER_TOLERANCE = 8
 
 
 class MaskError(ValueError):
@@ -48,13 +49,30 @@ def _scalar(rgb) -> tuple[float, float, float, float]:
     return tuple(float(v) for v in rgb) + (0.0,)
 
 
+def platter_grey(image: np.ndarray, region: np.ndarray, max_chroma: int = PLATTER_MAX_CHROMA,
+                 above: int = 12, below: int = 80) -> int | None:
+    """The platter's grey level in one view: the most common brightest-channel value of the
+    neutral pixels (max - min <= `max_chroma`) in its region, between `above` (the black
+    box) and `below` (the pot's grey); None when the region shows none."""
+    sub = np.asarray(image)[region]
+    if len(sub) == 0:
+        return None
+    mx, mn = sub.max(axis=1), sub.min(axis=1)
+    v = mx[((mx.astype(np.int16) - mn) <= max_chroma) & (mx > above) & (mx < below)]
+    if len(v) < 50:
+        return None
+    return int(np.argmax(np.bincount(v, minlength=256)))
+
+
 def foreground_mask(image: np.ndarray, lo=BACKGROUND_MIN, hi=BACKGROUND_MAX, *, platter: np.ndarray | None = None,
-                    platter_max=PLATTER_MAX, platter_max_chroma: int = PLATTER_MAX_CHROMA) -> np.ndarray:
+                    platter_max=None, platter_max_chroma: int = PLATTER_MAX_CHROMA,
+                    platter_tolerance: int = PLATTER_TOLERANCE) -> np.ndarray:
     """(H, W) bool, True where the RGB image is not background.
 
     `platter`: (H, W) bool, where the view's rays meet the platter (`platter_region`);
     there, dark neutral grey (every channel <= `platter_max`, max - min channel <=
-    `platter_max_chroma`) is background too. None: only the black box's range."""
+    `platter_max_chroma`) is background too; `platter_max` None: the platter's grey level
+    found in this view (`platter_grey`) + `platter_tolerance`. None: only the black box."""
     im = np.asarray(image)
     if im.ndim != 3 or im.shape[2] != 3:
         raise MaskError(f"foreground_mask: expected an (H, W, 3) RGB image, got shape {im.shape}")
@@ -64,6 +82,9 @@ def foreground_mask(image: np.ndarray, lo=BACKGROUND_MIN, hi=BACKGROUND_MAX, *, 
     if platter is not None:
         if platter.shape != im.shape[:2]:
             raise MaskError(f"foreground_mask: platter region is {platter.shape}, image is {im.shape[:2]}")
+        if platter_max is None:
+            g = platter_grey(im, platter, platter_max_chroma, int(np.max(hi)))
+            platter_max = (0, 0, 0) if g is None else (g + int(platter_tolerance),) * 3
         pm = np.asarray(platter_max)
         if pm.shape != (3,):
             raise MaskError(f"foreground_mask: platter_max must be an RGB triple, got {pm.tolist()}")

@@ -19,7 +19,7 @@ def test_background_box_is_inclusive_and_counted():
     rng = np.random.default_rng(0)
     pts = _surface(len(col) * 300, rng)
     cols = np.repeat(col, 300, axis=0)
-    res = clean_cloud(pts, cols)
+    res = clean_cloud(pts, cols, background_rgb_max=(40, 45, 50))
     bg = res.steps[0]
     assert bg["step"] == "background_colour" and bg["removed"] == 3 * 300
     assert not background_mask(res.colours).any()
@@ -60,15 +60,30 @@ def test_voxel_downsampling_averages_and_counts():
 
 def test_profile_section_drives_cleaning():
     prof = load_profile("profiles/massoniana-1y.yaml")
-    c = prof.reconstruct.clean
-    assert (c.background_rgb_min, c.background_rgb_max, c.sor_neighbours) == ((0, 0, 0), (40, 45, 50), 6)
+    rc = prof.reconstruct
+    c = rc.clean
+    # one background box for masks and cleaning: reconstruct.background_*_rgb
+    assert (rc.background_min_rgb, rc.background_max_rgb, c.sor_neighbours) == ((0, 0, 0), (12, 12, 12), 6)
     rng = np.random.default_rng(2)
     pts = _surface(3000, rng)
-    col = np.full((3000, 3), 30, np.uint8)
-    col[:1000] = 90
-    res = clean_with_config(pts, col, c)
+    col = np.full((3000, 3), 10, np.uint8)
+    col[:1000] = 30  # a shaded needle's colour: kept
+    res = clean_with_config(pts, col, c, background=(rc.background_min_rgb, rc.background_max_rgb))
     assert res.steps[0]["removed"] == 2000 and [s["step"] for s in res.steps] == [
         "background_colour", "statistical_outlier_removal"]
+
+
+def test_the_old_cleaning_box_key_must_match_the_one_box(tmp_path):
+    from station.config import ConfigError
+
+    text = open("profiles/massoniana-1y.yaml", encoding="utf-8").read()
+    base = text + "  reconstruct:\n    background_max_rgb: [40, 45, 50]\n    clean:\n      background_rgb_max: [40, 45, 50]\n"
+    (tmp_path / "same.yaml").write_text(base, encoding="utf-8")
+    assert load_profile(tmp_path / "same.yaml").reconstruct.background_max_rgb == (40, 45, 50)  # an old scan's copy
+    (tmp_path / "differ.yaml").write_text(text + "  reconstruct:\n    clean:\n      background_rgb_max: [40, 45, 50]\n",
+                                          encoding="utf-8")
+    with pytest.raises(ConfigError, match="background_rgb_max.*gone.*reconstruct.background_max_rgb"):
+        load_profile(tmp_path / "differ.yaml")
 
 
 def test_bad_inputs_name_the_problem():
@@ -90,3 +105,30 @@ def test_a_bad_profile_value_names_file_line_and_key(tmp_path):
     msg = str(e.value)
     assert "profile.reconstruct.clean.background_rgb_max" in msg or "reconstruct.clean.background_rgb_max" in msg
     assert "sor_neighbours: expected at least 1" in msg and "bad.yaml:" in msg
+
+
+def test_the_hulls_lid_over_the_soil_goes_and_the_stem_through_it_stays():
+    """The visual hull closes the pot with a cap over the rim (no surface of anything);
+    lid_points finds it from the rim's radius and the lowest camera's slope, and leaves
+    the stem's column, the rim and the tapered wall below it."""
+    from station.reconstruct.clean import lid_points
+
+    rng = np.random.default_rng(3)
+    R, slope = 45.0, 0.15
+    a = rng.uniform(0, 2 * np.pi, 4000)
+    rr = R * np.sqrt(rng.uniform(0, 0.8, 4000))
+    lid = np.stack([rr * np.cos(a), (R - rr) * slope * rng.uniform(0.2, 1.0, 4000), rr * np.sin(a)], 1)
+    lid = lid[np.hypot(lid[:, 0], lid[:, 2]) > 2.5]  # the stem passes through it
+    b = rng.uniform(0, 2 * np.pi, 3000)
+    y = rng.uniform(0.0, 60.0, 3000)
+    stem = np.stack([1.5 * np.cos(b), y, 1.5 * np.sin(b)], 1)
+    c = rng.uniform(0, 2 * np.pi, 3000)
+    wy = rng.uniform(-80.0, 0.0, 3000)
+    wall = np.stack([(R + wy * 0.1) * np.cos(c), wy, (R + wy * 0.1) * np.sin(c)], 1)  # tapers inwards
+    rim = np.stack([R * np.cos(c), np.zeros(3000), R * np.sin(c)], 1)
+    pts = np.concatenate([lid, stem, wall, rim])
+    is_lid, info = lid_points(pts, R, slope)
+    n = len(lid)
+    assert is_lid[:n].mean() > 0.97
+    assert not is_lid[n:].any()
+    assert info["stem_column_radius_mm"] < 3.0
