@@ -197,7 +197,7 @@ def test_broker_killed_for_10_s_loses_no_job_and_the_daemon_keeps_scanning(tmp_p
             # the daemon scans a seedling meanwhile: queued locally, handed over later
             rig.panel.type_digits("77")
             rig.panel.press("start")
-            rig.wait_lcd("Scan complete", 120)
+            rig.wait_lcd("Scan complete", timeout_s=120)
             # the hand-over tried, could not reach the broker, and kept the job queued here
             wait_for(lambda: h.stats["send_errors"] >= 1, 20, "a hand-over attempt refused by the dead broker")
             new_job = JobQueue(data).jobs()[-1]
