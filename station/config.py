@@ -239,6 +239,8 @@ class ReconstructConfig:
     voxel_mm: float = field(default=1.0, metadata={"min": 0.05, "max": 50.0})
     mask_tolerance_px: float = field(default=0.4, metadata={"min": 0.0, "max": 5.0})
     allowed_misses: int = field(default=1, metadata={"min": 0, "max": 10})
+    # where the snapped surface sits relative to the mask's edge (px, + outwards)
+    snap_tolerance_px: float = field(default=0.0, metadata={"min": -2.0, "max": 5.0})
     # SfM: "auto" only when a camera has no turntable calibration, "check" also cross-checks
     # calibrated encoder poses (costs about a minute per 72 views), "never" refuses uncalibrated scans
     sfm: Literal["auto", "check", "never"] = "auto"

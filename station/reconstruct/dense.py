@@ -57,9 +57,9 @@ class DenseParams:
     platter_max_chroma: int = PLATTER_MAX_CHROMA
     voxel_mm: float = 1.0
     tolerance_px: float = 0.4
-    # where the snapped surface sits relative to the mask's edge (px, + outwards): the low
-    # black-box threshold counts a pixel from ~20 % coverage, so the mask is ~0.3 px fat
-    snap_tolerance_px: float = 0.4
+    # where the snapped surface sits relative to the mask's edge (px, + outwards); 0: on it
+    # (tuned on simulated seeds 100-199: 0.4 px made the stem 8 % wide, 0 px 0.3 %)
+    snap_tolerance_px: float = 0.0
     allowed_misses: int = 1
     # above the platter: its top (y = 0) and the marks printed on it (flat, neutral, brighter
     # than its grey) are left out of the box, 1 mm of it
