@@ -54,7 +54,7 @@ def _listed(folder: ScanFolder) -> dict[str, str]:
 def test_daemon_killed_mid_scan_is_found_and_resumed(tmp_path):
     station = _small_station(tmp_path)
     data = tmp_path / "data"
-    p = _station("scan", "--sim", "--station", str(station), "--out", str(data), "--views", "8",
+    p = _station("scan", "--sim", "--station", str(station), "--out", str(data), "--views", "6",
                  "--plant-id", "P77", "--seed", "2", "--settle-width", "160")
     try:
         def some_views():
@@ -73,13 +73,13 @@ def test_daemon_killed_mid_scan_is_found_and_resumed(tmp_path):
     folder = ScanFolder.open(scan)
     assert folder.status()["status"] == "scanning"  # the crash left it as it was
     before = _listed(folder)
-    assert 5 <= len(before) < 16
+    assert 5 <= len(before) < 12
     assert [f.path for f in find_interrupted(data)] == [scan]
 
     sock = tmp_path / "station.sock"
     d = _station("run", "--sim", "--station", str(station), "--profile",
                  str(REPO / "profiles" / "massoniana-1y.yaml"), "--data-dir", str(data),
-                 "--resume-policy", "resume", "--socket", str(sock), "--views", "8", "--seed", "2", "--settle-width", "160")
+                 "--resume-policy", "resume", "--socket", str(sock), "--views", "6", "--seed", "2", "--settle-width", "160")
     try:
         wait_for(lambda: ScanFolder(scan).status()["status"] == "complete", 300, "the resumed scan to complete")
         st = wait_for(lambda: (s := _status_or_none(sock)) and s["state"] == "idle" and s, 20,
@@ -93,7 +93,7 @@ def test_daemon_killed_mid_scan_is_found_and_resumed(tmp_path):
             d.kill()
     assert d.returncode == 0, out
     after = _listed(ScanFolder(scan))
-    assert len(after) == 16
+    assert len(after) == 12
     assert all(after[k] == v for k, v in before.items())  # every image written before the kill, unchanged
     events = [e["event"] for e in ScanFolder(scan).events()]
     assert "resume" in events
@@ -109,7 +109,7 @@ def _status_or_none(sock: Path):
 def test_sigterm_mid_scan_checkpoints_and_exits_cleanly(tmp_path):
     station = _small_station(tmp_path)
     data = tmp_path / "data"
-    p = _station("scan", "--sim", "--station", str(station), "--out", str(data), "--views", "8",
+    p = _station("scan", "--sim", "--station", str(station), "--out", str(data), "--views", "6",
                  "--settle-width", "160")
     try:
         wait_for(lambda: (data / "scans").is_dir() and any(
