@@ -8,10 +8,12 @@ functions the controller's contract does not have, and lost its framing after no
 this is the few rules a firmware's RTU layer follows, and nothing else.
 
 Framing (docs/turntable-modbus.md, "Link"): bytes that follow each other closer than
-the gap belong to one frame; a silence of `gap_s` ends it. A frame whose length is
-known from its function code may be followed by the next one without a gap (a slow
-reader sees both at once); anything that does not check out (CRC, length) is dropped
-whole, silently, as a firmware drops line noise.
+the gap belong to one frame; a silence of `gap_s` ends it. A request of the contract's
+functions whose length is known and whose CRC checks out is answered as soon as its
+last byte is in (no wait for the gap), and may be followed by the next one without a
+gap (a slow reader sees both at once); noise before such a frame is skipped (the frame
+is found by its CRC); anything else that does not check out is dropped at the gap,
+silently, as a firmware drops line noise.
 """
 
 from __future__ import annotations
@@ -65,7 +67,8 @@ def request_length(buf: bytes) -> int | None:
 def split_frames(chunk: bytes) -> list[bytes]:
     """The frames of one gap-delimited chunk. Usually the chunk is one frame (kept if its
     CRC is valid, whatever its function); frames that arrived without a gap between them
-    are taken apart by their known lengths; anything else is noise, dropped whole."""
+    are taken apart by their known lengths; noise before a whole known-length frame is
+    skipped (the frame is found by its CRC); anything else is noise, dropped."""
     out = []
     while chunk:
         n = request_length(chunk)
@@ -75,9 +78,18 @@ def split_frames(chunk: bytes) -> list[bytes]:
             continue
         if crc_ok(chunk):
             out.append(chunk)
+            break
+        # noise glued to a frame (a reader that was not scheduled during the gap cannot
+        # see it): hunt for a whole known-length frame after the noise, by its CRC
+        for i in range(1, len(chunk) - 7):
+            n = request_length(chunk[i:])
+            if n is not None and i + n <= len(chunk) and crc_ok(chunk[i:i + n]):
+                log.debug("rtu slave: %d bytes of noise before a frame dropped", i)
+                chunk = chunk[i:]
+                break
         else:
             log.debug("rtu slave: %d bytes of noise dropped", len(chunk))
-        break
+            break
     return out
 
 
@@ -119,6 +131,12 @@ class RtuSlave:
                 except OSError:
                     break  # closed under us
                 buf += data
+                n = request_length(buf)
+                if n is not None and len(buf) >= n and crc_ok(buf[:n]):
+                    # a whole request of a known length: answer now, as firmware that counts
+                    # bytes does (the gap only delimits what the length cannot tell)
+                    frame, buf = buf[:n], buf[n:]
+                    self._answer(frame)
                 continue
             if buf:  # the gap: the frame (or frames) are complete
                 chunk, buf = buf, b""

@@ -24,6 +24,13 @@ PROFILE = REPO / "profiles" / "massoniana-1y.yaml"
 SIZE = (320, 229)
 
 
+def patient(station):
+    """The station with a 1 s Modbus reply timeout: on a loaded 2-core CI machine the
+    simulator's thread can miss 0.3 s four times running; these tests are not about
+    reply timing (tests/hardware and tests/firmware_sim are)."""
+    return dataclasses.replace(station, turntable=dataclasses.replace(station.turntable, timeout_s=1.0))
+
+
 def wait_for(cond, timeout_s: float = 60.0, what: str = "condition"):
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
@@ -37,7 +44,7 @@ def wait_for(cond, timeout_s: float = 60.0, what: str = "condition"):
 class Rig:
     def __init__(self, data_dir: Path, views: int = 6, seed: int = 3, profile=None, resume_policy="ask"):
         self.clock = VirtualClock(real_pause_s=0.002)  # the idle loop polls: let the simulators run
-        self.sim = SimulatedStation(load_station(STATION), self.clock, seed=seed, camera_size=SIZE,
+        self.sim = SimulatedStation(patient(load_station(STATION)), self.clock, seed=seed, camera_size=SIZE,
                                     data_dir=data_dir)
         self.station = self.sim.start()
         self.devices = self.sim.devices()

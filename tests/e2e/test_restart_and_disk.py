@@ -24,6 +24,7 @@ def _small_station(tmp_path: Path) -> Path:
     doc = yaml.safe_load(STATION.read_text())
     for cam in doc["station"]["cameras"]:
         cam["width"], cam["height"] = 320, 229
+    doc["station"]["turntable"]["timeout_s"] = 1.0  # a loaded CI machine (e2e_rig.patient)
     out = tmp_path / "station-small.yaml"
     out.write_text(yaml.safe_dump(doc))
     return out

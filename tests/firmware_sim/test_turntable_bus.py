@@ -36,7 +36,7 @@ def ask(port, frame: bytes, expect: int | None = None, crc: bool = True) -> byte
     port.flush()
     time.sleep(0.01)  # the inter-frame gap after our frame
     if expect is not None:
-        port.timeout = 2.0  # a loaded CI machine may be slow; an answer ends the wait
+        port.timeout = 5.0  # a loaded CI machine may be slow; an answer ends the wait
         try:
             return port.read(expect)
         finally:
@@ -95,7 +95,8 @@ def test_a_bad_crc_is_dropped_silently_and_the_next_request_answered(port):
 def test_frames_without_a_gap_are_split_by_their_length():
     a, b = with_crc(poll_frame()), with_crc(bytes((UNIT, 6)) + struct.pack(">HH", R.Holding.CMD_CODE, 0))
     assert split_frames(a + b) == [a, b]
-    assert split_frames(b"\x5a\xa5\x13" + a) == []  # noise glued to a frame: one bad frame
+    assert split_frames(b"\x5a\xa5\x13" + a) == [a]  # noise glued to a frame: the frame found by its CRC
+    assert split_frames(b"\x5a\xa5\x13" + a[:-1]) == []  # noise and a torn frame: nothing
     odd = with_crc(bytes((UNIT, 0x41, 1, 2, 3)))
     assert split_frames(odd) == [odd]
 
