@@ -1,0 +1,236 @@
+"""The seed's morphological indicators (shared/seeds/000 section 2.6) and leaf area (004).
+
+Input: a labelled cloud in the aligned frame (stem along +y, mm): label 0 pot or ground,
+1 stem, 2 leaf, or every value >= 2 one leaf when leaves are labelled one by one. Every
+trait comes with the method used and, where one can be given, an uncertainty; a trait
+that cannot be measured is None with a message saying why (never a silent zero).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from station.traits.leaf_area import leaf_area, separate_leaves
+from station.traits.skeleton import Skeleton, SkeletonError, skeletonise
+
+SCHEMA = "station.traits/1"
+TRAIT_KEYS = ("plant_height_mm", "ground_diameter_mm", "stem_length_mm", "height_diameter_ratio",
+              "leaf_area_mm2")
+EXTRA_KEYS = ("ground_diameter_seed_mm", "stem_length_raw_mm", "crown_width_mm", "crown_height_mm")
+
+
+@dataclass(frozen=True)
+class TraitParams:
+    ground_slice_mm: float = 5.0  # thickness of the stem slice for the ground diameter
+    skeleton_step_mm: float = 3.0  # spacing of the refined skeleton's slices
+    raw_spacing_mm: float = 6.0  # pooling of the contracted points into raw skeleton points
+    refine_iterations: int = 3
+    leaf_area: bool = False
+    leaf_link_mm: float = 3.0  # leaf points closer than this belong to the same leaf
+    min_leaf_points: int = 30
+
+
+@dataclass
+class Measured:
+    values: dict  # key -> float | None
+    methods: dict  # key -> {"method": str, "uncertainty": float | None, ...}
+    messages: list[str]
+    leaves: list[dict] | None
+    skeleton: Skeleton | None
+    diameter_slice: np.ndarray | None  # the stem points of the ground-diameter slice
+    counts: dict = field(default_factory=dict)
+    geometry: dict = field(default_factory=dict)  # what the sheet draws (heights, slice planes)
+
+    def record(self) -> dict:
+        """The traits part of stages/traits.json (docs/traits.md)."""
+        out = {"schema": SCHEMA, "units": "mm"}
+        for k in TRAIT_KEYS + EXTRA_KEYS:
+            v = self.values.get(k)
+            out[k] = None if v is None or not math.isfinite(v) else round(float(v), 4)
+        out["methods"] = self.methods
+        out["messages"] = list(self.messages)
+        if self.leaves is not None:
+            out["leaves"] = self.leaves
+        out["counts"] = self.counts
+        if self.skeleton is not None:
+            out["skeleton"] = {"raw_points": int(len(self.skeleton.raw)),
+                               "refined_points": int(len(self.skeleton.refined)),
+                               "refined_length_per_iteration_mm": [round(x, 3) for x in self.skeleton.iterations],
+                               "radius_limit_mm": round(self.skeleton.radius_limit_mm, 3),
+                               "gaps": self.skeleton.gaps, **self.skeleton.info}
+        return out
+
+
+def _top_spread(y: np.ndarray, k: int = 10) -> float:
+    """How far the k-th most extreme value lies from the extreme: the sampling/noise scale of a max."""
+    if len(y) < k + 1:
+        return float("nan")
+    s = np.sort(y)
+    return float(s[-1] - s[-k])
+
+
+def circle_fit(xy: np.ndarray) -> tuple[float, float, np.ndarray]:
+    """Robust circle fit (algebraic start, then soft-L1 geometric least squares): (radius,
+    standard error of the radius, centre)."""
+    from scipy.optimize import least_squares
+
+    x, y = xy[:, 0], xy[:, 1]
+    A = np.stack([x, y, np.ones_like(x)], 1)
+    b = x * x + y * y
+    c, *_ = np.linalg.lstsq(A, b, rcond=None)
+    cx, cy = c[0] / 2, c[1] / 2
+    r0 = math.sqrt(max(c[2] + cx * cx + cy * cy, 1e-12))
+
+    def res(p):
+        return np.hypot(x - p[0], y - p[1]) - p[2]
+
+    fit = least_squares(res, [cx, cy, r0], loss="soft_l1", f_scale=max(0.1 * r0, 1e-3))
+    r = float(abs(fit.x[2]))
+    resid = fit.fun
+    dof = max(len(x) - 3, 1)
+    s2 = float(resid @ resid) / dof
+    try:
+        cov = np.linalg.inv(fit.jac.T @ fit.jac) * s2
+        se = float(math.sqrt(max(cov[2, 2], 0.0)))
+    except np.linalg.LinAlgError:
+        se = float("nan")
+    return r, se, fit.x[:2]
+
+
+def _basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
+    e1 = np.cross(n, a)
+    e1 /= np.linalg.norm(e1)
+    return e1, np.cross(n, e1)
+
+
+def measure(points: np.ndarray, labels: np.ndarray, params: TraitParams = TraitParams()) -> Measured:
+    P = np.asarray(points, dtype=np.float64)
+    lab = np.asarray(labels).astype(np.int64)
+    if P.ndim != 2 or P.shape[1] != 3 or len(lab) != len(P):
+        raise ValueError(f"points (N,3) and labels (N,) expected, got {P.shape} and {lab.shape}")
+    stem = P[lab == 1]
+    leaf_mask = lab >= 2
+    leaf = P[leaf_mask]
+    values: dict = {}
+    methods: dict = {}
+    messages: list[str] = []
+    counts = {"points": int(len(P)), "pot": int((lab == 0).sum()), "stem": int(len(stem)), "leaf": int(len(leaf))}
+    geometry: dict = {}
+    if counts["pot"] == 0:
+        messages.append("no pot points: the cloud's frame cannot be checked against the pot (traits are "
+                        "measured in the cloud's own frame, +y up)")
+    if len(stem) == 0:
+        messages.append("no stem points in the segments: height from the leaves only is not the seed's "
+                        "height; ground diameter, stem length and ratio not measured")
+    # plant height (seed eq. 8): top of the leaves minus the bottom of the stem
+    if len(stem) and len(leaf):
+        top, bottom = float(leaf[:, 1].max()), float(stem[:, 1].min())
+        values["plant_height_mm"] = top - bottom
+        u = math.hypot(_top_spread(leaf[:, 1]), _top_spread(-stem[:, 1]))
+        methods["plant_height_mm"] = {"method": "max y of leaf points - min y of stem points (seed eq. 8)",
+                                      "uncertainty_mm": None if math.isnan(u) else round(u, 3)}
+        geometry["height_y"] = [bottom, top]
+    elif len(stem):
+        messages.append("no leaf points: plant height not measured (the seed's height is to the top leaf)")
+    # crown (leaf cloud) extents, percentiles against stray points
+    if len(leaf) >= 10:
+        lo, hi = np.percentile(leaf, 0.5, axis=0), np.percentile(leaf, 99.5, axis=0)
+        values["crown_width_mm"] = float(((hi[0] - lo[0]) + (hi[2] - lo[2])) / 2)
+        values["crown_height_mm"] = float(leaf[:, 1].max() - lo[1])
+        methods["crown_width_mm"] = {"method": "((x range) + (z range)) / 2 of leaf points, 0.5-99.5 percentile",
+                                     "uncertainty_mm": None}
+        methods["crown_height_mm"] = {"method": "max y - 0.5 percentile y of leaf points", "uncertainty_mm": None}
+    sk: Skeleton | None = None
+    dslice = None
+    if len(stem):
+        try:
+            sk = skeletonise(stem, step_mm=params.skeleton_step_mm, raw_spacing_mm=params.raw_spacing_mm,
+                             iterations=params.refine_iterations)
+        except SkeletonError as e:
+            messages.append(f"{e}: ground diameter, stem length and ratio not measured")
+    if sk is not None:
+        T = sk.refined
+        n0 = T[1] - T[0]
+        n0 /= np.linalg.norm(n0)
+        q = stem - T[0]
+        t = q @ n0
+        radial = np.linalg.norm(q - np.outer(t, n0), axis=1)
+        m = (t >= 0) & (t < params.ground_slice_mm) & (radial <= sk.radius_limit_mm)
+        dslice = stem[m]
+        geometry["slice"] = {"base": T[0].tolist(), "normal": n0.tolist(), "thickness_mm": params.ground_slice_mm}
+        if len(dslice) >= 8:
+            w_seed = float(((dslice[:, 0].max() - dslice[:, 0].min()) + (dslice[:, 2].max() - dslice[:, 2].min())) / 2)
+            values["ground_diameter_seed_mm"] = w_seed
+            methods["ground_diameter_seed_mm"] = {
+                "method": f"((x max - x min) + (z max - z min)) / 2 of the stem slice between the base and "
+                          f"{params.ground_slice_mm:g} mm up the refined skeleton (seed eq. 9)", "uncertainty_mm": None}
+            e1, e2 = _basis(n0)
+            xy = np.stack([(dslice - T[0]) @ e1, (dslice - T[0]) @ e2], 1)
+            r, se, _ = circle_fit(xy)
+            values["ground_diameter_mm"] = 2 * r
+            methods["ground_diameter_mm"] = {
+                "method": "robust circle fit (soft-L1) of the same slice in the plane perpendicular to the skeleton",
+                "uncertainty_mm": None if math.isnan(se) else round(2 * se, 4),
+                "slice_points": int(len(dslice))}
+        else:
+            messages.append(f"ground slice holds {len(dslice)} stem points (need 8): ground diameter not measured")
+        if sk.gaps:
+            g = sk.gaps[0]
+            messages.append(f"stem broken: no stem points over {g['length_mm']:.0f} mm from y = {g['at_mm'][1]:.0f} mm; "
+                            f"stem length not measured")
+        else:
+            values["stem_length_mm"] = sk.refined_length
+            it = sk.iterations
+            u = abs(it[-1] - it[-2]) if len(it) >= 2 else float("nan")
+            methods["stem_length_mm"] = {
+                "method": f"length of the refined skeleton (seed eq. 10; {len(it)} plane-method iterations, "
+                          f"{params.skeleton_step_mm:g} mm slices)",
+                "uncertainty_mm": None if math.isnan(u) else round(u, 3)}
+            values["stem_length_raw_mm"] = sk.raw_length
+            methods["stem_length_raw_mm"] = {"method": "length of the raw (contracted, NN-sorted) skeleton",
+                                              "uncertainty_mm": None}
+        if sk.info.get("detached_stem_parts"):
+            messages.append(f"{sk.info['detached_stem_parts']} stem part(s) not connected to the main stem were "
+                            f"left out of the skeleton")
+    H, W = values.get("plant_height_mm"), values.get("ground_diameter_mm")
+    if H is not None and W:
+        values["height_diameter_ratio"] = H / W
+        uh = methods["plant_height_mm"]["uncertainty_mm"] or 0.0
+        uw = methods["ground_diameter_mm"]["uncertainty_mm"] or 0.0
+        methods["height_diameter_ratio"] = {"method": "H / W (seed eq. 11), W the circle fit",
+                                            "uncertainty": round(H / W * math.hypot(uh / H, uw / W), 4)}
+    elif len(stem):
+        messages.append("height-to-diameter ratio not measured (needs plant height and ground diameter)")
+    # leaf area: given per-leaf labels (>= 3 present) or connected components of the leaf points
+    leaves = None
+    if params.leaf_area:
+        if len(leaf) < params.min_leaf_points:
+            messages.append(f"{len(leaf)} leaf points: leaf area not measured")
+        else:
+            given = np.unique(lab[leaf_mask])
+            if len(given) > 1 or given[0] != 2:
+                ids, how = lab[leaf_mask], "given per-leaf labels"
+            else:
+                comp = separate_leaves(leaf, params.leaf_link_mm, params.min_leaf_points)
+                ids, how = np.where(comp >= 0, comp + 2, -1), f"connected components at {params.leaf_link_mm:g} mm"
+            leaves = []
+            total, unc = 0.0, 0.0
+            for lid in np.unique(ids):
+                if lid < 0:
+                    continue
+                la = leaf_area(leaf[ids == lid])
+                leaves.append({"label": int(lid), "area_mm2": round(la.area, 3), "points": la.points,
+                               "uncertainty_mm2": round(la.uncertainty, 3)})
+                total += la.area
+                unc += la.uncertainty
+            dropped = int((ids < 0).sum())
+            values["leaf_area_mm2"] = total
+            methods["leaf_area_mm2"] = {
+                "method": "one-sided area of a local surface triangulation (MLS plane projection, robust-laplacian "
+                          f"mass, edge correction), summed over leaves ({how})",
+                "uncertainty_mm2": round(unc, 3), "leaves": len(leaves), "fragment_points_left_out": dropped}
+    return Measured(values, methods, messages, leaves, sk, dslice, counts, geometry)
