@@ -24,4 +24,14 @@ profile:
   traits:
     leaf_area: false
     ground_slice_mm: 5.0
+    # EXAMPLE grading thresholds, not a standard: the nursery sets its own values
+    # (docs/config.md, traits.grading). Grades are tried in order, first match wins.
+    grading:
+      example: true
+      grades:
+        - name: "I"
+          min: {ground_diameter_mm: 4.0, plant_height_mm: 200.0}
+        - name: "II"
+          min: {ground_diameter_mm: 3.0, plant_height_mm: 150.0}
+      otherwise: cull
   calibration_max_age_days: 90

@@ -23,4 +23,14 @@ profile:
   traits:
     leaf_area: true
     ground_slice_mm: 5.0
+    # EXAMPLE grading thresholds, not a standard: the grower sets its own values
+    # (docs/config.md, traits.grading). Grades are tried in order, first match wins.
+    grading:
+      example: true
+      grades:
+        - name: "A"
+          min: {plant_height_mm: 180.0, leaf_area_mm2: 5000.0}
+        - name: "B"
+          min: {plant_height_mm: 120.0}
+      otherwise: cull
   calibration_max_age_days: 90

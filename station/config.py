@@ -188,10 +188,49 @@ class CaptureConfig:
     image_format: Literal["png"] = "png"
 
 
+# the traits a grade may put thresholds on (stages/traits.json keys; docs/traits.md)
+GRADE_TRAITS = ("plant_height_mm", "ground_diameter_mm", "stem_length_mm", "height_diameter_ratio",
+                "leaf_area_mm2", "crown_width_mm", "crown_height_mm")
+
+
+@dataclass(frozen=True)
+class GradeRule:
+    """One grade: the plant gets it when every trait named is within [min, max]."""
+
+    name: str
+    min: dict[str, float] = field(default_factory=dict)
+    max: dict[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        bad = sorted({k for k in (*self.min, *self.max) if k not in GRADE_TRAITS})
+        if bad:
+            raise ValueError(f"grade {self.name!r}: unknown trait(s) {', '.join(bad)} (expected one of: "
+                             f"{', '.join(GRADE_TRAITS)})")
+        if not self.min and not self.max:
+            raise ValueError(f"grade {self.name!r}: no thresholds (give min: and/or max:)")
+
+
+@dataclass(frozen=True)
+class GradingConfig:
+    """Grades tried in order; the first whose thresholds all hold is the plant's grade.
+    The values are the nursery's to set (docs/config.md); `example: true` marks shipped ones."""
+
+    grades: tuple[GradeRule, ...] = ()
+    otherwise: str = "below grade"
+    example: bool = False
+
+    def __post_init__(self) -> None:
+        names = [g.name for g in self.grades]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ValueError(f"grades: name(s) given twice: {', '.join(dup)}")
+
+
 @dataclass(frozen=True)
 class TraitsConfig:
     leaf_area: bool = False
     ground_slice_mm: float = field(default=5.0, metadata=_pos(0.1))
+    grading: GradingConfig | None = None
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ import time
 from pathlib import Path
 
 DB_NAME = "station.sqlite3"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 _MIGRATIONS = {
     1: """
@@ -55,6 +55,11 @@ _MIGRATIONS = {
         finished_at REAL
     );
     CREATE INDEX IF NOT EXISTS jobs_ready ON jobs(status, not_before, id);
+    """,
+    # 2: the traits stage's summary of each scan (grade and traits, JSON) for the panel and status
+    2: """
+    ALTER TABLE scans ADD COLUMN result TEXT;
+    ALTER TABLE scans ADD COLUMN result_at REAL;
     """,
 }
 
@@ -180,6 +185,39 @@ class Registry(Database):
             d["cameras"] = json.loads(d["cameras"]) if d["cameras"] else []
             out.append(d)
         return out
+
+    def record_result(self, folder, result: dict) -> None:
+        """Store the traits stage's summary ({"text", "grade", "traits"...}) on the scan's row."""
+        import json
+
+        doc = folder.status()
+        if self.scan(doc["scan_id"]) is None:
+            self.register_scan(folder)
+        self.conn.execute("UPDATE scans SET result = ?, result_at = ?, updated_at = ? WHERE scan_id = ?",
+                          (json.dumps(result), time.time(), time.time(), doc["scan_id"]))
+
+    def last_result(self) -> dict | None:
+        """The most recent scan's outcome for the panel: {"plant_id", "text", "result"}; the
+        text is the grade line, "not graded: <why>" when processing failed, or "processing"."""
+        import json
+
+        r = self.conn.execute(
+            """SELECT s.plant_id, s.status, s.result, j.status AS job_status, j.errors FROM scans s
+               LEFT JOIN jobs j ON j.scan_path = s.path
+               ORDER BY COALESCE(s.ended_at, s.started_at) DESC, s.registered_at DESC LIMIT 1""").fetchone()
+        if r is None:
+            return None
+        result = json.loads(r["result"]) if r["result"] else None
+        if result is not None:
+            text = result.get("text", "")
+        elif r["job_status"] == "failed":
+            errs = json.loads(r["errors"] or "[]")
+            text = "not graded: " + (errs[-1].get("error", "processing failed") if errs else "processing failed")
+        elif r["job_status"] in ("queued", "running"):
+            text = "processing"
+        else:
+            text = f"scan {r['status']}"
+        return {"plant_id": r["plant_id"], "text": text, "result": result}
 
     def sync(self, data_dir: Path) -> int:
         """Register (or refresh) every readable scan folder under data_dir/scans; returns the count."""

@@ -118,9 +118,14 @@ def run_stages(folder: ScanFolder, from_stage: str | None = None, only: list[str
 
 
 def _registry() -> dict[str, Stage]:
-    from station.stages import contact_sheet, reconstruction, verify
+    from station.stages import contact_sheet, reconstruction, traits, verify
 
-    return {s.name: s for s in (verify.STAGE, contact_sheet.STAGE, reconstruction.STAGE)}
+    found = [verify.STAGE, contact_sheet.STAGE, reconstruction.STAGE]
+    # `segmentation` (issue 10) goes here; `traits` reads its stages/segments.ply, so it is
+    # listed only after it (without it every job would fail at traits)
+    if any(s.name == "segmentation" for s in found):
+        found.append(traits.STAGE)
+    return {s.name: s for s in found}
 
 
 STAGES: dict[str, Stage] = _registry()

@@ -1,0 +1,68 @@
+"""Stage `traits` (after `segmentation`): stages/segments.ply -> the plant's traits.
+
+The thin adapter over station.traits: it reads the labelled cloud the segmentation wrote
+(x y z in the pot frame, mm; `label` 0 pot / 1 stem / 2 leaf), measures the seed's
+indicators and the leaf area the profile asks for, grades the plant on the profile's
+thresholds, and writes skeleton_raw.ply, skeleton_refined.ply, traits.png and (through
+run_stage) stages/traits.json; then adds the scan's row to the data directory's
+results.csv and its summary to the registry. A cloud without a stem or a pot, or a stem
+that cannot be skeletonised, gives null traits with messages, not a failed stage: what
+could be measured still is (docs/traits.md).
+"""
+
+from __future__ import annotations
+
+from station.stages import Stage, StageFailed
+
+SEGMENTS = "segments.ply"
+
+
+def data_dir_of(folder) -> "object | None":
+    """The station's data directory: scans live in <data>/scans/<scan>."""
+    p = folder.path.resolve()
+    return p.parent.parent if p.parent.name == "scans" else None
+
+
+def run(ctx) -> dict:
+    from station.traits.cloud_read import CloudReadError, read_cloud
+    from station.traits.pipeline import analyse, summary
+    from station.traits.report import append_results_csv, csv_row
+
+    out = ctx.out_dir
+    src = out / SEGMENTS
+    if not src.is_file():
+        raise StageFailed(f"{src.name} not found: the segmentation stage has not run on this scan",
+                          {"messages": [f"stages/{SEGMENTS} missing"]})
+    try:
+        cloud = read_cloud(src)
+    except CloudReadError as e:
+        raise StageFailed(str(e), {"messages": [str(e)]}) from None
+    if "label" not in cloud.fields:
+        raise StageFailed(f"stages/{SEGMENTS} has no 'label' property", {"messages": ["segments without labels"]})
+    doc = ctx.folder.status()
+    profile = ctx.profile()
+    rec, _ = analyse(cloud.points, cloud.fields["label"], out, profile.traits,
+                     title=f"{doc.get('plant_id')}  {doc.get('scan_id')}  ({profile.name})")
+    data_dir = data_dir_of(ctx.folder)
+    if data_dir is not None:
+        meta = {"scan_id": doc.get("scan_id"), "plant_id": doc.get("plant_id"), "species": profile.species,
+                "profile": profile.name, "scan_path": f"scans/{ctx.folder.path.name}"}
+        append_results_csv(data_dir / "results.csv", csv_row(meta, rec, rec["grade"]))
+        rec["results_csv"] = "results.csv"
+        try:
+            from station.registry import Registry
+
+            reg = Registry(data_dir)
+            try:
+                reg.record_result(ctx.folder, summary(rec))
+            finally:
+                reg.close()
+        except Exception as e:  # noqa: BLE001 - the index is a convenience; the files are the truth
+            ctx.log.warning("registry: cannot record the traits of %s: %s", ctx.folder.path.name, e)
+            rec["messages"].append(f"registry not updated: {e}")
+    else:
+        rec["messages"].append("the scan folder is not under a data directory's scans/: no results.csv row")
+    return rec
+
+
+STAGE = Stage("traits", run, "segments -> stem skeleton, traits, grade, sheet, results.csv (stages/traits.json)")
