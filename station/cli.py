@@ -17,6 +17,7 @@ COMMAND_MODULES = (
     "station.commands.sim_cmd",
     "station.commands.worker_cmd",
     "station.commands.process_cmd",
+    "station.commands.analyze_cmd",
     "station.commands.status_cmd",
     "station.commands.bench_cmd",
     "station.commands.calibrate_cmd",

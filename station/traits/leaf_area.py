@@ -102,9 +102,12 @@ def leaf_area(points: np.ndarray, n_neighbors: int = 30, smooth_k: int = 16) -> 
     return LeafArea(float(corrected.sum()), float(a.sum()), int(len(P)), int(edge.sum()))
 
 
-def separate_leaves(points: np.ndarray, link_mm: float, min_points: int = 30) -> np.ndarray:
+def separate_leaves(points: np.ndarray, link_mm: float, min_points: int = 30,
+                    stem: np.ndarray | None = None, collar_mm: float = 4.0) -> np.ndarray:
     """A leaf index per point (0, 1, ... by size; -1 for fragments under min_points): the
-    connected components of the graph linking leaf points closer than link_mm."""
+    connected components of the graph linking leaf points closer than link_mm. Leaves meet
+    at the stem, so the points within collar_mm of a stem point are left out of the graph
+    and then given the leaf of their nearest linked point."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components
     from scipy.spatial import cKDTree
@@ -112,13 +115,27 @@ def separate_leaves(points: np.ndarray, link_mm: float, min_points: int = 30) ->
     n = len(points)
     if n == 0:
         return np.zeros(0, dtype=np.int64)
-    pairs = cKDTree(points).query_pairs(link_mm, output_type="ndarray")
-    G = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(n, n))
+    core = np.ones(n, bool)
+    if stem is not None and len(stem):
+        d, _ = cKDTree(stem).query(points, distance_upper_bound=collar_mm)
+        core = ~np.isfinite(d)
+        if core.sum() < min_points:
+            core[:] = True
+    C = points[core]
+    pairs = cKDTree(C).query_pairs(link_mm, output_type="ndarray")
+    G = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])), shape=(len(C), len(C)))
     _, comp = connected_components(G, directed=False)
     sizes = np.bincount(comp)
     order = np.argsort(-sizes)
     rank = np.empty_like(order)
     rank[order] = np.arange(len(order))
-    out = rank[comp]
-    out[sizes[comp] < min_points] = -1
+    lab_core = rank[comp]
+    lab_core[sizes[comp] < min_points] = -1
+    out = np.full(n, -1, dtype=np.int64)
+    out[core] = lab_core
+    if (~core).any():
+        good = lab_core >= 0
+        if good.any():
+            _, j = cKDTree(C[good]).query(points[~core])
+            out[~core] = lab_core[good][j]
     return out

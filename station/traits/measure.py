@@ -171,11 +171,19 @@ def measure(points: np.ndarray, labels: np.ndarray, params: TraitParams = TraitP
             e1, e2 = _basis(n0)
             xy = np.stack([(dslice - T[0]) @ e1, (dslice - T[0]) @ e2], 1)
             r, se, _ = circle_fit(xy)
-            values["ground_diameter_mm"] = 2 * r
-            methods["ground_diameter_mm"] = {
-                "method": "robust circle fit (soft-L1) of the same slice in the plane perpendicular to the skeleton",
-                "uncertainty_mm": None if math.isnan(se) else round(2 * se, 4),
-                "slice_points": int(len(dslice))}
+            if 0.5 * w_seed <= 2 * r <= 1.5 * w_seed:
+                values["ground_diameter_mm"] = 2 * r
+                methods["ground_diameter_mm"] = {
+                    "method": "robust circle fit (soft-L1) of the same slice in the plane perpendicular to the skeleton",
+                    "uncertainty_mm": None if math.isnan(se) else round(2 * se, 4),
+                    "slice_points": int(len(dslice))}
+            else:  # a slice that is not a ring (a flat base, a fragment): the fit means nothing
+                values["ground_diameter_mm"] = w_seed
+                methods["ground_diameter_mm"] = {"method": "seed eq. 9 (the circle fit disagreed with the slice's "
+                                                           f"extent: {2 * r:.2f} mm against {w_seed:.2f} mm)",
+                                                 "uncertainty_mm": None, "slice_points": int(len(dslice))}
+                messages.append(f"ground slice is not a ring (circle fit {2 * r:.2f} mm, extent {w_seed:.2f} mm): "
+                                f"ground diameter from the seed's formula")
         else:
             messages.append(f"ground slice holds {len(dslice)} stem points (need 8): ground diameter not measured")
         if sk.gaps:
@@ -215,8 +223,8 @@ def measure(points: np.ndarray, labels: np.ndarray, params: TraitParams = TraitP
             if len(given) > 1 or given[0] != 2:
                 ids, how = lab[leaf_mask], "given per-leaf labels"
             else:
-                comp = separate_leaves(leaf, params.leaf_link_mm, params.min_leaf_points)
-                ids, how = np.where(comp >= 0, comp + 2, -1), f"connected components at {params.leaf_link_mm:g} mm"
+                comp = separate_leaves(leaf, params.leaf_link_mm, params.min_leaf_points, stem=stem)
+                ids, how = np.where(comp >= 0, comp + 2, -1), f"connected components at {params.leaf_link_mm:g} mm away from the stem"
             leaves = []
             total, unc = 0.0, 0.0
             for lid in np.unique(ids):

@@ -5,8 +5,8 @@ onto their medial curve by solving min |W_L L X'|^2 + |W_H (X' - X)|^2 repeatedl
 point-cloud Laplacian of robust-laplacian (a maintained intrinsic-Delaunay Laplacian;
 cotangent weights are dimensionless, so the contraction does not depend on the units).
 The contracted points are pooled into raw skeleton points; since branches are labelled
-stem too, the main stem is the longest path from the lowest point through the skeleton
-points' minimum spanning tree, and its points are put in order by the seed's
+stem too, the main stem is the path from the lowest point through the skeleton
+points' minimum spanning tree to the highest one, and its points are put in order by the seed's
 nearest-neighbour sort from the lowest-y point. The refinement then walks that polyline:
 each pair of consecutive points defines a normal, the two planes through them bound a
 slice of stem points, and the new skeleton point is the slice's geometric median; the
@@ -93,8 +93,10 @@ def contract(points: np.ndarray, iterations: int = 8, n_neighbors: int = 20, wl0
 
 
 def minimum_spanning_main_path(nodes: np.ndarray, link_mm: float) -> tuple[np.ndarray, list[np.ndarray]]:
-    """Indices of the longest path from the lowest-y node through the nodes' minimum spanning
-    tree (edges shorter than link_mm), and the node index sets of the other components."""
+    """Indices of the path from the lowest-y node to the highest node it reaches through the
+    nodes' minimum spanning tree (edges shorter than link_mm), and the node index sets of
+    the other components. The highest point, not the farthest: the leader tops the plant
+    (apical dominance), and a longest path would take any detour a branch offers."""
     from scipy.sparse import coo_matrix
     from scipy.sparse.csgraph import connected_components, dijkstra, minimum_spanning_tree
     from scipy.spatial import cKDTree
@@ -108,8 +110,8 @@ def minimum_spanning_main_path(nodes: np.ndarray, link_mm: float) -> tuple[np.nd
     root = int(np.argmin(nodes[:, 1]))
     T = minimum_spanning_tree(G)
     dist, pred = dijkstra(T, directed=False, indices=root, return_predecessors=True)
-    dist[~np.isfinite(dist)] = -1
-    tip = int(np.argmax(dist))
+    reach = np.isfinite(dist)
+    tip = int(np.flatnonzero(reach)[np.argmax(nodes[reach, 1])])
     path = [tip]
     while path[-1] != root and pred[path[-1]] >= 0:
         path.append(int(pred[path[-1]]))
@@ -160,7 +162,7 @@ def resample(poly: np.ndarray, step: float) -> np.ndarray:
 def refine(stem: np.ndarray, guide: np.ndarray, step: float, radius_limit: float, iterations: int = 3,
            max_gap_mm: float = 12.0) -> tuple[np.ndarray, list[float], list[dict]]:
     """The multi-iteration plane method: slices between planes perpendicular to the guide at
-    consecutive points, a geometric median per slice, one light smoothing pass, the ends carried to the stem's extreme
+    consecutive points, a geometric median per slice, two light smoothing passes, the ends carried to the stem's extreme
     points along the end directions. Returns (refined polyline, length per iteration, gaps)."""
     from scipy.spatial import cKDTree
 
@@ -194,13 +196,21 @@ def refine(stem: np.ndarray, guide: np.ndarray, step: float, radius_limit: float
                     break
                 continue
             empty_run = 0.0
-            out.append(geometric_median(stem[idx][m]))
+            c = geometric_median(stem[idx][m])
+            # a median pulled sideways (a branch or a leaf base in the slice) is held to half
+            # the radius limit off the guide, so the walk cannot wander off along a branch
+            off = (c - a) - ((c - a) @ nrm) * nrm
+            lim = 0.5 * radius_limit
+            if np.linalg.norm(off) > lim:
+                c = c - off * (1 - lim / np.linalg.norm(off))
+            out.append(c)
         if len(out) < 2:
             break
         T = np.array(out)
-        if len(T) >= 3:  # one [1 2 1]/4 pass: the medians' sideways jitter would add length
-            T[1:-1] = 0.25 * T[:-2] + 0.5 * T[1:-1] + 0.25 * T[2:]
-        T = _extend_ends(T, stem, tree, radius_limit)
+        for _ in range(2):  # [1 2 1]/4 passes: the medians' sideways jitter would add length
+            if len(T) >= 3:
+                T[1:-1] = 0.25 * T[:-2] + 0.5 * T[1:-1] + 0.25 * T[2:]
+        T = _extend_ends(T, stem, tree, radius_limit, step)
         lengths.append(polyline_length(T))
         cur = T
         if gaps:
@@ -208,25 +218,28 @@ def refine(stem: np.ndarray, guide: np.ndarray, step: float, radius_limit: float
     return cur, lengths, gaps
 
 
-def _extend_ends(T: np.ndarray, stem: np.ndarray, tree, radius_limit: float) -> np.ndarray:
-    """Carry the first and last points to the furthest stem points along the end directions
-    (a slice median sits half a slice inside the stem's end)."""
+def _extend_ends(T: np.ndarray, stem: np.ndarray, tree, radius_limit: float, step: float) -> np.ndarray:
+    """Carry the first and last points to the furthest stem points along the end directions,
+    by at most one slice (a slice median sits half a slice inside the stem's end); the end
+    direction is taken over two slices, so one sideways median cannot turn it."""
     ends = []
-    for p0, p1 in ((T[0], T[min(2, len(T) - 1)]), (T[-1], T[max(len(T) - 3, 0)])):
+    for p0, seq in ((T[0], T[1:]), (T[-1], T[-2::-1])):
+        far = np.flatnonzero(np.linalg.norm(seq - p0, axis=1) >= 2 * step)
+        p1 = seq[far[0]] if len(far) else seq[-1]
         d = p0 - p1
         nd = np.linalg.norm(d)
         if nd <= 1e-9:
             ends.append(p0)
             continue
         u = d / nd
-        idx = tree.query_ball_point(p0, 3 * radius_limit)
+        idx = tree.query_ball_point(p0, step + radius_limit)
         if not idx:
             ends.append(p0)
             continue
         q = stem[idx] - p0
         t = q @ u
         radial = np.linalg.norm(q - t[:, None] * u, axis=1)
-        m = (t > 0) & (radial <= radius_limit)
+        m = (t > 0) & (t <= step) & (radial <= radius_limit)
         ends.append(p0 + u * float(t[m].max()) if m.any() else p0)
     return np.vstack([ends[0], T, ends[1]])
 
@@ -270,8 +283,11 @@ def skeletonise(stem: np.ndarray, step_mm: float = 3.0, raw_spacing_mm: float = 
     path, others = minimum_spanning_main_path(nodes, 2.5 * raw_spacing_mm)
     main = nodes[path]
     raw = main[nearest_neighbour_order(main)]
+    ordering = "nearest-neighbour sort from the lowest point (seed 2.5.1)"
+    if polyline_length(raw) > 1.05 * polyline_length(main):  # the sort jumped back and forth
+        raw, ordering = main, "tree path order (the nearest-neighbour sort jumped: it was over 5 % longer)"
     info = {"contraction_points": int(len(sub)), "raw_nodes": int(len(nodes)),
-            "main_path_nodes": int(len(path)), "detached_stem_parts": int(len(others))}
+            "main_path_nodes": int(len(path)), "detached_stem_parts": int(len(others)), "raw_order": ordering}
     # the radius limit of a slice: twice a generous base radius, at least 1.5 mm; the base
     # direction from the first raw point at least 10 mm up (the nearest ones may sit side by side)
     far = np.flatnonzero(np.linalg.norm(raw - raw[0], axis=1) >= 10.0)
