@@ -80,7 +80,8 @@ def open_station(args, data_dir: Path | None):
         from firmware_sim.station import SimulatedStation
 
         clock = RealClock() if args.real_time else VirtualClock(start=time.time())
-        sim = SimulatedStation(st, clock, seedling_spec=args.seedling, seed=args.seed, data_dir=data_dir)
+        sim = SimulatedStation(st, clock, seedling_spec=args.seedling, seed=args.seed, species=prof.species,
+                               data_dir=data_dir)
         sst = sim.start()
         try:
             devices = sim.devices(frame_interval_s=prof.settle.camera_frame_interval_s())

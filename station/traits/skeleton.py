@@ -9,8 +9,9 @@ stem too, the main stem is the path from the lowest point through the skeleton
 points' minimum spanning tree to the highest one, and its points are put in order by the seed's
 nearest-neighbour sort from the lowest-y point. The refinement then walks that polyline:
 each pair of consecutive points defines a normal, the two planes through them bound a
-slice of stem points, and the new skeleton point is the slice's geometric median; the
-new polyline guides the next iteration.
+slice of stem points, and the new skeleton point is the slice's geometric median (moved
+to the centre of the ring when the slice is one: see slice_centre); the new polyline
+guides the next iteration.
 """
 
 from __future__ import annotations
@@ -148,6 +149,36 @@ def geometric_median(points: np.ndarray, iters: int = 60, tol: float = 1e-4) -> 
     return y
 
 
+def slice_centre(S: np.ndarray, n: np.ndarray, radius_limit: float) -> np.ndarray:
+    """The seed's geometric median of the slice; then, when the slice is a ring (a robust
+    circle fit in the slice plane with a radius under the limit and residuals under a
+    fifth of it), the ring's centre: a median leans towards the densely sampled side of an
+    unevenly sampled or partly missing stem wall, a circle's centre does not."""
+    g = geometric_median(S)
+    if len(S) < 12:
+        return g
+    from scipy.optimize import least_squares
+
+    a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 0.0, 1.0])
+    e1 = np.cross(n, a)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    q = S - g
+    xy = np.stack([q @ e1, q @ e2], 1)
+    r0 = float(np.median(np.linalg.norm(xy, axis=1)))
+    if r0 <= 1e-6:
+        return g
+
+    def res(p):
+        return np.hypot(xy[:, 0] - p[0], xy[:, 1] - p[1]) - p[2]
+
+    fit = least_squares(res, [0.0, 0.0, r0], loss="soft_l1", f_scale=max(0.1 * r0, 1e-3))
+    cx, cy, r = fit.x
+    if not (0 < r < radius_limit) or np.hypot(cx, cy) > r or np.median(np.abs(fit.fun)) > 0.2 * r:
+        return g
+    return g + cx * e1 + cy * e2
+
+
 def resample(poly: np.ndarray, step: float) -> np.ndarray:
     """The polyline at (about) uniform spacing `step`, end points kept."""
     seg = np.linalg.norm(np.diff(poly, axis=0), axis=1)
@@ -196,7 +227,7 @@ def refine(stem: np.ndarray, guide: np.ndarray, step: float, radius_limit: float
                     break
                 continue
             empty_run = 0.0
-            c = geometric_median(stem[idx][m])
+            c = slice_centre(stem[idx][m], nrm, radius_limit)
             # a median pulled sideways (a branch or a leaf base in the slice) is held to half
             # the radius limit off the guide, so the walk cannot wander off along a branch
             off = (c - a) - ((c - a) @ nrm) * nrm
@@ -260,7 +291,7 @@ def stem_radius(stem: np.ndarray, base: np.ndarray, axis: np.ndarray, span: floa
 
 
 def skeletonise(stem: np.ndarray, step_mm: float = 3.0, raw_spacing_mm: float = 6.0, iterations: int = 3,
-                max_points: int = 3000, min_points: int = 30, min_length_mm: float = 10.0,
+                max_points: int = 2000, min_points: int = 30, min_length_mm: float = 10.0,
                 seed: int = 0) -> Skeleton:
     """Raw and refined skeletons of the stem points (mm, stem along +y)."""
     stem = np.asarray(stem, dtype=np.float64)
@@ -286,6 +317,13 @@ def skeletonise(stem: np.ndarray, step_mm: float = 3.0, raw_spacing_mm: float = 
     ordering = "nearest-neighbour sort from the lowest point (seed 2.5.1)"
     if polyline_length(raw) > 1.05 * polyline_length(main):  # the sort jumped back and forth
         raw, ordering = main, "tree path order (the nearest-neighbour sort jumped: it was over 5 % longer)"
+    gaps_detached = []
+    for comp in others:  # a sizeable stem part not reached from the base: the stem is broken
+        if len(comp) >= 3:
+            d = np.linalg.norm(nodes[comp][:, None] - main[None], axis=2)
+            i, j = np.unravel_index(np.argmin(d), d.shape)
+            gaps_detached.append({"at_mm": [float(v) for v in main[j]], "length_mm": float(d[i, j]),
+                                  "detached_nodes": int(len(comp))})
     info = {"contraction_points": int(len(sub)), "raw_nodes": int(len(nodes)),
             "main_path_nodes": int(len(path)), "detached_stem_parts": int(len(others)), "raw_order": ordering}
     # the radius limit of a slice: twice a generous base radius, at least 1.5 mm; the base
@@ -300,7 +338,7 @@ def skeletonise(stem: np.ndarray, step_mm: float = 3.0, raw_spacing_mm: float = 
     if len(refined) < 2 or polyline_length(refined) < min_length_mm:
         raise SkeletonError(f"stem too short to skeletonise: refined skeleton {polyline_length(refined):.1f} mm")
     return Skeleton(raw=raw, refined=refined, contracted=X, radius_limit_mm=rlim, iterations=lengths,
-                    gaps=gaps, info=info)
+                    gaps=gaps + gaps_detached, info=info)
 
 
 def polyline_ply_bytes(points: np.ndarray, comment: str) -> bytes:

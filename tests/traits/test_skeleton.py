@@ -1,0 +1,98 @@
+"""Stem skeleton, stem length and ground diameter on cylinders whose answers are known in
+closed form: straight and bowed (a circular arc: arc length = the cylinder's length),
+clean, noisy, unevenly sampled and holed."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from shapes import cylinder
+
+from station.traits.measure import TraitParams, measure
+from station.traits.skeleton import (SkeletonError, geometric_median, nearest_neighbour_order,
+                                     polyline_ply_bytes, skeletonise)
+
+LENGTH, RADIUS = 100.0, 2.0
+VARIANTS = {"clean": {}, "noisy": {"noise": 0.15}, "uneven": {"uneven": True}, "holed": {"hole": True}}
+
+
+@pytest.mark.parametrize("bow", [None, 120.0], ids=["straight", "bowed"])
+@pytest.mark.parametrize("variant", list(VARIANTS))
+def test_cylinder_length_and_diameter(bow, variant):
+    rng = np.random.default_rng(7)
+    stem = cylinder(LENGTH, RADIUS, 2500, rng, bow_radius=bow, **VARIANTS[variant])
+    m = measure(stem, np.ones(len(stem), np.uint8), TraitParams())
+    v = m.values
+    # the refined skeleton follows the arc: within 2 %; the raw one falls short (the seed's Fig. 18)
+    assert v["stem_length_mm"] == pytest.approx(LENGTH, rel=0.02)
+    assert v["stem_length_raw_mm"] < v["stem_length_mm"]
+    assert abs(v["stem_length_mm"] - LENGTH) < abs(v["stem_length_raw_mm"] - LENGTH)
+    # diameter: the circle fit within 4 % (noise, a tenfold density change and a window in the wall)
+    assert v["ground_diameter_mm"] == pytest.approx(2 * RADIUS, rel=0.04)
+    u = m.methods["ground_diameter_mm"]["uncertainty_mm"]
+    assert u is not None and 0 <= u < 0.3 and (u > 0 or variant == "clean" or bow is None)
+    # the refined skeleton lies on the axis: within 0.35 mm, the two carried-out ends within 1 mm
+    T = m.skeleton.refined
+    if bow is None:
+        off = np.hypot(T[:, 0], T[:, 2])
+    else:
+        off = np.abs(np.hypot(T[:, 0] - bow, T[:, 1]) - bow)
+    assert off[2:-2].max() < 0.35 and off.max() < 1.0
+    assert m.messages == ["no pot points: the cloud's frame cannot be checked against the pot (traits are "
+                          "measured in the cloud's own frame, +y up)",
+                          "no leaf points: plant height not measured (the seed's height is to the top leaf)",
+                          "height-to-diameter ratio not measured (needs plant height and ground diameter)"]
+
+
+def test_seed_formula_on_a_tilted_stem_overestimates_and_the_circle_fit_does_not():
+    rng = np.random.default_rng(3)
+    stem = cylinder(60.0, RADIUS, 2500, rng)
+    a = np.radians(30)
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    m = measure(stem @ R.T, np.ones(len(stem)), TraitParams())
+    assert m.values["ground_diameter_mm"] == pytest.approx(4.0, rel=0.04)
+    assert m.values["ground_diameter_seed_mm"] > 4.2  # x and z extents of a slanted slice
+
+
+def test_a_branch_does_not_pull_the_main_stem():
+    rng = np.random.default_rng(5)
+    main = cylinder(100.0, RADIUS, 3000, rng)
+    # a 40 mm branch leaving at 45 degrees from y = 40
+    br = cylinder(40.0, 1.0, 800, rng)
+    a = np.radians(-45)
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    br = br @ R.T + [0, 40.0, 0]
+    sk = skeletonise(np.vstack([main, br]))
+    assert sk.refined_length == pytest.approx(100.0, rel=0.03)
+    assert np.abs(sk.refined[:, 0]).max() < 0.6  # it stays on the main stem's axis
+
+
+def test_broken_and_short_stems_say_so():
+    rng = np.random.default_rng(2)
+    lower = cylinder(40.0, RADIUS, 1500, rng)
+    upper = cylinder(40.0, RADIUS, 1500, rng) + [0, 70.0, 0]  # a 30 mm gap
+    m = measure(np.vstack([lower, upper]), np.ones(3000), TraitParams())
+    assert m.values.get("stem_length_mm") is None
+    assert any("stem part(s) not connected" in s or "stem broken" in s for s in m.messages)
+    assert m.values["ground_diameter_mm"] == pytest.approx(4.0, rel=0.05)  # what can be measured still is
+    with pytest.raises(SkeletonError, match="too short"):
+        skeletonise(cylinder(6.0, RADIUS, 500, rng))
+    with pytest.raises(SkeletonError, match="too small"):
+        skeletonise(cylinder(50.0, RADIUS, 10, rng))
+
+
+def test_seed_ordering_and_geometric_median():
+    pts = np.array([[0, 5.0, 0], [0, 0.0, 0], [0, 2.0, 0], [0, 9.0, 0]])
+    assert nearest_neighbour_order(pts).tolist() == [1, 2, 0, 3]
+    ring = np.stack([np.cos(np.linspace(0, 2 * np.pi, 50, endpoint=False)),
+                     np.zeros(50), np.sin(np.linspace(0, 2 * np.pi, 50, endpoint=False))], 1)
+    outlier = np.array([[30.0, 0, 0]])
+    assert np.abs(geometric_median(np.vstack([ring, outlier]))).max() < 0.05  # the mean would move 0.6
+
+
+def test_polyline_ply_has_vertices_and_edges():
+    b = polyline_ply_bytes(np.array([[0, 0, 0], [0, 1, 0], [0, 2, 0.0]]), "test")
+    head, body = b.split(b"end_header\n")
+    assert b"element vertex 3" in head and b"element edge 2" in head
+    assert len(body) == 3 * 12 + 2 * 8
+    assert np.frombuffer(body[36:], "<i4").tolist() == [0, 1, 1, 2]
