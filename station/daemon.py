@@ -186,6 +186,7 @@ class Daemon:
         self._last_tick = time.monotonic()
         if self.watchdog is not None:
             self.watchdog.tick()
+        self.ui.poll_last_result(lambda: self.registry, time.monotonic())  # the last scan's grade on Ready
 
     # --- safety ---------------------------------------------------------------------
     def _make_safe(self, state: str) -> None:

@@ -37,6 +37,8 @@ class PanelUI:
         self._shown: list[str] | None = None
         self._led: str | None = None
         self._ctx: dict = {}
+        self.last_result = ""  # the last scan's grade or "not graded: <why>" (the registry's)
+        self._result_polled = float("-inf")
 
     # --- keys -> commands -------------------------------------------------------------
     def handle(self, keys: list[KeyEvent]) -> list[Command]:
@@ -118,6 +120,22 @@ class PanelUI:
         self.note = ""
         self._redraw()
 
+    def poll_last_result(self, registry, now: float, every_s: float = 2.0) -> None:
+        """On the Ready screen, show the last scan's result as the worker recorded it in the
+        registry (its traits stage, or its failure): polled every few seconds, never raises.
+        `registry` is a function giving the Registry (opening it may fail too)."""
+        if self.screen != "idle" or now - self._result_polled < every_s:
+            return
+        self._result_polled = now
+        try:
+            last = registry().last_result()
+        except Exception:  # noqa: BLE001 - the panel must not fail over the index
+            return
+        text = f"Last {last['plant_id']}: {last['text']}" if last else ""
+        if text != self.last_result:
+            self.last_result = text
+            self._redraw()
+
     def flash(self, note: str) -> None:
         """A one-line message under the current screen (e.g. a refused command)."""
         self.note = note
@@ -130,7 +148,8 @@ class PanelUI:
             body = ["station", c.get("text", "")]
             led = "amber"
         elif s == "idle":
-            body = ["Ready", f"Plant ID: {self.id_prefix}{self.plant_id}_", "START=scan BACK=del"]
+            body = ["Ready", f"Plant ID: {self.id_prefix}{self.plant_id}_"]
+            body += textwrap.wrap(self.last_result, w)[:2] if self.last_result else ["START=scan BACK=del"]
             led = "green"
         elif s == "scanning":
             body = [f"Scan {c['plant']}", f"view {c['view']}/{c['views']}",

@@ -81,7 +81,8 @@ def sheet_png(points: np.ndarray, labels: np.ndarray, m: Measured, grade: dict, 
         ax.set_aspect("equal", adjustable="datalim")
         ax.set_title(name)
         ax.set_xlabel("mm")
-    axes[0].legend(loc="upper left", fontsize=7, markerscale=3)
+    if axes[0].get_legend_handles_labels()[0]:
+        axes[0].legend(loc="upper left", fontsize=7, markerscale=3)
     v = m.values
     lines = [title, "", grade["text"], "",
              f"plant height H     {_fmt(v.get('plant_height_mm'), ' mm')}",

@@ -291,7 +291,7 @@ def stem_radius(stem: np.ndarray, base: np.ndarray, axis: np.ndarray, span: floa
 
 
 def skeletonise(stem: np.ndarray, step_mm: float = 3.0, raw_spacing_mm: float = 6.0, iterations: int = 3,
-                max_points: int = 2000, min_points: int = 30, min_length_mm: float = 10.0,
+                max_points: int = 3000, min_points: int = 30, min_length_mm: float = 10.0,
                 seed: int = 0) -> Skeleton:
     """Raw and refined skeletons of the stem points (mm, stem along +y)."""
     stem = np.asarray(stem, dtype=np.float64)
@@ -318,22 +318,23 @@ def skeletonise(stem: np.ndarray, step_mm: float = 3.0, raw_spacing_mm: float = 
     if polyline_length(raw) > 1.05 * polyline_length(main):  # the sort jumped back and forth
         raw, ordering = main, "tree path order (the nearest-neighbour sort jumped: it was over 5 % longer)"
     gaps_detached = []
-    for comp in others:  # a sizeable stem part not reached from the base: the stem is broken
-        if len(comp) >= 3:
+    top = float(main[:, 1].max())
+    for comp in others:  # a sizeable stem part above the top the base reaches: the stem is broken
+        if len(comp) >= 3 and float(nodes[comp][:, 1].min()) > top - raw_spacing_mm:
             d = np.linalg.norm(nodes[comp][:, None] - main[None], axis=2)
             i, j = np.unravel_index(np.argmin(d), d.shape)
             gaps_detached.append({"at_mm": [float(v) for v in main[j]], "length_mm": float(d[i, j]),
                                   "detached_nodes": int(len(comp))})
     info = {"contraction_points": int(len(sub)), "raw_nodes": int(len(nodes)),
             "main_path_nodes": int(len(path)), "detached_stem_parts": int(len(others)), "raw_order": ordering}
-    # the radius limit of a slice: twice a generous base radius, at least 1.5 mm; the base
+    # the radius limit of a slice: twice a generous base radius, 1.5 to 10 mm; the base
     # direction from the first raw point at least 10 mm up (the nearest ones may sit side by side)
     far = np.flatnonzero(np.linalg.norm(raw - raw[0], axis=1) >= 10.0)
     axis0 = raw[far[0] if len(far) else -1] - raw[0]
     axis0 = axis0 / max(np.linalg.norm(axis0), 1e-9)
     base = stem[np.argmin(stem[:, 1])]
     r = stem_radius(stem, base, axis0, 3 * step_mm)
-    rlim = max(2.0 * r, 1.5)
+    rlim = min(max(2.0 * r, 1.5), 10.0)  # a seedling's stem is under 10 mm in radius
     refined, lengths, gaps = refine(stem, raw, step_mm, rlim, iterations, max_gap_mm=max(4 * step_mm, 12.0))
     if len(refined) < 2 or polyline_length(refined) < min_length_mm:
         raise SkeletonError(f"stem too short to skeletonise: refined skeleton {polyline_length(refined):.1f} mm")

@@ -30,7 +30,7 @@ def test_cylinder_length_and_diameter(bow, variant):
     # diameter: the circle fit within 4 % (noise, a tenfold density change and a window in the wall)
     assert v["ground_diameter_mm"] == pytest.approx(2 * RADIUS, rel=0.04)
     u = m.methods["ground_diameter_mm"]["uncertainty_mm"]
-    assert u is not None and 0 <= u < 0.3 and (u > 0 or variant == "clean" or bow is None)
+    assert u is not None and 0 <= u < 0.3 and (u > 0 or variant != "noisy")  # exact surfaces fit exactly
     # the refined skeleton lies on the axis: within 0.35 mm, the two carried-out ends within 1 mm
     T = m.skeleton.refined
     if bow is None:
