@@ -21,6 +21,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+SMOOTH_PASSES = 2  # [1 2 1]/4 passes over each iteration's medians
+
+
 class SkeletonError(ValueError):
     """The stem cannot be skeletonised (too few points, too short, broken); says why."""
 
@@ -238,7 +241,7 @@ def refine(stem: np.ndarray, guide: np.ndarray, step: float, radius_limit: float
         if len(out) < 2:
             break
         T = np.array(out)
-        for _ in range(2):  # [1 2 1]/4 passes: the medians' sideways jitter would add length
+        for _ in range(SMOOTH_PASSES):  # [1 2 1]/4 passes: the medians' sideways jitter would add length
             if len(T) >= 3:
                 T[1:-1] = 0.25 * T[:-2] + 0.5 * T[1:-1] + 0.25 * T[2:]
         T = _extend_ends(T, stem, tree, radius_limit, step)

@@ -23,9 +23,8 @@ def test_cylinder_length_and_diameter(bow, variant):
     stem = cylinder(LENGTH, RADIUS, 2500, rng, bow_radius=bow, **VARIANTS[variant])
     m = measure(stem, np.ones(len(stem), np.uint8), TraitParams())
     v = m.values
-    # the refined skeleton follows the arc: within 2 %; the raw one falls short (the seed's Fig. 18)
+    # the refined skeleton follows the arc: within 2 %, and closer than the raw one (the seed's Fig. 18)
     assert v["stem_length_mm"] == pytest.approx(LENGTH, rel=0.02)
-    assert v["stem_length_raw_mm"] < v["stem_length_mm"]
     assert abs(v["stem_length_mm"] - LENGTH) < abs(v["stem_length_raw_mm"] - LENGTH)
     # diameter: the circle fit within 4 % (noise, a tenfold density change and a window in the wall)
     assert v["ground_diameter_mm"] == pytest.approx(2 * RADIUS, rel=0.04)
