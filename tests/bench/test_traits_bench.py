@@ -1,0 +1,31 @@
+"""`station bench traits`: which seedlings it draws and how it scores them. The benchmark
+itself (30 simulated 72-view scans) is run by hand; its plumbing was run with n = 2."""
+
+from __future__ import annotations
+
+import pytest
+
+from station.bench.traits import SEED_R2, scores, seedlings, stage_map
+
+
+def test_seedlings_come_from_the_benchmark_range_and_alternate_species():
+    assert seedlings(4, 0, "both") == [("massoniana", 5000), ("millet", 5001), ("massoniana", 5002),
+                                       ("millet", 5003)]
+    assert seedlings(2, 3, "millet") == [("millet", 5300), ("millet", 5301)]
+    with pytest.raises(ValueError, match="--n"):
+        seedlings(0, 0, "both")
+
+
+def test_scores_are_r2_rmse_mape_against_the_truth():
+    s = scores([11.0, 19.0, 30.0, None], [10.0, 20.0, 30.0, 40.0])
+    assert s["n"] == 3 and s["rmse"] == pytest.approx((2 / 3) ** 0.5, abs=1e-4)
+    assert s["r2"] == pytest.approx(1 - 2 / 200, abs=1e-4)
+    assert s["mape"] == pytest.approx((10 + 5 + 0) / 3, abs=1e-3)
+    assert scores([1.0], [1.0])["r2"] is None
+    assert SEED_R2["stem_length_mm"] == 0.7191
+
+
+def test_truth_segmentation_stands_in_until_a_model_exists():
+    stages = stage_map("truth")
+    assert [n for n in ("reconstruction", "segmentation", "traits") if n in stages] == [
+        "reconstruction", "segmentation", "traits"]
