@@ -15,6 +15,7 @@ BENCHMARKS = {
     "scan": "station.bench.scan",
     "process": "station.bench.process",
     "farm": "station.bench.farm",
+    "traits": "station.bench.traits",
 }
 
 
