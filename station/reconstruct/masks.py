@@ -54,12 +54,12 @@ def platter_grey(image: np.ndarray, region: np.ndarray, max_chroma: int = PLATTE
     """The platter's grey level in one view: the most common brightest-channel value of the
     neutral pixels (max - min <= `max_chroma`) in its region, between `above` (the black
     box) and `below` (the pot's grey); None when the region shows none."""
-    sub = np.asarray(image)[region]
+    sub = np.asarray(image)[::3, ::3][region[::3, ::3]]  # a mode: every third pixel is plenty
     if len(sub) == 0:
         return None
     mx, mn = sub.max(axis=1), sub.min(axis=1)
     v = mx[((mx.astype(np.int16) - mn) <= max_chroma) & (mx > above) & (mx < below)]
-    if len(v) < 50:
+    if len(v) < 20:
         return None
     return int(np.argmax(np.bincount(v, minlength=256)))
 
