@@ -122,12 +122,14 @@ class Daemon:
 
     def _update_status(self) -> None:
         folder = self.current
+        run = self._run
+        last = run.outcome if run is not None and run.outcome is not None else self.last_outcome
         st = {"state": self.machine.state, "phase": self.machine.phase, "reason": self.machine.reason,
               "station": self.station.name, "profile": self.profile.name,
               "scan": folder.path.name if folder is not None else None,
               "view": self.current_view, "views": self.views, "fault": self.last_fault or None,
-              "last_scan": (self.last_outcome.folder.path.name if self.last_outcome else None),
-              "last_status": (self.last_outcome.status if self.last_outcome else None)}
+              "last_scan": (last.folder.path.name if last else None),
+              "last_status": (last.status if last else None)}
         with self._lock:
             self._status = st
         if self.notifier is not None:

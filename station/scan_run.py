@@ -94,6 +94,8 @@ class ScanRun:
         self.rotate_s = 0.0
         self.stop_key_at: float | None = None  # time.monotonic() when a stop/e-stop key was read
         self.commanded_deg = commanded_deg  # where the table was sent last (0 after homing)
+        # how it ended, set before the last state change, so a status read at "idle" has it
+        self.outcome: ScanOutcome | None = None
 
     # --- the run --------------------------------------------------------------------
     def run(self, why: str) -> ScanOutcome:
@@ -155,13 +157,14 @@ class ScanRun:
         folder.set_status(status, message=None if not missing else f"{len(missing)} images missing")
         self.host.register(folder)
         job_id = self.host.enqueue(folder) if status == "complete" else None
+        self.outcome = ScanOutcome(folder, status, "", job_id, views)  # known before the station is idle
         self.machine.fire("handed_over", f"{folder.path.name} {status}" + (f", job {job_id}" if job_id else ""))
         plant = folder.status()["plant_id"]
         self.ui.show_result("Scan complete" if status == "complete" else "Scan incomplete",
                             f"{plant} {views - len({v for _, v in missing})}/{views} views",
                             f"queued job {job_id}" if job_id else "")
         log.info("scan %s %s%s", folder.path.name, status, f", queued as job {job_id}" if job_id else "")
-        return ScanOutcome(folder, status, "", job_id, views)
+        return self.outcome
 
     # --- motion ---------------------------------------------------------------------
     def _move_to(self, target_deg: float) -> float:
@@ -274,16 +277,18 @@ class ScanRun:
         if e.kind == "shutdown":
             folder.append_event({"event": "checkpoint", "message": str(e), "next_view": self.view + 1})
             self.host.lights(False)
+            self.outcome = ScanOutcome(folder, "interrupted", str(e), views_done=self.view + 1)
             self.machine.fire("stop_scan", str(e))
-            return ScanOutcome(folder, "interrupted", str(e), views_done=self.view + 1)
+            return self.outcome
         self.host.lights(False)
         folder.append_event({"event": "stopped", "message": str(e), "view": self.view})
         folder.set_status("incomplete", message=str(e), reason="stopped")
         self.host.register(folder)
+        self.outcome = ScanOutcome(folder, "incomplete", str(e), views_done=self.view)
         self.machine.fire("stop_scan", str(e))
         self.ui.show_result("Scan stopped", f"{folder.status()['plant_id']} at view {self.view + 1}",
                             "marked incomplete")
-        return ScanOutcome(folder, "incomplete", str(e), views_done=self.view)
+        return self.outcome
 
     def _write_failed(self, e: ScanWriteError) -> ScanOutcome:
         """A scan file could not be written (disk full, I/O error): the scan ends "failed"

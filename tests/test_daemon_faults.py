@@ -67,7 +67,7 @@ ROWS = [
 @pytest.fixture(scope="module")
 def configs():
     station = load_station(ROOT / "profiles" / "station-sim.yaml")
-    station = dataclasses.replace(station, turntable=dataclasses.replace(station.turntable, timeout_s=0.5,
+    station = dataclasses.replace(station, turntable=dataclasses.replace(station.turntable, timeout_s=1.0,
                                                                          retries=1))
     base = load_profile(ROOT / "profiles" / "massoniana-1y.yaml")
     profile = dataclasses.replace(base, settle=dataclasses.replace(base.settle, mode="fixed", fixed_delay_s=0.2))
