@@ -59,3 +59,56 @@ def ply_bytes(points: np.ndarray, colors: np.ndarray | None = None, normals: np.
 def write_ply(path: str | Path, points, colors=None, normals=None, fields=None, comments=None) -> None:
     """Write the cloud atomically (a reader sees the old file or the whole new one)."""
     write_bytes_atomic(path, ply_bytes(points, colors, normals, fields, comments))
+
+
+_PLY_READ_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "<i2", "int16": "<i2",
+                   "ushort": "<u2", "uint16": "<u2", "int": "<i4", "int32": "<i4", "uint": "<u4",
+                   "uint32": "<u4", "float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8"}
+
+
+def read_ply(path: str | Path) -> dict[str, np.ndarray]:
+    """The vertex properties of a PLY (binary little-endian or ascii) by name: 'x', 'y', ...
+
+    Why here: the stages after reconstruction read its clouds, and clouds from other
+    scanners (CloudCompare, open3d); elements after the vertices (faces) are ignored.
+    Errors are ValueError naming the file."""
+    path = Path(path)
+    data = path.read_bytes()
+    end = data.find(b"end_header")
+    if not data.startswith(b"ply") or end < 0:
+        raise ValueError(f"{path}: not a PLY file (no 'ply' magic or 'end_header')")
+    body = data.index(b"\n", end) + 1
+    fmt, count, props, element = None, None, [], None
+    for no, line in enumerate(data[:end].decode("ascii", errors="replace").splitlines()[1:], start=2):
+        w = line.split()
+        if not w or w[0] in ("comment", "obj_info"):
+            continue
+        if w[0] == "format" and len(w) == 3:
+            fmt = w[1]
+        elif w[0] == "element" and len(w) == 3:
+            element = w[1]
+            if element == "vertex":
+                count = int(w[2])
+            elif count is None:
+                raise ValueError(f"{path}: header line {no}: element {element!r} before the vertices")
+        elif w[0] == "property" and element == "vertex":
+            if len(w) != 3 or w[1] not in _PLY_READ_TYPES:
+                raise ValueError(f"{path}: header line {no}: unsupported vertex property {line!r}")
+            props.append((w[2], _PLY_READ_TYPES[w[1]]))
+    if fmt not in ("binary_little_endian", "ascii") or count is None:
+        raise ValueError(f"{path}: need format binary_little_endian or ascii and a vertex element")
+    dtype = np.dtype(props)
+    if fmt == "binary_little_endian":
+        if len(data) - body < count * dtype.itemsize:
+            raise ValueError(f"{path}: truncated: {count} vertices need {count * dtype.itemsize} bytes, "
+                             f"found {len(data) - body}")
+        rec = np.frombuffer(data, dtype=dtype, count=count, offset=body)
+    else:
+        vals = np.array(data[body:].split()[:count * len(props)], dtype=np.float64)
+        if len(vals) < count * len(props):
+            raise ValueError(f"{path}: truncated: {count} vertices declared, fewer values found")
+        vals = vals.reshape(count, len(props))
+        rec = np.empty(count, dtype=dtype)
+        for j, (name, _) in enumerate(props):
+            rec[name] = vals[:, j]
+    return {name: np.array(rec[name]) for name, _ in props}

@@ -14,6 +14,7 @@ BENCHMARKS = {
     "render": "station.bench.render",
     "scan": "station.bench.scan",
     "process": "station.bench.process",
+    "segment": "station.bench.segment",
 }
 
 

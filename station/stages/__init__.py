@@ -65,6 +65,7 @@ class Stage:
     name: str
     run: Callable[[StageContext], dict]  # returns {"params": ..., "counts": ..., "messages": [...], ...}
     description: str = ""
+    record: str | None = None  # the JSON's name under stages/ when not <name>.json
 
 
 def _cpu_s() -> float:
@@ -89,7 +90,7 @@ def run_stage(folder: ScanFolder, stage: Stage) -> dict:
               "pid": os.getpid(), **result}
     if error:
         record["error"] = error
-    write_json_atomic(ctx.out_dir / f"{stage.name}.json", record)
+    write_json_atomic(ctx.out_dir / f"{stage.record or stage.name}.json", record)
     log.info("stage %s on %s: %s in %.2f s", stage.name, folder.path.name, status, record["wall_s"])
     if raise_after is not None:
         raise raise_after
@@ -118,9 +119,9 @@ def run_stages(folder: ScanFolder, from_stage: str | None = None, only: list[str
 
 
 def _registry() -> dict[str, Stage]:
-    from station.stages import contact_sheet, reconstruction, verify
+    from station.stages import contact_sheet, reconstruction, segmentation, verify
 
-    return {s.name: s for s in (verify.STAGE, contact_sheet.STAGE, reconstruction.STAGE)}
+    return {s.name: s for s in (verify.STAGE, contact_sheet.STAGE, reconstruction.STAGE, segmentation.STAGE)}
 
 
 STAGES: dict[str, Stage] = _registry()

@@ -1,0 +1,124 @@
+"""Run a shipped segmentation model on a whole cloud with onnxruntime (no torch).
+
+The network sees a fixed number of points per pass. A cloud is covered by passes over
+random permutations of its points, so that every point is in at least one pass up to
+`max_passes`, and small clouds get several passes (`min_passes`); each point's class
+probabilities are summed over the passes it was in (voting). Points left out when a
+huge cloud hits `max_passes` take the inverse-distance mean of their 3 nearest voted
+points, so every point gets a label.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from station.segment import prep
+
+MODELS_DIR = Path(__file__).parent / "models"
+CLASS_NAMES = ("pot", "stem", "leaf")
+# The seed's Fig. 7 colours: pot blue, stem green, leaf red.
+CLASS_COLOURS = np.array([[40, 90, 255], [40, 200, 60], [230, 40, 40]], dtype=np.uint8)
+META_KEY = "station.segment"
+
+_SESSIONS: dict[str, tuple[object, dict]] = {}
+
+
+@dataclass
+class SegmentResult:
+    labels: np.ndarray  # (N,) uint8: 0 pot, 1 stem, 2 leaf
+    info: dict = field(default_factory=dict)  # model, passes, timings, normalisation, counts
+    probs: np.ndarray | None = None  # (N, 3) float32 mean class probabilities
+
+
+def model_path(model: str) -> Path:
+    """A shipped model's name ('station', 'pointnet2') or a path to an .onnx file."""
+    p = Path(model)
+    if p.suffix == ".onnx":
+        if not p.is_file():
+            raise FileNotFoundError(f"segmentation model {p}: no such file")
+        return p
+    p = MODELS_DIR / f"{model}.onnx"
+    if not p.is_file():
+        shipped = sorted(q.stem for q in MODELS_DIR.glob("*.onnx"))
+        raise FileNotFoundError(f"segmentation model {model!r}: not shipped (shipped: {', '.join(shipped) or 'none'})")
+    return p
+
+
+def load_model(model: str = "station", threads: int = 2):
+    """(onnxruntime session, metadata dict), cached per file."""
+    p = model_path(model)
+    key = f"{p.resolve()}:{p.stat().st_mtime_ns}:{threads}"
+    if key not in _SESSIONS:
+        import onnxruntime as ort
+
+        so = ort.SessionOptions()
+        so.intra_op_num_threads = threads
+        so.inter_op_num_threads = 1
+        sess = ort.InferenceSession(str(p), sess_options=so, providers=["CPUExecutionProvider"])
+        raw = sess.get_modelmeta().custom_metadata_map.get(META_KEY)
+        if raw is None:
+            raise ValueError(f"segmentation model {p}: no '{META_KEY}' metadata (not exported by station train)")
+        _SESSIONS[key] = (sess, json.loads(raw))
+    return _SESSIONS[key]
+
+
+def pass_order(n: int, n_in: int, min_passes: int, max_passes: int, rng: np.random.Generator) -> np.ndarray:
+    """(passes, n_in) point indices: consecutive random permutations of range(n), chunked."""
+    passes = min(max(min_passes, math.ceil(n / n_in)), max_passes)
+    need = passes * n_in
+    perms = [rng.permutation(n) for _ in range(math.ceil(need / n))]
+    return np.concatenate(perms)[:need].reshape(passes, n_in)
+
+
+def segment_cloud(points, colours=None, model: str = "station", units_mm: float = 1.0, *, min_passes: int = 4,
+                  max_passes: int = 48, batch: int = 16, seed: int = 0, threads: int = 2) -> SegmentResult:
+    """Labels (0 pot, 1 stem, 2 leaf) for every point of one plant's cloud.
+
+    points: (N, 3) in the aligned frame (y up, along the stem), in units of `units_mm` mm;
+    colours: (N, 3) uint8 (or 0..1 floats) or None. Raises SegmentationInputError on a
+    cloud that cannot be segmented (empty, NaN, a scale no seedling has, too few points)."""
+    t0 = time.perf_counter()
+    P, C = prep.check_cloud(points, colours, units_mm)
+    sess, meta = load_model(model, threads)
+    cfg = prep.NetConfig.from_dict(meta["net"])
+    frame = prep.frame_of(P)
+    xyz_n = (P - frame.origin) / frame.scale
+    feats = prep.features(xyz_n, C if meta.get("colour", True) else None)
+    rng = np.random.default_rng(seed)
+    order = pass_order(len(P), cfg.n_points, min_passes, max_passes, rng)
+    votes = np.zeros((len(P), 3), np.float64)
+    t_prep = t_net = 0.0
+    names = prep.input_names(cfg)
+    for b0 in range(0, len(order), batch):
+        tp = time.perf_counter()
+        chunk = order[b0:b0 + batch]
+        inputs = prep.graph_inputs(xyz_n[chunk], feats[chunk], cfg)
+        tn = time.perf_counter()
+        (logits,) = sess.run(["logits"], {k: inputs[k] for k in names})
+        t_net += time.perf_counter() - tn
+        t_prep += tn - tp
+        z = logits - logits.max(axis=-1, keepdims=True)
+        p = np.exp(z)
+        p /= p.sum(axis=-1, keepdims=True)
+        np.add.at(votes, chunk.reshape(-1), p.reshape(-1, 3))
+    voted = votes.sum(axis=1) > 0
+    probs = votes / np.maximum(votes.sum(axis=1, keepdims=True), 1e-12)
+    if not voted.all():
+        idx, w = prep.interp3(xyz_n[voted], xyz_n[~voted])
+        probs[~voted] = (probs[voted][idx] * w[:, :, None]).sum(axis=1)
+    labels = probs.argmax(axis=1).astype(np.uint8)
+    counts = np.bincount(labels, minlength=3)
+    info = {"model": meta.get("name", str(model)), "model_version": meta.get("version"),
+            "model_file": model_path(model).name, "points": int(len(P)), "passes": int(len(order)),
+            "points_per_pass": cfg.n_points, "points_voted": int(voted.sum()), "units_mm": float(units_mm),
+            "colour_used": C is not None, "normalisation": frame.to_dict(),
+            "counts": {n: int(c) for n, c in zip(CLASS_NAMES, counts)},
+            "time_s": {"prep": round(t_prep, 3), "network": round(t_net, 3),
+                       "total": round(time.perf_counter() - t0, 3)}}
+    return SegmentResult(labels, info, probs.astype(np.float32))

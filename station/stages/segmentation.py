@@ -1,0 +1,61 @@
+"""Stage `segmentation`: stages/cloud.ply -> a pot / stem / leaf label for every point.
+
+The thin adapter between the worker and station.segment: it reads the reconstruction's
+cleaned cloud (pot frame, mm), labels it with the shipped station model (onnxruntime),
+and writes stages/segments.ply (x y z, the seed's Fig. 7 colours, label), two pictures
+(segments_front.png, segments_side.png) and the record stages/segment.json (counts per
+class, time, model name and version). docs/segmentation.md.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from station.stages import Stage, StageFailed
+
+MODEL = "station"
+
+
+def segment_folder(out, model: str = MODEL) -> dict:
+    """Segment out/cloud.ply into out/segments.ply and its pictures; returns the record."""
+    from station.atomic import write_bytes_atomic
+    from station.cloud_io import read_ply, write_ply
+    from station.reconstruct.render_png import render_png
+    from station.segment import CLASS_COLOURS, CLASS_NAMES, SegmentationInputError, segment_cloud
+
+    src = out / "cloud.ply"
+    if not src.is_file():
+        raise StageFailed(f"{src.name}: missing (the reconstruction stage writes it)")
+    try:
+        v = read_ply(src)
+    except ValueError as e:
+        raise StageFailed(str(e)) from None
+    pts = np.stack([v["x"], v["y"], v["z"]], axis=1)
+    rgb = np.stack([v["red"], v["green"], v["blue"]], axis=1) if {"red", "green", "blue"} <= v.keys() else None
+    try:
+        res = segment_cloud(pts, rgb, model=model)
+    except SegmentationInputError as e:
+        raise StageFailed(f"{src.name}: {e}", {"qc": {"passed": False, "reasons": [str(e)]}}) from None
+    colours = CLASS_COLOURS[res.labels]
+    write_ply(out / "segments.ply", pts.astype(np.float32), colours, fields={"label": res.labels},
+              comments=["station segmentation: label 0 pot, 1 stem, 2 leaf; pot frame, mm",
+                        f"model {res.info['model']} {res.info['model_version']}"])
+    files = ["segments.ply"]
+    for view in ("front", "side"):
+        write_bytes_atomic(out / f"segments_{view}.png", render_png(pts, colours, view))
+        files.append(f"segments_{view}.png")
+    info = res.info
+    return {"model": {"name": info["model"], "version": info["model_version"], "file": info["model_file"]},
+            "counts": {**info["counts"], "points": info["points"]},
+            "fractions": {n: round(info["counts"][n] / max(info["points"], 1), 4) for n in CLASS_NAMES},
+            "inference": {k: info[k] for k in ("passes", "points_per_pass", "points_voted", "normalisation")},
+            "time_s": info["time_s"], "outputs": files}
+
+
+def run(ctx) -> dict:
+    return segment_folder(ctx.out_dir)
+
+
+# The stage's record is stages/segment.json (the name the traits stage reads).
+STAGE = Stage("segmentation", run, "cloud.ply -> pot / stem / leaf label per point (stages/segments.ply)",
+              record="segment")

@@ -1,0 +1,316 @@
+"""`station train segmentation`: train, choose on val, export to ONNX, write the model card.
+
+Reproducible from `seed` (numpy and torch generators, the order of the clouds, the
+augmentation and the sampling all derive from it; torch runs single-process on CPU).
+The model kept is the epoch with the best mIoU on the val split's fixed samples; the
+test split is never read here. Outputs in `out`: <model>.onnx, model_card.json,
+model_card.md (docs/segmentation.md).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import math
+import platform
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from station.atomic import write_bytes_atomic, write_json_atomic, write_text_atomic
+from station.segment import prep
+from station.segment.infer import CLASS_NAMES, META_KEY
+from station.train import data as tdata
+from station.train.model import SegNet
+
+
+@dataclass
+class TrainConfig:
+    model: str = "station"  # or "pointnet2"
+    seed: int = 0
+    epochs: int = 40
+    batch: int = 8
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    samples_per_cloud: int = 1  # samples of each train cloud per epoch
+    patience: int = 10  # epochs without a better val mIoU before stopping
+    time_budget_min: float | None = None  # stop after the epoch that passes it
+    width: float = 0.5
+    n_points: int = 2048
+    threads: int = 1
+    limit_train: int | None = None
+    limit_val: int | None = None
+    max_steps: int | None = None  # stop after this many optimiser steps (smoke tests)
+    full_val: bool = True  # also measure the exported model on whole val clouds (onnxruntime)
+    augment: tdata.Augment = field(default_factory=tdata.Augment)
+
+    def net(self) -> prep.NetConfig:
+        n = self.n_points
+        return prep.NetConfig(n, (prep.Level(n // 4, 16, 0.05), prep.Level(n // 16, 16, 0.1),
+                                  prep.Level(max(n // 64, 8), 16, 0.2), prep.Level(max(n // 256, 4), 8, 0.4)))
+
+
+def confusion(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    return np.bincount(truth.astype(np.int64) * 3 + pred.astype(np.int64), minlength=9).reshape(3, 3)
+
+
+def metrics(cm: np.ndarray) -> dict:
+    """OA, per-class IoU and their mean (classes absent from truth and prediction: IoU 1)."""
+    tp = np.diag(cm).astype(float)
+    union = cm.sum(0) + cm.sum(1) - tp
+    iou = np.where(union > 0, tp / np.maximum(union, 1), 1.0)
+    return {"oa": round(float(tp.sum() / max(cm.sum(), 1)), 4), "miou": round(float(iou.mean()), 4),
+            "iou": {n: round(float(v), 4) for n, v in zip(CLASS_NAMES, iou)}}
+
+
+class Progress:
+    """A one-line progress bar on stderr (no dependency)."""
+
+    def __init__(self, total: int, label: str):
+        self.total, self.label, self.t0, self.n = max(total, 1), label, time.perf_counter(), 0
+
+    def step(self, note: str = "") -> None:
+        self.n += 1
+        f = self.n / self.total
+        bar = "#" * int(28 * f) + "-" * (28 - int(28 * f))
+        el = time.perf_counter() - self.t0
+        sys.stderr.write(f"\r{self.label} [{bar}] {self.n}/{self.total} {el:5.0f}s {note}   ")
+        if self.n >= self.total:
+            sys.stderr.write("\n")
+        sys.stderr.flush()
+
+
+def _tensors(b: dict[str, np.ndarray], cfg: prep.NetConfig) -> list[torch.Tensor]:
+    return [torch.from_numpy(b[k]) for k in prep.input_names(cfg)]
+
+
+def evaluate(model: SegNet, fixed: list[tuple[dict, np.ndarray]], cfg: prep.NetConfig) -> dict:
+    """Metrics on fixed, prepared batches (graph inputs, labels)."""
+    model.eval()
+    cm = np.zeros((3, 3), np.int64)
+    with torch.no_grad():
+        for inputs, lab in fixed:
+            logits = model(*_tensors(inputs, cfg)).numpy()
+            cm += confusion(logits.argmax(-1).ravel(), lab.ravel())
+    return {**metrics(cm), "confusion": cm.tolist()}
+
+
+def export_onnx(model: SegNet, path: Path, meta: dict) -> bytes:
+    """The model as ONNX (opset 17, standard operators, dynamic batch), metadata attached."""
+    import onnx
+
+    cfg = model.cfg
+    rng = np.random.default_rng(0)
+    xyz = rng.uniform(-1, 1, (cfg.n_points, 3))
+    ex = prep.graph_inputs(xyz[None], prep.features(xyz, None)[None], cfg)
+    args = tuple(_tensors(ex, cfg))
+    names = prep.input_names(cfg)
+    model.eval()
+    buf = io.BytesIO()
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the TorchScript exporter's deprecation notice
+        torch.onnx.export(model, args, buf, input_names=names, output_names=["logits"], opset_version=17,
+                          dynamic_axes={n: {0: "batch"} for n in names + ["logits"]}, dynamo=False)
+    m = onnx.load_from_string(buf.getvalue())
+    entry = m.metadata_props.add()
+    entry.key, entry.value = META_KEY, json.dumps(meta)
+    onnx.checker.check_model(m)
+    blob = m.SerializeToString()
+    write_bytes_atomic(path, blob)
+    return blob
+
+
+def full_cloud_metrics(onnx_path: Path, clouds: list[tdata.Cloud]) -> dict:
+    """The exported model through segment_cloud on whole clouds (what ships)."""
+    from station.segment.infer import segment_cloud
+
+    cm = np.zeros((3, 3), np.int64)
+    t = []
+    for c in clouds:
+        r = segment_cloud(c.xyz, c.rgb, model=str(onnx_path))
+        cm += confusion(r.labels, c.label)
+        t.append(r.info["time_s"]["total"])
+    return {**metrics(cm), "confusion": cm.tolist(), "clouds": len(clouds),
+            "infer_s_per_seedling": round(float(np.mean(t)) if t else 0.0, 3)}
+
+
+def train(data: Path, out: Path, cfg: TrainConfig, log=print) -> dict:
+    """Train one model; returns the model card (also written to `out`)."""
+    t_start = time.perf_counter()
+    data, out = Path(data), Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    torch.manual_seed(cfg.seed)
+    torch.set_num_threads(cfg.threads)
+    rng = np.random.default_rng(cfg.seed)
+    net = cfg.net()
+    train_clouds = tdata.load_split(data, "train", cfg.limit_train)
+    val_clouds = tdata.load_split(data, "val", cfg.limit_val)
+    if not train_clouds or not val_clouds:
+        raise tdata.DataFolderError(f"{data}: need clouds in both clouds/train and clouds/val "
+                                    f"(found {len(train_clouds)} and {len(val_clouds)})")
+    freq, weights = tdata.class_weights(train_clouds)
+    log(f"train {len(train_clouds)} clouds, val {len(val_clouds)}; class frequencies "
+        f"{np.round(freq, 4).tolist()}, weights {np.round(weights, 3).tolist()}")
+    vrng = np.random.default_rng(10_000 + cfg.seed)
+    val_samples = [tdata.sample(c, net, vrng, None) for c in val_clouds for _ in range(2)]
+    fixed_val = [tdata.batch_inputs(val_samples[i:i + cfg.batch], net) for i in range(0, len(val_samples), cfg.batch)]
+    model = SegNet(cfg.model, net, cfg.width)
+    opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    steps_per_epoch = math.ceil(len(train_clouds) * cfg.samples_per_cloud / cfg.batch)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=max(cfg.epochs * steps_per_epoch, 1),
+                                                pct_start=0.1)
+    loss_fn = torch.nn.CrossEntropyLoss(weight=torch.tensor(weights, dtype=torch.float32))
+    best, best_state, history, steps, stale = None, None, [], 0, 0
+    for epoch in range(1, cfg.epochs + 1):
+        t_ep = time.perf_counter()
+        model.train()
+        order = [i for _ in range(cfg.samples_per_cloud) for i in rng.permutation(len(train_clouds))]
+        bar = Progress(steps_per_epoch, f"epoch {epoch:3d}/{cfg.epochs}")
+        tot_loss, cm = 0.0, np.zeros((3, 3), np.int64)
+        for s in range(steps_per_epoch):
+            items = [tdata.sample(train_clouds[i], net, rng, cfg.augment) for i in order[s * cfg.batch:(s + 1) * cfg.batch]]
+            inputs, lab = tdata.batch_inputs(items, net)
+            labels = torch.from_numpy(lab)
+            logits = model(*_tensors(inputs, net))
+            loss = loss_fn(logits.reshape(-1, 3), labels.reshape(-1))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            sched.step()
+            steps += 1
+            tot_loss += float(loss.detach())
+            cm += confusion(logits.detach().argmax(-1).numpy().ravel(), labels.numpy().ravel())
+            bar.step(f"loss {tot_loss / (s + 1):.4f}")
+            if cfg.max_steps is not None and steps >= cfg.max_steps:
+                break
+        tr = metrics(cm)
+        va = evaluate(model, fixed_val, net)
+        rec = {"epoch": epoch, "loss": round(tot_loss / max(s + 1, 1), 5), "train_oa": tr["oa"],
+               "train_miou": tr["miou"], "val_oa": va["oa"], "val_miou": va["miou"], "val_iou": va["iou"],
+               "seconds": round(time.perf_counter() - t_ep, 1)}
+        history.append(rec)
+        improved = best is None or va["miou"] > best["val_miou"]
+        log(f"epoch {epoch}: loss {rec['loss']:.4f} train OA {tr['oa']:.4f} mIoU {tr['miou']:.4f} | val OA "
+            f"{va['oa']:.4f} mIoU {va['miou']:.4f} IoU {va['iou']} ({rec['seconds']:.0f} s){' *' if improved else ''}")
+        if improved:
+            best, stale = {**rec, "val_confusion": va["confusion"]}, 0
+            best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
+        else:
+            stale += 1
+        if stale >= cfg.patience:
+            log(f"early stop: no better val mIoU for {cfg.patience} epochs")
+            break
+        if cfg.max_steps is not None and steps >= cfg.max_steps:
+            break
+        if cfg.time_budget_min is not None and time.perf_counter() - t_start > 60 * cfg.time_budget_min:
+            log(f"time budget of {cfg.time_budget_min} min reached after epoch {epoch}")
+            break
+    model.load_state_dict(best_state)
+    train_s = time.perf_counter() - t_start
+    version = f"{cfg.model}-s{cfg.seed}-e{best['epoch']}-{time.strftime('%Y%m%d', time.gmtime())}"
+    meta = {"name": cfg.model, "version": version, "net": net.to_dict(), "features": list(prep.FEATURES),
+            "classes": list(CLASS_NAMES), "colour": True, "width": cfg.width}
+    onnx_path = out / f"{cfg.model}.onnx"
+    blob = export_onnx(model, onnx_path, meta)
+    manifest = tdata.read_manifest(data)
+    card = {
+        "format": 1, "model": cfg.model, "version": version, "file": onnx_path.name,
+        "sha256": hashlib.sha256(blob).hexdigest(), "bytes": len(blob),
+        "parameters": int(sum(p.numel() for p in model.parameters())),
+        "data": {"folder": str(data), "seeds": {split: seeds_of(data, split) for split in tdata.SPLITS},
+                 "train_clouds": len(train_clouds), "val_clouds": len(val_clouds),
+                 "class_frequency_train": [round(float(v), 5) for v in freq],
+                 "cost": data_cost(manifest)},
+        "hyper_parameters": {**{k: v for k, v in asdict(cfg).items() if k != "augment"},
+                             "augment": asdict(cfg.augment), "net": net.to_dict(),
+                             "class_weights": [round(float(v), 4) for v in weights],
+                             "optimiser": "AdamW, one-cycle learning rate", "loss": "class-weighted cross-entropy"},
+        "metrics": {"val_samples": {k: best[k] for k in ("epoch", "val_oa", "val_miou", "val_iou")},
+                    "history": history},
+        "training": {"seconds": round(train_s, 1), "steps": steps, "epochs_run": len(history),
+                     "torch": torch.__version__, "python": platform.python_version(),
+                     "machine": f"{platform.machine()}, {cfg.threads} torch threads"},
+    }
+    if cfg.full_val:
+        card["metrics"]["val_full_clouds"] = full_cloud_metrics(onnx_path, val_clouds)
+        log(f"exported model on whole val clouds: {card['metrics']['val_full_clouds']}")
+    write_json_atomic(out / "model_card.json", card)
+    write_text_atomic(out / "model_card.md", card_markdown(card))
+    return card
+
+
+def seeds_of(data: Path, split: str) -> dict:
+    """{species: [seeds]} of the clouds present in a split."""
+    d = Path(data) / "clouds" / split
+    out: dict[str, list[int]] = {}
+    for f in sorted(d.glob("*.npz")) if d.is_dir() else []:
+        species, _, seed = f.stem.rpartition("_")
+        if seed.isdigit():
+            out.setdefault(species, []).append(int(seed))
+    return {k: sorted(v) for k, v in out.items()}
+
+
+def data_cost(manifest: dict) -> dict:
+    """What making the data cost, from dataset.json (its per-seedling cost seconds)."""
+    rows = manifest.get("seedlings") or manifest.get("items") or []
+    if isinstance(rows, dict):
+        rows = list(rows.values())
+    cost = 0.0
+    for r in rows if isinstance(rows, list) else []:
+        for k, v in (r.items() if isinstance(r, dict) else ()):
+            if "cost" in k and isinstance(v, (int, float)):
+                cost += float(v)
+    return {"seedlings_in_manifest": len(rows) if isinstance(rows, list) else 0,
+            "generator_seconds": round(cost, 1), "generator": manifest.get("generator") or manifest.get("settings")}
+
+
+def _seed_ranges(seeds: list[int]) -> str:
+    """'1000-1019, 1030' for a sorted seed list."""
+    if not seeds:
+        return "none"
+    out, a, prev = [], seeds[0], seeds[0]
+    for cur in seeds[1:] + [None]:
+        if cur is not None and cur == prev + 1:
+            prev = cur
+            continue
+        out.append(str(a) if a == prev else f"{a}-{prev}")
+        a = prev = cur
+    return ", ".join(out)
+
+
+def card_markdown(card: dict) -> str:
+    m, d, h, t = card["metrics"], card["data"], card["hyper_parameters"], card["training"]
+    lines = [f"# Model card: {card['model']} ({card['version']})", "",
+             f"File `{card['file']}`, {card['bytes'] / 1e6:.2f} MB, {card['parameters']:,} parameters, "
+             f"sha256 `{card['sha256'][:16]}…`. Classes: 0 pot, 1 stem, 2 leaf. See docs/segmentation.md.", "",
+             "## Data", f"Folder `{d['folder']}`: {d['train_clouds']} train clouds, {d['val_clouds']} val clouds.", ""]
+    for split, sp in d["seeds"].items():
+        for species, seeds in sp.items():
+            lines.append(f"- {split}, {species}: seeds {_seed_ranges(seeds)} ({len(seeds)})")
+    lines += ["", f"Class frequencies (train): {d['class_frequency_train']}; loss weights median(F)/F_i: "
+              f"{h['class_weights']}.", f"Data cost: {d['cost']['generator_seconds']} s of generator time over "
+              f"{d['cost']['seedlings_in_manifest']} seedlings in dataset.json.", "", "## Hyper-parameters", ""]
+    for k in ("model", "seed", "epochs", "batch", "lr", "weight_decay", "width", "n_points", "patience",
+              "time_budget_min"):
+        lines.append(f"- {k}: {h.get(k)}")
+    lines += [f"- net: {h['net']}", f"- augmentation: {h['augment']}", "", "## Metrics (val split only)", "",
+              f"Best epoch {m['val_samples']['epoch']} on fixed {card['hyper_parameters']['n_points']}-point samples: "
+              f"OA {m['val_samples']['val_oa']}, mIoU {m['val_samples']['val_miou']}, IoU {m['val_samples']['val_iou']}."]
+    if "val_full_clouds" in m:
+        v = m["val_full_clouds"]
+        lines.append(f"Exported model on {v['clouds']} whole val clouds (onnxruntime, voting): OA {v['oa']}, "
+                     f"mIoU {v['miou']}, IoU {v['iou']}, {v['infer_s_per_seedling']} s per seedling.")
+    lines += ["", "| epoch | loss | train OA | train mIoU | val OA | val mIoU | s |", "|---|---|---|---|---|---|---|"]
+    for r in m["history"]:
+        lines.append(f"| {r['epoch']} | {r['loss']} | {r['train_oa']} | {r['train_miou']} | {r['val_oa']} | "
+                     f"{r['val_miou']} | {r['seconds']} |")
+    lines += ["", "## Training", f"{t['seconds']} s, {t['steps']} steps, {t['epochs_run']} epochs, torch {t['torch']}, "
+              f"{t['machine']}.", ""]
+    return "\n".join(lines)
