@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Installs what the station needs on a fresh Debian/Ubuntu machine, idempotently:
 # the system libraries that wheels load (open3d: libusb-1.0), systemd-analyze for the
-# unit-file tests, a virtual environment in .venv, and the package with its test extras.
+# unit-file tests, a virtual environment in .venv, and the package with its test extras
+# and the train extra (torch, CPU build: the suite's smoke test trains a tiny model).
 # Safe to run again; fast when nothing changed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -30,6 +31,6 @@ want=$(sha256sum pyproject.toml | cut -d' ' -f1)
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     echo "setup: installing the station package and its dependencies into .venv" >&2
     .venv/bin/python -m pip install -q --upgrade pip
-    .venv/bin/python -m pip install -q -e '.[dev]'
+    .venv/bin/python -m pip install -q -e '.[dev,train]'
     echo "$want" > "$stamp"
 fi

@@ -6,9 +6,11 @@ here, before the graph (farthest point sampling, ball query as a radius-bounded 
 3-NN inverse-distance interpolation weights). docs/segmentation.md describes the layout.
 
 Normalisation depends only on the cloud's extent in the aligned frame (y up) and on the
-caller's units, never on its point density: x and z are centred on the middle of the
-bounding box, y starts at the lowest point, and all three are divided by half the
-largest extent, so a seedling spans about [-1, 1] x [0, 2] x [-1, 1].
+caller's units, never on its point density: y starts at the lowest point; x and z are
+centred on the middle of the bounding box of the lowest 15 % of the height (the pot, or a
+bare plant's stem base: the plant's axis, where the whole cloud's box would follow the
+leaves to one side); all three are divided by half the largest extent, so a seedling
+spans about [-1, 1] x [0, 2] x [-1, 1].
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ MIN_POINTS = 100
 # wrong (metres passed as mm, or mm as metres) or the cloud is not one plant in its pot.
 MIN_EXTENT_MM = 20.0
 MAX_EXTENT_MM = 3000.0
+BASE_FRACTION = 0.15  # of the height: the part whose box centre is the plant's axis
 FEATURES = ("x", "y", "z", "r", "g", "b", "radius")  # per-point network input channels
 
 
@@ -106,13 +109,15 @@ class Frame:
 def frame_of(points_mm: np.ndarray) -> Frame:
     """The density-independent normalisation of a cloud (module docstring)."""
     lo, hi = points_mm.min(axis=0), points_mm.max(axis=0)
-    origin = np.array([(lo[0] + hi[0]) / 2, lo[1], (lo[2] + hi[2]) / 2])
+    base = points_mm[points_mm[:, 1] <= lo[1] + BASE_FRACTION * (hi[1] - lo[1])]
+    blo, bhi = base.min(axis=0), base.max(axis=0)
+    origin = np.array([(blo[0] + bhi[0]) / 2, lo[1], (blo[2] + bhi[2]) / 2])
     return Frame(origin, float(max((hi - lo).max() / 2, 1e-9)))
 
 
 def features(xyz_n: np.ndarray, colours: np.ndarray | None) -> np.ndarray:
     """(N, 7) float32 network input: normalised xyz, colour in [-0.5, 0.5] (0 when absent),
-    distance to the vertical axis through the box centre."""
+    distance to the vertical axis (frame_of's centre)."""
     n = len(xyz_n)
     rgb = np.zeros((n, 3)) if colours is None else np.asarray(colours, np.float64) / 255.0 - 0.5
     radius = np.hypot(xyz_n[:, 0], xyz_n[:, 2])[:, None]

@@ -100,6 +100,33 @@ def evaluate(model: SegNet, fixed: list[tuple[dict, np.ndarray]], cfg: prep.NetC
     return {**metrics(cm), "confusion": cm.tolist()}
 
 
+def choose_prior_correction(model: SegNet, fixed: list, cfg: prep.NetConfig, weights: np.ndarray) -> dict:
+    """Undo part of the class weighting's shift of the posterior, chosen on val only.
+
+    A loss weighted by w_c learns scores shifted by log w_c (the rare stem over-predicted);
+    logits - alpha * log w for the alpha in 0..1 with the best val mIoU is baked into the
+    last layer's bias, so the exported model includes it."""
+    model.eval()
+    outs = []
+    with torch.no_grad():
+        for inputs, lab in fixed:
+            outs.append((model(*_tensors(inputs, cfg)).numpy().reshape(-1, 3), lab.ravel()))
+    logw = np.log(np.maximum(weights, 1e-6))
+    best = None
+    for alpha in np.round(np.arange(0, 1.01, 0.1), 2):
+        cm = sum(confusion((lg - alpha * logw).argmax(-1), lab) for lg, lab in outs)
+        m = metrics(cm)
+        if alpha == 0:
+            before = m["miou"]
+        if best is None or m["miou"] > best[1]["miou"] + 1e-9:
+            best = (float(alpha), m)
+    alpha, m = best
+    last = [mod for mod in model.head.modules() if isinstance(mod, torch.nn.Linear)][-1]
+    with torch.no_grad():
+        last.bias -= torch.tensor(alpha * logw, dtype=last.bias.dtype)
+    return {"alpha": alpha, "val_miou_before": before, "val_miou": m["miou"], "val_oa": m["oa"], "val_iou": m["iou"]}
+
+
 def export_onnx(model: SegNet, path: Path, meta: dict) -> bytes:
     """The model as ONNX (opset 17, standard operators, dynamic batch), metadata attached."""
     import onnx
@@ -213,6 +240,9 @@ def train(data: Path, out: Path, cfg: TrainConfig, log=print) -> dict:
             log(f"time budget of {cfg.time_budget_min} min reached after epoch {epoch}")
             break
     model.load_state_dict(best_state)
+    prior = choose_prior_correction(model, fixed_val, net, weights)
+    log(f"prior correction on val: logits - {prior['alpha']} * log(weight): val mIoU {prior['val_miou_before']} -> "
+        f"{prior['val_miou']}")
     train_s = time.perf_counter() - t_start
     version = f"{cfg.model}-s{cfg.seed}-e{best['epoch']}-{time.strftime('%Y%m%d', time.gmtime())}"
     meta = {"name": cfg.model, "version": version, "net": net.to_dict(), "features": list(prep.FEATURES),
@@ -233,6 +263,7 @@ def train(data: Path, out: Path, cfg: TrainConfig, log=print) -> dict:
                              "class_weights": [round(float(v), 4) for v in weights],
                              "optimiser": "AdamW, one-cycle learning rate", "loss": "class-weighted cross-entropy"},
         "metrics": {"val_samples": {k: best[k] for k in ("epoch", "val_oa", "val_miou", "val_iou")},
+                    "prior_correction": prior,
                     "history": history},
         "training": {"seconds": round(train_s, 1), "steps": steps, "epochs_run": len(history),
                      "torch": torch.__version__, "python": platform.python_version(),

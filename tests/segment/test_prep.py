@@ -44,7 +44,15 @@ def test_normalisation_does_not_depend_on_density():
     a, b = prep.frame_of(P), prep.frame_of(denser)
     assert np.allclose(a.origin, b.origin) and a.scale == b.scale
     n = (P - a.origin) / a.scale
-    assert n[:, 1].min() == 0 and np.isclose(np.abs(n).max(axis=0)[[0, 2]].max(), 1.0)
+    assert n[:, 1].min() == 0 and np.abs(n).max(axis=0)[[0, 2]].max() <= 2.0
+
+
+def test_the_axis_comes_from_the_base_not_from_leaves_to_one_side():
+    rng = np.random.default_rng(5)
+    pot = rng.uniform([-40, 0, -40], [40, 80, 40], (3000, 3)) + [10, 0, -5]
+    leaves = rng.uniform([0, 150, -10], [150, 250, 10], (3000, 3)) + [10, 0, -5]
+    f = prep.frame_of(np.vstack([pot, leaves]))
+    assert np.allclose(f.origin[[0, 2]], [10, -5], atol=1.0) and np.isclose(f.scale, 125, atol=1)
 
 
 def test_farthest_point_sampling_matches_its_definition_and_batches():

@@ -1,0 +1,47 @@
+"""Stage `segmentation`: stages/cloud.ply -> segments.ply, segment.json, pictures."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from station.cloud_io import read_ply, write_ply
+from station.scan.folder import ScanFolder
+from station.stages import STAGES, StageFailed, run_stage, stage_order
+
+
+def test_the_worker_runs_segmentation_right_after_reconstruction():
+    order = stage_order()
+    assert order.index("segmentation") == order.index("reconstruction") + 1
+
+
+def test_stage_writes_labelled_coloured_cloud_record_and_pictures(tmp_path):
+    from surface_data import surface_cloud
+
+    xyz, rgb, _ = surface_cloud("massoniana", 1004, 4000)
+    (tmp_path / "stages").mkdir()
+    write_ply(tmp_path / "stages" / "cloud.ply", xyz, rgb, np.zeros_like(xyz))
+    rec = run_stage(ScanFolder(tmp_path), STAGES["segmentation"])
+    out = tmp_path / "stages"
+    assert json.loads((out / "segment.json").read_text()) == json.loads(json.dumps(rec))
+    assert rec["status"] == "ok" and rec["model"]["name"] == "station" and rec["model"]["version"]
+    assert sum(rec["counts"][c] for c in ("pot", "stem", "leaf")) == rec["counts"]["points"] == 4000
+    v = read_ply(out / "segments.ply")
+    assert list(v) == ["x", "y", "z", "red", "green", "blue", "label"]
+    assert v["label"].dtype == np.uint8 and np.allclose(v["x"], xyz[:, 0])
+    colours = {(int(r), int(g), int(b)) for r, g, b in zip(v["red"], v["green"], v["blue"])}
+    assert len(colours) <= 3
+    for view in ("front", "side"):
+        assert (out / f"segments_{view}.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_a_missing_or_degenerate_cloud_fails_the_stage_with_a_reason(tmp_path):
+    (tmp_path / "stages").mkdir()
+    with pytest.raises(StageFailed, match="cloud.ply: missing"):
+        run_stage(ScanFolder(tmp_path), STAGES["segmentation"])
+    write_ply(tmp_path / "stages" / "cloud.ply", np.zeros((500, 3), np.float32))
+    with pytest.raises(StageFailed, match="0 mm across"):
+        run_stage(ScanFolder(tmp_path), STAGES["segmentation"])
+    assert json.loads((tmp_path / "stages" / "segment.json").read_text())["status"] == "failed"
