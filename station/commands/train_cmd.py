@@ -22,9 +22,11 @@ def _register_segmentation(tsub) -> None:
     p.add_argument("--width", type=float, default=0.5, help="channel width multiplier (default 0.5)")
     p.add_argument("--points", type=int, default=2048, help="points per network pass (default 2048)")
     p.add_argument("--samples-per-cloud", type=int, default=1, help="augmented samples of each cloud per epoch")
-    p.add_argument("--patience", type=int, default=10, help="early stop after this many epochs without a better val mIoU")
+    p.add_argument("--patience", type=int, default=10,
+                   help="early stop after this many epochs without a better val mIoU")
     p.add_argument("--time-budget-min", type=float, default=None, help="stop after the epoch that passes this")
-    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1: on a shared 2-core machine a second thread mostly spins)")
+    p.add_argument("--threads", type=int, default=1,
+                   help="torch threads (default 1: on a busy 2-core machine a second one mostly spins)")
     p.add_argument("--limit-train", type=int, default=None, help="use only the first N train clouds")
     p.add_argument("--limit-val", type=int, default=None, help="use only the first N val clouds")
     p.add_argument("--max-steps", type=int, default=None, help="stop after N optimiser steps (smoke tests)")

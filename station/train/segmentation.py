@@ -202,7 +202,8 @@ def train(data: Path, out: Path, cfg: TrainConfig, log=print) -> dict:
         bar = Progress(steps_per_epoch, f"epoch {epoch:3d}/{cfg.epochs}")
         tot_loss, cm = 0.0, np.zeros((3, 3), np.int64)
         for s in range(steps_per_epoch):
-            items = [tdata.sample(train_clouds[i], net, rng, cfg.augment) for i in order[s * cfg.batch:(s + 1) * cfg.batch]]
+            picked = order[s * cfg.batch:(s + 1) * cfg.batch]
+            items = [tdata.sample(train_clouds[i], net, rng, cfg.augment) for i in picked]
             inputs, lab = tdata.batch_inputs(items, net)
             labels = torch.from_numpy(lab)
             logits = model(*_tensors(inputs, net))
@@ -288,18 +289,24 @@ def seeds_of(data: Path, split: str) -> dict:
     return {k: sorted(v) for k, v in out.items()}
 
 
+COST_KEYS = ("scan_s", "reconstruction_s", "transfer_s", "cost_s")
+
+
 def data_cost(manifest: dict) -> dict:
-    """What making the data cost, from dataset.json (its per-seedling cost seconds)."""
-    rows = manifest.get("seedlings") or manifest.get("items") or []
-    if isinstance(rows, dict):
-        rows = list(rows.values())
-    cost = 0.0
-    for r in rows if isinstance(rows, list) else []:
-        for k, v in (r.items() if isinstance(r, dict) else ()):
-            if "cost" in k and isinstance(v, (int, float)):
-                cost += float(v)
-    return {"seedlings_in_manifest": len(rows) if isinstance(rows, list) else 0,
-            "generator_seconds": round(cost, 1), "generator": manifest.get("generator") or manifest.get("settings")}
+    """What making the data cost, from dataset.json's per-seedling wall seconds (scan,
+    reconstruction, label transfer), with the seedlings per status and configuration."""
+    rows = manifest.get("seedlings") or []
+    rows = list(rows.values()) if isinstance(rows, dict) else list(rows)
+    rows = [r for r in rows if isinstance(r, dict)]
+    cost = sum(float(r.get(k) or 0.0) for r in rows for k in COST_KEYS)
+    status: dict[str, int] = {}
+    configs: dict[str, int] = {}
+    for r in rows:
+        status[str(r.get("status", "?"))] = status.get(str(r.get("status", "?")), 0) + 1
+        key = (r.get("config") or {}).get("key", "?") if isinstance(r.get("config"), dict) else "?"
+        configs[key] = configs.get(key, 0) + 1
+    return {"seedlings_in_manifest": len(rows), "generator_seconds": round(cost, 1), "by_status": status,
+            "by_config": configs}
 
 
 def _seed_ranges(seeds: list[int]) -> str:
@@ -333,7 +340,8 @@ def card_markdown(card: dict) -> str:
         lines.append(f"- {k}: {h.get(k)}")
     lines += [f"- net: {h['net']}", f"- augmentation: {h['augment']}", "", "## Metrics (val split only)", "",
               f"Best epoch {m['val_samples']['epoch']} on fixed {card['hyper_parameters']['n_points']}-point samples: "
-              f"OA {m['val_samples']['val_oa']}, mIoU {m['val_samples']['val_miou']}, IoU {m['val_samples']['val_iou']}."]
+              f"OA {m['val_samples']['val_oa']}, mIoU {m['val_samples']['val_miou']}, "
+              f"IoU {m['val_samples']['val_iou']}."]
     if "val_full_clouds" in m:
         v = m["val_full_clouds"]
         lines.append(f"Exported model on {v['clouds']} whole val clouds (onnxruntime, voting): OA {v['oa']}, "

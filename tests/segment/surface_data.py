@@ -34,7 +34,7 @@ def make_folder(root: Path, seeds: dict[str, list[int]], n: int = 6000,
                 species=("massoniana", "millet")) -> Path:
     """root/dataset.json + root/clouds/<split>/<species>_<seed>.npz for the given seeds per split."""
     root = Path(root)
-    rows = []
+    rows = {}
     for split, ss in seeds.items():
         (root / "clouds" / split).mkdir(parents=True, exist_ok=True)
         for k, seed in enumerate(ss):
@@ -44,7 +44,10 @@ def make_folder(root: Path, seeds: dict[str, list[int]], n: int = 6000,
             np.savez(buf, xyz=xyz, rgb=rgb, normals=np.zeros_like(xyz), label=lab,
                      dist_mm=np.zeros(len(xyz), np.float32), meta=json.dumps({"source": "surface sample"}))
             write_bytes_atomic(root / "clouds" / split / f"{sp}_{seed}.npz", buf.getvalue())
-            rows.append({"species": sp, "seed": seed, "split": split, "points": len(xyz), "cost_s": 0.0})
+            rows[f"{split}/{sp}_{seed}"] = {"species": sp, "seed": seed, "split": split, "status": "ok",
+                                            "file": f"clouds/{split}/{sp}_{seed}.npz", "points": len(xyz),
+                                            "config": {"key": "surface"}, "scan_s": 0.0,
+                                            "reconstruction_s": 0.0, "transfer_s": 0.0}
     write_json_atomic(root / "dataset.json", {"format": 1, "generator": {"source": "surface samples"},
                                               "seedlings": rows})
     return root

@@ -27,6 +27,8 @@ def test_training_writes_the_model_and_its_card(tiny_model, tiny_data):
     assert card["data"]["seeds"]["val"] == {"massoniana": [2000], "millet": [2001]}
     assert card["training"]["steps"] == 3 and card["hyper_parameters"]["seed"] == 5
     assert len(card["hyper_parameters"]["class_weights"]) == 3
+    assert card["data"]["cost"]["seedlings_in_manifest"] == 5 and card["data"]["cost"]["by_status"] == {"ok": 5}
+    assert 0 <= card["metrics"]["prior_correction"]["alpha"] <= 1
     assert 0 <= card["metrics"]["val_samples"]["val_miou"] <= 1
     md = (tiny_model / "model_card.md").read_text()
     assert "massoniana: seeds 1000, 1002" in md and "## Metrics (val split only)" in md
