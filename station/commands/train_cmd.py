@@ -28,6 +28,9 @@ def _register_segmentation(tsub) -> None:
     p.add_argument("--threads", type=int, default=1,
                    help="torch threads (default 1: on a busy 2-core machine a second one mostly spins)")
     p.add_argument("--limit-train", type=int, default=None, help="use only the first N train clouds")
+    p.add_argument("--extra-train", action="append", default=[], metavar="DIR",
+                   help="another data folder whose train clouds join the training (e.g. surface samples); "
+                        "the --data train clouds are repeated to stay at least half of each epoch")
     p.add_argument("--limit-val", type=int, default=None, help="use only the first N val clouds")
     p.add_argument("--max-steps", type=int, default=None, help="stop after N optimiser steps (smoke tests)")
     p.add_argument("--no-full-val", action="store_true", help="skip the exported model's whole-cloud val figures")
@@ -48,7 +51,7 @@ def _run_segmentation(args) -> int:
                       width=args.width, n_points=args.points, samples_per_cloud=args.samples_per_cloud,
                       patience=args.patience, time_budget_min=args.time_budget_min, threads=args.threads,
                       limit_train=args.limit_train, limit_val=args.limit_val, max_steps=args.max_steps,
-                      full_val=not args.no_full_val)
+                      full_val=not args.no_full_val, extra_train=tuple(str(d) for d in args.extra_train))
     try:
         card = train(args.data, args.out, cfg, log=lambda m: print(m, flush=True))
     except DataFolderError as e:

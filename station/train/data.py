@@ -3,7 +3,8 @@
 Folder: dataset.json plus clouds/<split>/<species>_<seed>.npz (xyz mm in the pot frame,
 rgb uint8, label uint8, ...), one file per seedling, written atomically by the data
 generator; whatever files exist are used. A sample is one seedling cloud, augmented in
-mm (rotation about the vertical axis, scale, jitter, holes, colour changes), sub-sampled
+mm (rotation about the vertical axis, scale, jitter, holes, colour changes, sometimes
+no colour or no pot), sub-sampled
 to the network's point count and normalised exactly as inference normalises.
 """
 
@@ -85,6 +86,7 @@ class Augment:
     hole_mm: tuple[float, float] = (4.0, 15.0)
     colour: float = 0.15  # brightness / contrast / per-channel gain spread
     no_colour_p: float = 0.1  # train sometimes without colour, for clouds that have none
+    no_pot_p: float = 0.15  # sometimes only the plant: clouds from elsewhere may have no pot
 
 
 def _rot(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -101,6 +103,8 @@ def sample(cloud: Cloud, cfg: prep.NetConfig, rng: np.random.Generator, aug: Aug
     use_colour = True
     if aug is not None:
         keep = np.ones(len(xyz), bool)
+        if rng.uniform() < aug.no_pot_p and (lab != 0).sum() >= cfg.n_points // 2:
+            keep &= lab != 0
         for _ in range(rng.integers(0, aug.holes + 1)):
             c = xyz[rng.integers(len(xyz))]
             keep &= np.linalg.norm(xyz - c, axis=1) > rng.uniform(*aug.hole_mm)

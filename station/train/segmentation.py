@@ -44,6 +44,7 @@ class TrainConfig:
     n_points: int = 2048
     threads: int = 1
     limit_train: int | None = None
+    extra_train: tuple[str, ...] = ()  # more train folders (surface samples); their clouds fill the epochs
     limit_val: int | None = None
     max_steps: int | None = None  # stop after this many optimiser steps (smoke tests)
     full_val: bool = True  # also measure the exported model on whole val clouds (onnxruntime)
@@ -177,12 +178,21 @@ def train(data: Path, out: Path, cfg: TrainConfig, log=print) -> dict:
     torch.set_num_threads(cfg.threads)
     rng = np.random.default_rng(cfg.seed)
     net = cfg.net()
-    train_clouds = tdata.load_split(data, "train", cfg.limit_train)
+    has_train = (data / "clouds" / "train").is_dir()
+    train_clouds = tdata.load_split(data, "train", cfg.limit_train) if has_train or not cfg.extra_train else []
     val_clouds = tdata.load_split(data, "val", cfg.limit_val)
-    if not train_clouds or not val_clouds:
-        raise tdata.DataFolderError(f"{data}: need clouds in both clouds/train and clouds/val "
-                                    f"(found {len(train_clouds)} and {len(val_clouds)})")
-    freq, weights = tdata.class_weights(train_clouds)
+    extra = [c for d in cfg.extra_train for c in tdata.load_split(Path(d), "train")]
+    # the main folder's (reconstructed) clouds are repeated to be at least half of each epoch
+    repeat = max(1, round(len(extra) / max(len(train_clouds), 1)))
+    main_names = {c.name for c in train_clouds}
+    if extra:
+        log(f"extra train clouds: {len(extra)} from {', '.join(cfg.extra_train)}; the {len(train_clouds)} of "
+            f"{data} repeated x{repeat} per epoch")
+    if not (train_clouds or extra) or not val_clouds:
+        raise tdata.DataFolderError(f"{data}: need train clouds (here or in --extra-train) and clouds/val "
+                                    f"(found {len(train_clouds) + len(extra)} and {len(val_clouds)})")
+    freq, weights = tdata.class_weights(train_clouds * repeat + extra)
+    train_clouds = train_clouds * repeat + extra
     log(f"train {len(train_clouds)} clouds, val {len(val_clouds)}; class frequencies "
         f"{np.round(freq, 4).tolist()}, weights {np.round(weights, 3).tolist()}")
     vrng = np.random.default_rng(10_000 + cfg.seed)
@@ -256,7 +266,10 @@ def train(data: Path, out: Path, cfg: TrainConfig, log=print) -> dict:
         "sha256": hashlib.sha256(blob).hexdigest(), "bytes": len(blob),
         "parameters": int(sum(p.numel() for p in model.parameters())),
         "data": {"folder": str(data), "seeds": {split: seeds_of(data, split) for split in tdata.SPLITS},
-                 "train_clouds": len(train_clouds), "val_clouds": len(val_clouds),
+                 "train_clouds": len(main_names), "val_clouds": len(val_clouds),
+                 "extra_train": {"folders": list(cfg.extra_train), "clouds": len(extra),
+                                 "seeds": {d: seeds_of(Path(d), "train") for d in cfg.extra_train},
+                                 "main_repeated": repeat},
                  "class_frequency_train": [round(float(v), 5) for v in freq],
                  "cost": data_cost(manifest)},
         "hyper_parameters": {**{k: v for k, v in asdict(cfg).items() if k != "augment"},

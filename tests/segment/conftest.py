@@ -2,14 +2,11 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).parent))
-
-from surface_data import make_folder  # noqa: E402
+from firmware_sim.world.surface_dataset import make_folder
 
 TINY = ["--points", "256", "--width", "0.25", "--batch", "2", "--no-full-val"]
 

@@ -18,7 +18,7 @@ def test_the_worker_runs_segmentation_right_after_reconstruction():
 
 
 def test_stage_writes_labelled_coloured_cloud_record_and_pictures(tmp_path):
-    from surface_data import surface_cloud
+    from firmware_sim.world.surface_dataset import surface_cloud
 
     xyz, rgb, _ = surface_cloud("massoniana", 1004, 4000)
     (tmp_path / "stages").mkdir()

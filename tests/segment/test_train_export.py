@@ -82,7 +82,7 @@ def test_export_uses_standard_operators_and_matches_torch(kind, tmp_path):
 
 
 def test_a_trained_model_labels_every_point_of_a_cloud(tiny_model):
-    from surface_data import surface_cloud
+    from firmware_sim.world.surface_dataset import surface_cloud
 
     xyz, rgb, _ = surface_cloud("millet", 1003, 5000)
     r = segment_cloud(xyz, rgb, model=str(tiny_model / "station.onnx"), max_passes=4)
