@@ -33,6 +33,10 @@ def _register_segmentation(tsub) -> None:
                         "the --data train clouds are repeated to stay at least half of each epoch")
     p.add_argument("--limit-val", type=int, default=None, help="use only the first N val clouds")
     p.add_argument("--max-steps", type=int, default=None, help="stop after N optimiser steps (smoke tests)")
+    p.add_argument("--include-rejected", action="store_true",
+                   help="also train on DIR/rejected/train: reconstructions that failed their quality check")
+    p.add_argument("--init", type=Path, default=None, metavar="PT",
+                   help="start from the weights of an earlier run (its <model>.pt; same model and sizes)")
     p.add_argument("--no-full-val", action="store_true", help="skip the exported model's whole-cloud val figures")
     p.set_defaults(func=_run_segmentation)
 
@@ -51,7 +55,8 @@ def _run_segmentation(args) -> int:
                       width=args.width, n_points=args.points, samples_per_cloud=args.samples_per_cloud,
                       patience=args.patience, time_budget_min=args.time_budget_min, threads=args.threads,
                       limit_train=args.limit_train, limit_val=args.limit_val, max_steps=args.max_steps,
-                      full_val=not args.no_full_val, extra_train=tuple(str(d) for d in args.extra_train))
+                      full_val=not args.no_full_val, extra_train=tuple(str(d) for d in args.extra_train),
+                      init=str(args.init) if args.init else None, include_rejected=args.include_rejected)
     try:
         card = train(args.data, args.out, cfg, log=lambda m: print(m, flush=True))
     except DataFolderError as e:

@@ -44,9 +44,10 @@ def read_manifest(data: Path) -> dict:
         raise DataFolderError(f"{p}: not valid JSON: {e}") from e
 
 
-def load_split(data: Path, split: str, limit: int | None = None) -> list[Cloud]:
-    """Every cloud of a split, sorted by name (a deterministic order for a seed)."""
-    d = Path(data) / "clouds" / split
+def load_split(data: Path, split: str, limit: int | None = None, folder: str = "clouds") -> list[Cloud]:
+    """Every cloud of a split, sorted by name (a deterministic order for a seed); folder
+    "rejected" reads the clouds whose reconstruction failed its quality check."""
+    d = Path(data) / folder / split
     if not d.is_dir():
         raise DataFolderError(f"{d}: no such folder (expected clouds/<split>/<species>_<seed>.npz)")
     out = []

@@ -48,6 +48,8 @@ class TrainConfig:
     limit_val: int | None = None
     max_steps: int | None = None  # stop after this many optimiser steps (smoke tests)
     full_val: bool = True  # also measure the exported model on whole val clouds (onnxruntime)
+    include_rejected: bool = False  # also train on DIR/rejected/train (reconstructions that failed QC)
+    init: str | None = None  # start from this state dict (<model>.pt of an earlier run of the same net)
     augment: tdata.Augment = field(default_factory=tdata.Augment)
 
     def net(self) -> prep.NetConfig:
@@ -180,6 +182,10 @@ def train(data: Path, out: Path, cfg: TrainConfig, log=print) -> dict:
     net = cfg.net()
     has_train = (data / "clouds" / "train").is_dir()
     train_clouds = tdata.load_split(data, "train", cfg.limit_train) if has_train or not cfg.extra_train else []
+    if cfg.include_rejected and (data / "rejected" / "train").is_dir():
+        rejected = tdata.load_split(data, "train", folder="rejected")
+        log(f"also {len(rejected)} train clouds whose reconstruction failed its quality check (rejected/train)")
+        train_clouds = sorted(train_clouds + rejected, key=lambda c: c.name)
     val_clouds = tdata.load_split(data, "val", cfg.limit_val)
     extra = [c for d in cfg.extra_train for c in tdata.load_split(Path(d), "train")]
     # the main folder's (reconstructed) clouds are repeated to be at least half of each epoch
@@ -199,6 +205,9 @@ def train(data: Path, out: Path, cfg: TrainConfig, log=print) -> dict:
     val_samples = [tdata.sample(c, net, vrng, None) for c in val_clouds for _ in range(2)]
     fixed_val = [tdata.batch_inputs(val_samples[i:i + cfg.batch], net) for i in range(0, len(val_samples), cfg.batch)]
     model = SegNet(cfg.model, net, cfg.width)
+    if cfg.init:
+        model.load_state_dict(torch.load(cfg.init, map_location="cpu", weights_only=True))
+        log(f"initialised from {cfg.init}")
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = math.ceil(len(train_clouds) * cfg.samples_per_cloud / cfg.batch)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=max(cfg.epochs * steps_per_epoch, 1),
@@ -259,6 +268,9 @@ def train(data: Path, out: Path, cfg: TrainConfig, log=print) -> dict:
     meta = {"name": cfg.model, "version": version, "net": net.to_dict(), "features": list(prep.FEATURES),
             "classes": list(CLASS_NAMES), "colour": True, "width": cfg.width}
     onnx_path = out / f"{cfg.model}.onnx"
+    buf = io.BytesIO()
+    torch.save(best_state, buf)  # the chosen epoch's weights (before the prior correction), for --init
+    write_bytes_atomic(out / f"{cfg.model}.pt", buf.getvalue())
     blob = export_onnx(model, onnx_path, meta)
     manifest = tdata.read_manifest(data)
     card = {
@@ -266,6 +278,7 @@ def train(data: Path, out: Path, cfg: TrainConfig, log=print) -> dict:
         "sha256": hashlib.sha256(blob).hexdigest(), "bytes": len(blob),
         "parameters": int(sum(p.numel() for p in model.parameters())),
         "data": {"folder": str(data), "seeds": {split: seeds_of(data, split) for split in tdata.SPLITS},
+                 "rejected_train_seeds": seeds_of(data / "rejected", "train") if cfg.include_rejected else {},
                  "train_clouds": len(main_names), "val_clouds": len(val_clouds),
                  "extra_train": {"folders": list(cfg.extra_train), "clouds": len(extra),
                                  "seeds": {d: seeds_of(Path(d), "train") for d in cfg.extra_train},
@@ -292,8 +305,9 @@ def train(data: Path, out: Path, cfg: TrainConfig, log=print) -> dict:
 
 
 def seeds_of(data: Path, split: str) -> dict:
-    """{species: [seeds]} of the clouds present in a split."""
-    d = Path(data) / "clouds" / split
+    """{species: [seeds]} of the clouds present in a split (data/clouds/<split>, or
+    data/<split> for the rejected folder)."""
+    d = Path(data) / "clouds" / split if Path(data).name != "rejected" else Path(data) / split
     out: dict[str, list[int]] = {}
     for f in sorted(d.glob("*.npz")) if d.is_dir() else []:
         species, _, seed = f.stem.rpartition("_")

@@ -45,3 +45,15 @@ def test_a_missing_or_degenerate_cloud_fails_the_stage_with_a_reason(tmp_path):
     with pytest.raises(StageFailed, match="0 mm across"):
         run_stage(ScanFolder(tmp_path), STAGES["segmentation"])
     assert json.loads((tmp_path / "stages" / "segment.json").read_text())["status"] == "failed"
+
+
+def test_inference_does_not_import_torch():
+    import subprocess
+    import sys
+
+    code = ("import sys, numpy as np; from station.segment import segment_cloud; "
+            "r = segment_cloud(np.random.default_rng(0).uniform(0, 100, (3000, 3))); "
+            "assert 'torch' not in sys.modules, 'torch imported'; print(r.labels.shape)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "(3000,)"
