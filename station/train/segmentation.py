@@ -202,7 +202,8 @@ def train(data: Path, out: Path, cfg: TrainConfig, log=print) -> dict:
     log(f"train {len(train_clouds)} clouds, val {len(val_clouds)}; class frequencies "
         f"{np.round(freq, 4).tolist()}, weights {np.round(weights, 3).tolist()}")
     vrng = np.random.default_rng(10_000 + cfg.seed)
-    val_samples = [tdata.sample(c, net, vrng, None) for c in val_clouds for _ in range(2)]
+    per_val = max(2, math.ceil(16 / len(val_clouds)))  # at least 16 fixed samples: a few clouds still count
+    val_samples = [tdata.sample(c, net, vrng, None) for c in val_clouds for _ in range(per_val)]
     fixed_val = [tdata.batch_inputs(val_samples[i:i + cfg.batch], net) for i in range(0, len(val_samples), cfg.batch)]
     model = SegNet(cfg.model, net, cfg.width)
     if cfg.init:

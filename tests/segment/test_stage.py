@@ -27,7 +27,7 @@ def test_stage_writes_labelled_coloured_cloud_record_and_pictures(tmp_path):
     out = tmp_path / "stages"
     assert json.loads((out / "segment.json").read_text()) == json.loads(json.dumps(rec))
     assert rec["status"] == "ok" and rec["model"]["name"] == "station" and rec["model"]["version"]
-    assert sum(rec["counts"][c] for c in ("pot", "stem", "leaf")) == rec["counts"]["points"] == 4000
+    assert sum(rec["counts"][c] for c in ("pot", "stem", "leaf")) == rec["counts"]["points"] == len(xyz)
     v = read_ply(out / "segments.ply")
     assert list(v) == ["x", "y", "z", "red", "green", "blue", "label"]
     assert v["label"].dtype == np.uint8 and np.allclose(v["x"], xyz[:, 0])

@@ -85,7 +85,8 @@ def test_a_trained_model_labels_every_point_of_a_cloud(tiny_model):
     from firmware_sim.world.surface_dataset import surface_cloud
 
     xyz, rgb, _ = surface_cloud("millet", 1003, 5000)
+    n = len(xyz)  # the seedling's 5000 and the calibration block's
     r = segment_cloud(xyz, rgb, model=str(tiny_model / "station.onnx"), max_passes=4)
-    assert r.labels.shape == (5000,) and r.labels.dtype == np.uint8 and r.labels.max() <= 2
-    assert r.info["passes"] == 4 and r.info["points_voted"] < 5000  # the rest interpolated
-    assert sum(r.info["counts"].values()) == 5000
+    assert r.labels.shape == (n,) and r.labels.dtype == np.uint8 and r.labels.max() <= 2
+    assert r.info["passes"] == 4 and r.info["points_voted"] < n  # the rest interpolated
+    assert sum(r.info["counts"].values()) == n
