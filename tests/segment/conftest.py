@@ -12,6 +12,11 @@ TINY = ["--points", "256", "--width", "0.25", "--batch", "2", "--no-full-val"]
 
 
 @pytest.fixture(scope="session")
+def tiny_args() -> list[str]:
+    return list(TINY)
+
+
+@pytest.fixture(scope="session")
 def tiny_data(tmp_path_factory) -> Path:
     """3 train and 2 val surface-sampled seedlings of 3000 points (seeds from the train/val ranges)."""
     return make_folder(tmp_path_factory.mktemp("segdata"), {"train": [1000, 1001, 1002], "val": [2000, 2001]},

@@ -34,13 +34,11 @@ def test_training_writes_the_model_and_its_card(tiny_model, tiny_data):
     assert "massoniana: seeds 1000, 1002" in md and "## Metrics (val split only)" in md
 
 
-def test_the_same_seed_trains_the_same_model(tiny_data, tiny_model, tmp_path):
+def test_the_same_seed_trains_the_same_model(tiny_data, tiny_model, tiny_args, tmp_path):
     from station.cli import main
 
-    from conftest import TINY
-
     assert main(["train", "segmentation", "--data", str(tiny_data), "--out", str(tmp_path), "--epochs", "2",
-                 "--max-steps", "3", "--seed", "5", *TINY]) == 0
+                 "--max-steps", "3", "--seed", "5", *tiny_args]) == 0
     a = json.loads((tiny_model / "model_card.json").read_text())["metrics"]["history"]
     b = json.loads((tmp_path / "model_card.json").read_text())["metrics"]["history"]
     assert [r["loss"] for r in a] == [r["loss"] for r in b]
