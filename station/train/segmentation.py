@@ -278,11 +278,11 @@ def train(data: Path, out: Path, cfg: TrainConfig, log=print) -> dict:
         "format": 1, "model": cfg.model, "version": version, "file": onnx_path.name,
         "sha256": hashlib.sha256(blob).hexdigest(), "bytes": len(blob),
         "parameters": int(sum(p.numel() for p in model.parameters())),
-        "data": {"folder": str(data), "seeds": {split: seeds_of(data, split) for split in tdata.SPLITS},
-                 "rejected_train_seeds": seeds_of(data / "rejected", "train") if cfg.include_rejected else {},
+        "data": {"folder": str(data), "seeds": {"train": _seeds([n for n in main_names]),
+                                                "val": _seeds([c.name for c in val_clouds])},
                  "train_clouds": len(main_names), "val_clouds": len(val_clouds),
                  "extra_train": {"folders": list(cfg.extra_train), "clouds": len(extra),
-                                 "seeds": {d: seeds_of(Path(d), "train") for d in cfg.extra_train},
+                                 "seeds": _seeds([c.name for c in extra]),
                                  "main_repeated": repeat},
                  "class_frequency_train": [round(float(v), 5) for v in freq],
                  "cost": data_cost(manifest)},
@@ -303,6 +303,16 @@ def train(data: Path, out: Path, cfg: TrainConfig, log=print) -> dict:
     write_json_atomic(out / "model_card.json", card)
     write_text_atomic(out / "model_card.md", card_markdown(card))
     return card
+
+
+def _seeds(names: list[str]) -> dict:
+    """{species: [seeds]} of cloud names <species>_<seed> (the clouds a run loaded)."""
+    out: dict[str, list[int]] = {}
+    for name in names:
+        species, _, seed = name.rpartition("_")
+        if seed.isdigit():
+            out.setdefault(species, []).append(int(seed))
+    return {k: sorted(set(v)) for k, v in sorted(out.items())}
 
 
 def seeds_of(data: Path, split: str) -> dict:
