@@ -2,7 +2,8 @@
 # Installs what the station needs on a fresh Debian/Ubuntu machine, idempotently:
 # the system libraries that wheels load (open3d: libusb-1.0), systemd-analyze for the
 # unit-file tests, redis-server for the farm's tests, a virtual environment in .venv, and
-# the package with its test and farm extras.
+# the package with its test, farm and train extras (torch, CPU build: the suite's smoke
+# test trains a tiny model).
 # Safe to run again; fast when nothing changed.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -33,6 +34,6 @@ want=$(sha256sum pyproject.toml | cut -d' ' -f1)
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     echo "setup: installing the station package and its dependencies into .venv" >&2
     .venv/bin/python -m pip install -q --upgrade pip
-    .venv/bin/python -m pip install -q -e '.[dev,farm]'
+    .venv/bin/python -m pip install -q -e '.[dev,farm,train]'
     echo "$want" > "$stamp"
 fi

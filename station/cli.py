@@ -26,6 +26,7 @@ COMMAND_MODULES = (
     "station.commands.run_cmd",
     "station.commands.control_cmd",
     "station.commands.cameras_cmd",
+    "station.commands.train_cmd",
 )
 
 

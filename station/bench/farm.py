@@ -116,11 +116,13 @@ def _link_or_copy(src, dst):
 
 def stage_runs(scans: list[Path], stages: list[str]) -> dict[str, int]:
     """How often each stage ran over all scans, from the stage JSONs (1 + earlier attempts)."""
+    from station.stages import record_file
+
     runs = {s: 0 for s in stages}
     for scan in scans:
         for s in stages:
             try:
-                rec = json.loads((scan / "stages" / f"{s}.json").read_text())
+                rec = json.loads((scan / "stages" / record_file(s)).read_text())
             except (OSError, ValueError):
                 continue
             att = rec.get("attempt") or {}

@@ -79,7 +79,7 @@ def truth_segmentation_stage():
         return {"method": "truth: label of the nearest true triangle", "counts": counts,
                 "mean_dist_mm": float(d.mean()), "outputs": ["segments.ply"]}
 
-    return Stage("segmentation", run, "labels from the simulator's truth (bench stand-in)")
+    return Stage("segmentation", run, "labels from the simulator's truth (bench stand-in)", record="segment")
 
 
 def stage_map(segmentation: str) -> dict:
@@ -133,9 +133,11 @@ def _profile_for(profiles: Path, species: str) -> Path:
 
 
 def _process(scan: Path, segmentation: str) -> dict:
+    from station.stages import record_file
+
     stages = scan / "stages"
     for name in ("reconstruction", "segmentation", "traits"):  # start from nothing: older outputs go
-        f = stages / f"{name}.json"
+        f = stages / record_file(name)
         if f.exists():
             f.unlink()
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -148,7 +150,7 @@ def _process(scan: Path, segmentation: str) -> dict:
     out["stage_s"] = {}
     for name in STAGES:
         try:
-            out["stage_s"][name] = json.loads((stages / f"{name}.json").read_text())["wall_s"]
+            out["stage_s"][name] = json.loads((stages / record_file(name)).read_text())["wall_s"]
         except (OSError, ValueError, KeyError):
             pass
     try:

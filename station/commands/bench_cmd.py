@@ -16,6 +16,7 @@ BENCHMARKS = {
     "process": "station.bench.process",
     "farm": "station.bench.farm",
     "traits": "station.bench.traits",
+    "segment": "station.bench.segment",
 }
 
 

@@ -133,14 +133,14 @@ class WorkCopy:
         return {p.relative_to(d).as_posix(): (p.stat().st_size, p.stat().st_mtime_ns)
                 for p in _files(d)} if d.is_dir() else {}
 
-    def push_stage(self, stage: str) -> list[str]:
-        """Put the files the stage wrote back on the storage (outputs, then its JSON)."""
+    def push_stage(self, record: str) -> list[str]:
+        """Put the files a stage wrote back on the storage (outputs, then its JSON, `record`)."""
         now = self._snapshot()
         changed = sorted(r for r, sig in now.items() if self._seen.get(r) != sig)
         self._seen = now
         if self.root.kind == "path":
             return changed  # written in place, atomically, by the stage itself
-        changed.sort(key=lambda r: r == f"{stage}.json")
+        changed.sort(key=lambda r: r == record)
         fs = _fs(self.root)
         for rel in changed:
             fs.put_file(str(self.path / "stages" / rel), _bare(f"{self.location}/stages/{rel}"))

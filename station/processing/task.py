@@ -47,7 +47,7 @@ def run_task(location: str, stages: list[str], roots: list[StorageURL] | list[st
     retry will help); a refused location or unknown stage is "refused". Anything else
     raises, and the engine records the failure (the station retries it)."""
     from station.scan.folder import ScanFolder, ScanFolderError
-    from station.stages import STAGES, StageFailed, run_stage
+    from station.stages import STAGES, StageFailed, record_file, run_stage
 
     registry = STAGES if registry is None else registry
     roots = [r if isinstance(r, StorageURL) else roots_from([r])[0] for r in roots]
@@ -63,7 +63,7 @@ def run_task(location: str, stages: list[str], roots: list[StorageURL] | list[st
         with work_copy(location, roots) as work:
             folder = ScanFolder.open(work.path)
             for name in stages:
-                jpath = work.path / "stages" / f"{name}.json"
+                jpath = work.path / "stages" / record_file(name, registry)
                 old = _old_record(jpath)
                 prev = old.get("attempt") if isinstance(old.get("attempt"), dict) else None
                 if old.get("status") == "ok" and prev and prev.get("task") == task_id:
@@ -80,10 +80,10 @@ def run_task(location: str, stages: list[str], roots: list[StorageURL] | list[st
                 try:
                     rec = run_stage(folder, registry[name], attempt=attempt)
                 except StageFailed as e:
-                    work.push_stage(name)
+                    work.push_stage(record_file(name, registry))
                     out["stages"][name] = {"status": "failed", "attempt": attempt}
                     return {**out, "status": "failed", "error": f"stage {name}: {e}"}
-                work.push_stage(name)
+                work.push_stage(record_file(name, registry))
                 out["stages"][name] = {"wall_s": rec["wall_s"], "cpu_s": rec["cpu_s"], "status": "ok",
                                        "attempt": attempt}
     except ScanFolderError as e:

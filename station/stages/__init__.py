@@ -65,6 +65,7 @@ class Stage:
     name: str
     run: Callable[[StageContext], dict]  # returns {"params": ..., "counts": ..., "messages": [...], ...}
     description: str = ""
+    record: str | None = None  # the JSON's name under stages/ when not <name>.json
 
 
 def _cpu_s() -> float:
@@ -93,11 +94,17 @@ def run_stage(folder: ScanFolder, stage: Stage, attempt: dict | None = None) -> 
         record["error"] = error
     if attempt is not None:
         record["attempt"] = attempt
-    write_json_atomic(ctx.out_dir / f"{stage.name}.json", record)
+    write_json_atomic(ctx.out_dir / f"{stage.record or stage.name}.json", record)
     log.info("stage %s on %s: %s in %.2f s", stage.name, folder.path.name, status, record["wall_s"])
     if raise_after is not None:
         raise raise_after
     return record
+
+
+def record_file(name: str, stages: Mapping[str, Stage] | None = None) -> str:
+    """The file under stages/ that holds stage `name`'s record (`<record or name>.json`)."""
+    stage = (STAGES if stages is None else stages).get(name)
+    return f"{(stage.record if stage is not None and stage.record else name)}.json"
 
 
 def stage_order(names: list[str] | None = None, stages: Mapping[str, Stage] | None = None) -> list[str]:
@@ -132,13 +139,9 @@ def run_stages(folder: ScanFolder, from_stage: str | None = None, only: list[str
 
 
 def _registry() -> dict[str, Stage]:
-    from station.stages import contact_sheet, reconstruction, traits, verify
+    from station.stages import contact_sheet, reconstruction, segmentation, traits, verify
 
-    found = [verify.STAGE, contact_sheet.STAGE, reconstruction.STAGE]
-    # `segmentation` (issue 10) goes here; `traits` reads its stages/segments.ply, so it is
-    # listed only after it (without it every job would fail at traits)
-    if any(s.name == "segmentation" for s in found):
-        found.append(traits.STAGE)
+    found = (verify.STAGE, contact_sheet.STAGE, reconstruction.STAGE, segmentation.STAGE, traits.STAGE)
     return {s.name: s for s in found}
 
 
