@@ -4,8 +4,8 @@ and, once the cloud is in the pot frame, the visual hull's lid over the soil.
 The seed paper removes every point whose colour lies in the box RGB (0,0,0)...(40,45,50)
 (the black box showing through), then runs Statistical Outlier Removal with k = 6
 neighbours. The station's box is the masks' (`reconstruct.background_*_rgb`, default
-(0,0,0)...(12,12,12)): the seed's box also removed shaded needles. Each step here reports how many points it removed, so a stage can record
-what cleaning did to a scan. Deterministic: same cloud in, same cloud out.
+(0,0,0)...(12,12,12)): the seed's box also removed shaded needles. Each step here
+reports how many points it removed, so a stage can record what cleaning did to a scan. Deterministic: same cloud in, same cloud out.
 """
 
 from __future__ import annotations

@@ -77,7 +77,8 @@ def test_the_old_cleaning_box_key_must_match_the_one_box(tmp_path):
     from station.config import ConfigError
 
     text = open("profiles/massoniana-1y.yaml", encoding="utf-8").read()
-    base = text + "  reconstruct:\n    background_max_rgb: [40, 45, 50]\n    clean:\n      background_rgb_max: [40, 45, 50]\n"
+    base = (text + "  reconstruct:\n    background_max_rgb: [40, 45, 50]\n"
+            "    clean:\n      background_rgb_max: [40, 45, 50]\n")
     (tmp_path / "same.yaml").write_text(base, encoding="utf-8")
     assert load_profile(tmp_path / "same.yaml").reconstruct.background_max_rgb == (40, 45, 50)  # an old scan's copy
     (tmp_path / "differ.yaml").write_text(text + "  reconstruct:\n    clean:\n      background_rgb_max: [40, 45, 50]\n",

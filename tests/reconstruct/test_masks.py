@@ -29,7 +29,8 @@ class View:
 
 def test_seed_background_range_is_inclusive_per_channel():
     im = np.array([[[0, 0, 0], [40, 45, 50], [41, 45, 50], [40, 46, 50], [40, 45, 51], [200, 10, 10]]], np.uint8)
-    assert foreground_mask(im, SEED_BACKGROUND_MIN, SEED_BACKGROUND_MAX).tolist() == [[False, False, True, True, True, True]]
+    seed = foreground_mask(im, SEED_BACKGROUND_MIN, SEED_BACKGROUND_MAX)
+    assert seed.tolist() == [[False, False, True, True, True, True]]
     assert background_colour(im[0]).tolist() == [True, True, False, False, False, False]
     assert foreground_mask(im, (10, 10, 10), (255, 255, 255)).tolist() == [[True, False, False, False, False, False]]
 
