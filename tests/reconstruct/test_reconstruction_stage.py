@@ -77,12 +77,14 @@ def test_stage_writes_the_cloud_its_pictures_and_record(processed):
     assert cloud.has_colors() and cloud.has_normals() and len(cloud.points) == on_disk["points"]["clean"]
     assert len(raw.points) == on_disk["points"]["raw"] >= len(cloud.points) > 10_000
     P = np.asarray(cloud.points)
-    # the pot frame: the rim at y = 0 (the outermost points there at the rim's radius), the
-    # plant above it, the pot below
+    # the pot frame: the rim at y = 0 (most points there at the rim's radius: the lid inside it
+    # is removed, and the needles that now hang over the rim are few), the plant above it,
+    # the pot below
     assert np.percentile(P[:, 1], 99.5) > 50 and P[:, 1].min() < -40
     rim = on_disk["alignment"]["rim"]
     ring = P[np.abs(P[:, 1]) < 1.0]
-    assert abs(np.percentile(np.hypot(ring[:, 0], ring[:, 2]), 99) - rim["radius"]) < 2.0
+    hist, edges = np.histogram(np.hypot(ring[:, 0], ring[:, 2]), bins=np.arange(0.0, 200.0, 1.0))
+    assert abs(edges[np.argmax(hist)] + 0.5 - rim["radius"]) < 2.0
     assert rim["inliers"] >= 0.8 * rim["samples"]
     for view in ("front", "side"):
         img = cv2.imread(str(out / f"cloud_{view}.png"))
