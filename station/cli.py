@@ -24,6 +24,7 @@ COMMAND_MODULES = (
     "station.commands.run_cmd",
     "station.commands.control_cmd",
     "station.commands.cameras_cmd",
+    "station.commands.train_cmd",
 )
 
 

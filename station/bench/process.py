@@ -124,6 +124,7 @@ def make_scan(work: Path, size: tuple[int, int], args, calibration_from: Path | 
     t0 = time.perf_counter()
     cmd = _station_cmd() + ["scan", "--sim", "--calibrate", "--station", str(st), "--profile", str(args.profile),
                             "--seed", str(args.seed), "--views", str(args.views), "--out", str(data_dir)]
+    cmd += [str(a) for a in getattr(args, "scan_args", ())]  # e.g. --seedling SPEC (training data)
     print(f"bench process: scanning at {key} ({args.views} views) into {data_dir}", file=sys.stderr, flush=True)
     r = subprocess.run(cmd)
     found = _complete_scan(data_dir)
