@@ -98,9 +98,12 @@ def load_truth_pot_frame(scan: Path, transform: np.ndarray):
         raise TrainingDataError(f"{gt_file}: rim_y_mm: unreadable ({e})") from None
     try:
         with np.load(mesh_file, allow_pickle=False) as d:
+            missing = [k for k in ("vertices", "triangles", "labels") if k not in d.files]
+            if missing:
+                raise TrainingDataError(f"{mesh_file}: {', '.join(missing)}: missing array")
             v, t, lab = d["vertices"], d["triangles"], d["labels"]
-    except KeyError as e:
-        raise TrainingDataError(f"{mesh_file}: {e.args[0]}: missing array") from None
+    except TrainingDataError:
+        raise
     except (OSError, ValueError) as e:
         raise TrainingDataError(f"{mesh_file}: not a readable npz ({e})") from None
     if v.ndim != 2 or v.shape[1] != 3 or t.ndim != 2 or t.shape[1] != 3 or lab.shape != (len(t),):
@@ -508,18 +511,60 @@ def generate(data: Path, split: str, species: list[str], seeds: list[int], confi
                 f"{entry['scan_s']:.0f} s + recon {entry['reconstruction_s']:.0f} s")
         if entry.get("reason"):
             what += f" ({entry['reason'][:200]})"
-        print(f"{_bar(done, len(batch), t0)}  {job.species}_{job.seed}: {st} {what}", file=stream, flush=True)
+        print(f"{_bar(done, len(batch), t0)}  {job.split}/{job.species}_{job.seed} {job.config.key}: {st} {what}", file=stream, flush=True)
 
-    if jobs <= 1:
-        for job in batch:
-            finished(*_run_job(job))
-    else:
-        import multiprocessing as mp
+    stop = _StopRequest(data)
+    with stop:
+        if jobs <= 1:
+            for job in batch:
+                if stop():
+                    break
+                finished(*_run_job(job))
+        else:
+            import multiprocessing as mp
 
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
-            for fut in as_completed([pool.submit(_run_job, j) for j in batch]):
-                finished(*fut.result())
+            with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+                futs = [pool.submit(_run_job, j) for j in batch]
+                for fut in as_completed(futs):
+                    if stop():
+                        for f in futs:
+                            f.cancel()
+                    if not fut.cancelled():
+                        finished(*fut.result())
+    if stop():
+        summary["stopped"] = True
+        print(f"train data: stopped on request after {done} seedling(s); the folder is consistent, run again "
+              f"to continue", file=stream, flush=True)
     return summary
+
+
+class _StopRequest:
+    """SIGTERM, or a file DATA/STOP, stops the run between seedlings (the one being made is
+    finished and recorded first), so that stopping never leaves half a seedling."""
+
+    def __init__(self, data: Path) -> None:
+        self.file, self.flag, self.old = data / "STOP", False, None
+
+    def __enter__(self):
+        import signal
+
+        def on_term(signum, frame):
+            self.flag = True
+
+        try:
+            self.old = signal.signal(signal.SIGTERM, on_term)
+        except ValueError:  # not the main thread
+            self.old = None
+        return self
+
+    def __exit__(self, *exc):
+        import signal
+
+        if self.old is not None:
+            signal.signal(signal.SIGTERM, self.old)
+
+    def __call__(self) -> bool:
+        return self.flag or self.file.exists()
 
 
 def config_from_args(size: str | None, views: int | None, settle: str | None) -> ScanConfig:
