@@ -48,6 +48,11 @@ SEED_RANGES = {"train": (1000, 1999), "val": (2000, 2099), "test": (3000, 3099)}
 # is not plant (pot, soil, platter, calibration block), 1 stem, 2 leaf
 MESH_TO_ORGAN = {0: 0, 1: 1, 2: 2, 3: 0, 4: 0, 5: 0}
 CLASSES = ("pot", "stem", "leaf")
+SCAN_ATTEMPTS = 3
+# the simulated turntable answers from a thread of the scanning process: on a loaded
+# machine its replies take longer than a real controller's, so the scans' station file
+# allows more time (the images do not change)
+LOADED_MACHINE_TURNTABLE = {"timeout_s": 2.0, "retries": 5}
 # a seedling with one of these statuses is made (skipped by later runs); "error" is retried
 DONE = ("ok", "qc_failed", "recon_failed")
 FORMAT = 1
@@ -302,6 +307,11 @@ def _profile_for(job: Job, work: Path) -> Path:
     prof["scan"]["step_deg"] = 360.0 / job.config.views
     if job.config.settle == "fixed":
         prof["settle"]["mode"] = "fixed"
+    if job.config.width < STATION_SIZE[0]:
+        # the quality check's block tolerance (2 % at 1280 px, ~1 pixel of the 60 mm block)
+        # scaled to the coarser pixels, as a station with such cameras would set it
+        qc = prof.setdefault("reconstruct", {}).setdefault("qc", {})
+        qc.setdefault("block_tolerance_rel", round(0.02 * STATION_SIZE[0] / job.config.width, 4))
     out = work / f"profile-{job.species}-{job.config.key}.yaml"
     out.write_text(yaml.safe_dump(doc, sort_keys=False))
     return out
@@ -330,8 +340,16 @@ def make_seedling(job: Job) -> dict:
     entry = {"species": job.species, "seed": job.seed, "split": job.split, "config": asdict(cfg) | {"cameras": 2,
              "key": cfg.key, "station_config": cfg.is_station}, "code": job.code, "created_at": time.time()}
     t0 = time.perf_counter()
-    with _output_to(work / "scan.log"):  # the simulator's chatter stays out of the generator's log
-        scan, _ = make_scan(work, (cfg.width, cfg.height), args, calibration_from=Path(job.calibration))
+    for attempt in range(1, SCAN_ATTEMPTS + 1):
+        try:
+            with _output_to(work / "scan.log"):  # the simulator's chatter stays out of the generator's log
+                scan, _ = make_scan(work, (cfg.width, cfg.height), args, calibration_from=Path(job.calibration))
+            break
+        except RuntimeError:  # the simulated station faulted (e.g. its turntable thread starved)
+            if attempt == SCAN_ATTEMPTS:
+                raise
+            shutil.rmtree(work / key, ignore_errors=True)
+    entry["scan_attempts"] = attempt
     entry["scan_s"] = round(time.perf_counter() - t0, 2)
     stages = scan / "stages"
     if stages.is_dir():
@@ -450,6 +468,16 @@ def ensure_calibration(cal_dir: Path, station_file: Path, show=print) -> None:
     calibrate_sim_station(st, cal_dir, show=lambda m: show(f"  {m}"))
 
 
+def patient_station_file(base: Path, out: Path) -> Path:
+    """`base` with the turntable link's timeouts of LOADED_MACHINE_TURNTABLE."""
+    doc = yaml.safe_load(base.read_text())
+    doc["station"]["turntable"].update(LOADED_MACHINE_TURNTABLE)
+    text = yaml.safe_dump(doc, sort_keys=False)
+    if not out.is_file() or out.read_text() != text:
+        write_bytes_atomic(out, text.encode())
+    return out
+
+
 def _bar(done: int, total: int, t0: float, width: int = 24) -> str:
     n = int(width * done / max(total, 1))
     el = time.perf_counter() - t0
@@ -490,6 +518,7 @@ def generate(data: Path, split: str, species: list[str], seeds: list[int], confi
         print(f"train data: {split}: all {summary['skipped']} seedling(s) already made in {data}", file=stream)
         return summary
     cal = Path(calibration) if calibration else data / "work" / "calibration"
+    station_file = patient_station_file(Path(station_file), data / "work" / "station-base.yaml")
     ensure_calibration(cal, station_file, show=lambda m: print(m, file=stream, flush=True))
     code = code_version()
     profiles = {**SPECIES_PROFILE, **(profiles or {})}
