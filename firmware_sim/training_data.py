@@ -295,6 +295,7 @@ class Job:
     keep_scans: bool
     code: dict
     profile: str  # the species profile file
+    redo: bool = False
 
 
 def _profile_for(job: Job, work: Path) -> Path:
@@ -414,12 +415,29 @@ def _read_json(path: Path) -> dict:
 
 
 def _run_job(job: Job) -> tuple[Job, dict]:
+    claim = Path(job.data) / "work" / "claims" / f"{job.split}_{job.species}_{job.seed}.lock"
+    claim.parent.mkdir(parents=True, exist_ok=True)
+    with open(claim, "a") as fh:
+        try:  # another run making the same seedling into this folder: leave it to that one
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return job, {"status": "busy"}
+        try:
+            if is_done(read_dataset(Path(job.data)), Path(job.data), job.split, job.species, job.seed) \
+                    and not job.redo:
+                return job, {"status": "busy"}  # made by another run meanwhile
+            return job, _run_job_unlocked(job)
+        finally:
+            fcntl.flock(fh, fcntl.LOCK_UN)
+
+
+def _run_job_unlocked(job: Job) -> dict:
     try:
-        return job, make_seedling(job)
+        return make_seedling(job)
     except Exception as e:  # recorded (status error) and retried by the next run
-        return job, {"species": job.species, "seed": job.seed, "split": job.split, "status": "error",
-                     "reason": f"{type(e).__name__}: {e}", "config": asdict(job.config), "code": job.code,
-                     "created_at": time.time()}
+        return {"species": job.species, "seed": job.seed, "split": job.split, "status": "error",
+                "reason": f"{type(e).__name__}: {e}", "config": asdict(job.config), "code": job.code,
+                "created_at": time.time()}
 
 
 # ---------------------------------------------------------------------------------------
@@ -522,8 +540,8 @@ def generate(data: Path, split: str, species: list[str], seeds: list[int], confi
     ensure_calibration(cal, station_file, show=lambda m: print(m, file=stream, flush=True))
     code = code_version()
     profiles = {**SPECIES_PROFILE, **(profiles or {})}
-    batch = [Job(str(data), split, sp, s, config, str(cal), str(station_file), keep_scans, code, str(profiles[sp]))
-             for sp, s in todo]
+    batch = [Job(str(data), split, sp, s, config, str(cal), str(station_file), keep_scans, code, str(profiles[sp]),
+                 redo) for sp, s in todo]
     print(f"train data: {split}: {len(todo)} seedling(s) to make at {config.key} "
           f"({summary['skipped']} already made), {jobs} job(s), code {code.get('commit')}", file=stream, flush=True)
     t0 = time.perf_counter()
@@ -532,15 +550,24 @@ def generate(data: Path, split: str, species: list[str], seeds: list[int], confi
     def finished(job: Job, entry: dict) -> None:
         nonlocal done
         done += 1
+        if entry["status"] == "busy":
+            summary["skipped"] += 1
+            print(f"{_bar(done, len(batch), t0)}  {job.split}/{job.species}_{job.seed}: made by another run",
+                  file=stream, flush=True)
+            return
         record_entry(data, entry_key(job.split, job.species, job.seed), entry)
         summary[entry["status"]] += 1
         st = entry["status"]
-        what = "" if st in ("error", "recon_failed") else (f"{entry['points']} points, stem {entry['label_fractions']['stem']:.3f} leaf "
-                f"{entry['label_fractions']['leaf']:.3f}, dist {entry['mean_dist_mm']:.2f} mm, scan "
-                f"{entry['scan_s']:.0f} s + recon {entry['reconstruction_s']:.0f} s")
+        what = ""
+        if st not in ("error", "recon_failed"):
+            fr = entry["label_fractions"]
+            what = (f"{entry['points']} points, stem {fr['stem']:.3f} leaf {fr['leaf']:.3f}, dist "
+                    f"{entry['mean_dist_mm']:.2f} mm, scan {entry['scan_s']:.0f} s + recon "
+                    f"{entry['reconstruction_s']:.0f} s")
         if entry.get("reason"):
             what += f" ({entry['reason'][:200]})"
-        print(f"{_bar(done, len(batch), t0)}  {job.split}/{job.species}_{job.seed} {job.config.key}: {st} {what}", file=stream, flush=True)
+        print(f"{_bar(done, len(batch), t0)}  {job.split}/{job.species}_{job.seed} {job.config.key}: {st} {what}",
+              file=stream, flush=True)
 
     stop = _StopRequest(data)
     with stop:

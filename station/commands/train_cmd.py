@@ -56,5 +56,6 @@ def _data(args) -> int:
         print(f"station train data: {e}", file=sys.stderr)
         return 2
     print(f"train data: {args.split}: {summary['ok']} made, {summary['qc_failed']} failed the quality check "
-          f"(kept under rejected/), {summary['recon_failed']} without a cloud, {summary['error']} errors, {summary['skipped']} already made")
+          f"(kept under rejected/), {summary['recon_failed']} without a cloud, {summary['error']} errors, "
+          f"{summary['skipped']} already made")
     return 1 if summary["error"] else 0
