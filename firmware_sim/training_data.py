@@ -372,16 +372,25 @@ def make_seedling(job: Job) -> dict:
         return entry
     got = label_scan(scan)
     passed = failed is None and got["reconstruction"]["qc_passed"]
-    entry.update(status="ok" if passed else "qc_failed", reason=failed, points=got["stats"]["points"],
+    usable = passed or block_check_only(got["reconstruction"]["qc_reasons"])
+    entry.update(status="ok" if usable else "qc_failed", reason=failed, points=got["stats"]["points"],
                  **{k: v for k, v in got["stats"].items() if k != "points"}, reconstruction=got["reconstruction"])
-    out = cloud_path(data, job.split, job.species, job.seed, rejected=not passed)
+    entry["qc_passed"] = passed
+    out = cloud_path(data, job.split, job.species, job.seed, rejected=not usable)
     entry["file"] = str(out.relative_to(data))
-    meta = {k: entry[k] for k in ("species", "seed", "split", "config", "code", "status", "reason")}
+    meta = {k: entry[k] for k in ("species", "seed", "split", "config", "code", "status", "reason", "qc_passed")}
     meta["frame"] = "pot frame (stages/cloud.ply): rim centre at origin, +y up, mm"
     write_bytes_atomic(out, npz_bytes(got["arrays"], meta))
     if not job.keep_scans:
         shutil.rmtree(work, ignore_errors=True)
     return entry
+
+
+def block_check_only(reasons) -> bool:
+    """The quality check failed on the calibration block alone: the block's measured size
+    (a scale check, ~1-2 pixels of a 60 mm box at 640 px) says nothing about how the plant
+    and pot were reconstructed, so such a cloud is still a training cloud (flagged)."""
+    return bool(reasons) and all("calibration block" in r for r in reasons)
 
 
 @contextmanager
