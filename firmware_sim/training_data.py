@@ -260,6 +260,31 @@ def record_entry(data: Path, key: str, entry: dict) -> None:
         write_json_atomic(data / "dataset.json", doc)
 
 
+def admit_block_only(data: Path) -> list[str]:
+    """Apply `block_check_only` to seedlings recorded as qc_failed before the rule existed:
+    their clouds move from rejected/ to clouds/ and their status becomes ok (qc_passed stays
+    false). Returns the keys admitted."""
+    admitted = []
+    with _locked(data):
+        doc = read_dataset(data)
+        for key, e in doc["seedlings"].items():
+            reasons = (e.get("reconstruction") or {}).get("qc_reasons") or []
+            if e.get("status") != "qc_failed" or not e.get("file") or not block_check_only(reasons):
+                continue
+            src = data / e["file"]
+            dst = cloud_path(data, e["split"], e["species"], e["seed"])
+            if not src.is_file():
+                continue
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(src, dst)
+            e.update(status="ok", qc_passed=False, file=str(dst.relative_to(data)))
+            admitted.append(key)
+        if admitted:
+            doc["updated_at"] = time.time()
+            write_json_atomic(data / "dataset.json", doc)
+    return admitted
+
+
 def is_done(doc: dict, data: Path, split: str, species: str, seed: int) -> bool:
     e = doc["seedlings"].get(entry_key(split, species, seed))
     if not e or e.get("status") not in DONE:
@@ -524,6 +549,9 @@ def generate(data: Path, split: str, species: list[str], seeds: list[int], confi
                                 f"configuration ({STATION_SIZE[0]}x{STATION_SIZE[1]}, {STATION_VIEWS} views, "
                                 f"profile settle), got {config.key}")
     data = Path(data)
+    for key in admit_block_only(data) if (data / "dataset.json").is_file() else []:
+        print(f"train data: {key}: failed the quality check on the calibration block alone: now a training "
+              f"cloud", file=stream)
     doc = read_dataset(data)
     for sp in species:
         for s in seeds:
