@@ -539,15 +539,16 @@ def _bar(done: int, total: int, t0: float, width: int = 24) -> str:
 
 def generate(data: Path, split: str, species: list[str], seeds: list[int], config: ScanConfig, *,
              jobs: int = 1, keep_scans: bool = False, redo: bool = False, calibration: Path | None = None,
-             station_file: Path = DEFAULT_STATION, profiles: dict | None = None, stream=sys.stderr) -> dict:
+             station_file: Path = DEFAULT_STATION, profiles: dict | None = None, any_config: bool = False,
+             stream=sys.stderr) -> dict:
     """Make every (species, seed) not yet in the folder; returns counts by status.
     `profiles` overrides a species' profile file (tests: cheaper reconstruction settings)."""
     if split not in SPLITS:
         raise TrainingDataError(f"--split: {split!r}: expected one of {', '.join(SPLITS)}")
-    if split in ("val", "test") and not config.is_station:
+    if split in ("val", "test") and not config.is_station and not any_config:
         raise TrainingDataError(f"--split {split}: validation and test seedlings use the station's real "
                                 f"configuration ({STATION_SIZE[0]}x{STATION_SIZE[1]}, {STATION_VIEWS} views, "
-                                f"profile settle), got {config.key}")
+                                f"profile settle), got {config.key} (--any-config to make them anyway)")
     data = Path(data)
     for key in admit_block_only(data) if (data / "dataset.json").is_file() else []:
         print(f"train data: {key}: failed the quality check on the calibration block alone: now a training "

@@ -28,6 +28,9 @@ def register_data(tsub) -> None:
     p.add_argument("--jobs", type=int, default=1, help="seedlings made in parallel (default 1)")
     p.add_argument("--keep-scans", action="store_true", help="keep each scan folder under DATA/work/scans")
     p.add_argument("--redo", action="store_true", help="make the seedlings again even if already made")
+    p.add_argument("--any-config", action="store_true",
+                   help="allow validation / test seedlings at another configuration than the station's "
+                        "(recorded per seedling; e.g. a quick validation set for early stopping)")
     p.add_argument("--calibration", type=Path,
                    help="a data dir whose calibration/ every scan copies (default DATA/work/calibration, "
                         "made once by the simulated technician)")
@@ -51,7 +54,7 @@ def _data(args) -> int:
         cfg = config_from_args(args.size, args.views, args.settle)
         summary = generate(args.data, args.split, parse_species(args.species), parse_seeds(args.seeds), cfg,
                            jobs=max(1, args.jobs), keep_scans=args.keep_scans, redo=args.redo,
-                           calibration=args.calibration)
+                           calibration=args.calibration, any_config=args.any_config)
     except TrainingDataError as e:
         print(f"station train data: {e}", file=sys.stderr)
         return 2
