@@ -365,7 +365,7 @@ def make_seedling(job: Job) -> dict:
                               profile=_profile_for(job, work), scan_args=["--seedling", spec_file])
     entry = {"species": job.species, "seed": job.seed, "split": job.split, "config": asdict(cfg) | {"cameras": 2,
              "key": cfg.key, "station_config": cfg.is_station}, "code": job.code, "created_at": time.time()}
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), _children_cpu_s()
     for attempt in range(1, SCAN_ATTEMPTS + 1):
         try:
             with _output_to(work / "scan.log"):  # the simulator's chatter stays out of the generator's log
@@ -377,6 +377,7 @@ def make_seedling(job: Job) -> dict:
             shutil.rmtree(work / key, ignore_errors=True)
     entry["scan_attempts"] = attempt
     entry["scan_s"] = round(time.perf_counter() - t0, 2)
+    entry["scan_cpu_s"] = round(_children_cpu_s() - c0, 2)  # the scanning subprocess: load-independent cost
     stages = scan / "stages"
     if stages.is_dir():
         shutil.rmtree(stages)
@@ -395,6 +396,7 @@ def make_seedling(job: Job) -> dict:
         if not job.keep_scans:
             shutil.rmtree(work, ignore_errors=True)
         return entry
+    entry["reconstruction_cpu_s"] = rec.get("cpu_s")
     got = label_scan(scan)
     passed = failed is None and got["reconstruction"]["qc_passed"]
     usable = passed or block_check_only(got["reconstruction"]["qc_reasons"])
@@ -409,6 +411,13 @@ def make_seedling(job: Job) -> dict:
     if not job.keep_scans:
         shutil.rmtree(work, ignore_errors=True)
     return entry
+
+
+def _children_cpu_s() -> float:
+    import resource
+
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
 
 
 def block_check_only(reasons) -> bool:
