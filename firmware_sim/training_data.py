@@ -375,6 +375,7 @@ def make_seedling(job: Job) -> dict:
             if attempt == SCAN_ATTEMPTS:
                 raise
             shutil.rmtree(work / key, ignore_errors=True)
+            time.sleep(10.0 * attempt)  # a moment for the machine's load to pass
     entry["scan_attempts"] = attempt
     entry["scan_s"] = round(time.perf_counter() - t0, 2)
     entry["scan_cpu_s"] = round(_children_cpu_s() - c0, 2)  # the scanning subprocess: load-independent cost
