@@ -400,7 +400,7 @@ class _ServerThread:
         self._thread.start()
         fut = asyncio.run_coroutine_threadsafe(self._listen(), self._loop)
         try:
-            self._server = fut.result(timeout=30.0)  # a loaded machine takes more than 5 s to start it
+            self._server = fut.result(timeout=5.0)
         except Exception:
             self.stop()
             raise
