@@ -119,6 +119,26 @@ class CalibrationConfig:
                              f"+tangential, +k2, got {self.intrinsics_model!r}")
 
 
+def _processing_url(kind: str):
+    from station.processing import urls
+
+    if kind == "queue":
+        return ("a processing queue URL", urls.queue_url_problem)
+    return ("a shared storage path or s3:// URL", urls.storage_url_problem)
+
+
+@dataclass(frozen=True)
+class ProcessingConfig:
+    """Where processing runs (docs/processing-farm.md): the local SQLite queue, or a farm."""
+    queue: str = field(default="sqlite://", metadata={"check": _processing_url("queue")})
+    storage: str | None = field(default=None, metadata={"check": _processing_url("storage")})
+
+    def __post_init__(self) -> None:
+        if self.queue.startswith("celery") and not self.storage:
+            raise ValueError("processing.storage: required with a celery queue (a path every machine "
+                             "mounts, or s3://BUCKET/PREFIX): the farm's workers read the scans there")
+
+
 @dataclass(frozen=True)
 class StationConfig:
     name: str
@@ -132,6 +152,7 @@ class StationConfig:
     # The simulator's seed for its true camera poses (nominal + up to 3 mm / 0.4 deg), the
     # same for calibration and scanning (firmware_sim.station.true_cameras).
     sim_seed: int = field(default=0, metadata=_pos(0))
+    processing: ProcessingConfig = field(default_factory=ProcessingConfig)
 
     def __post_init__(self) -> None:
         if not self.cameras:
@@ -188,10 +209,49 @@ class CaptureConfig:
     image_format: Literal["png"] = "png"
 
 
+# the traits a grade may put thresholds on (stages/traits.json keys; docs/traits.md)
+GRADE_TRAITS = ("plant_height_mm", "ground_diameter_mm", "stem_length_mm", "height_diameter_ratio",
+                "leaf_area_mm2", "crown_width_mm", "crown_height_mm")
+
+
+@dataclass(frozen=True)
+class GradeRule:
+    """One grade: the plant gets it when every trait named is within [min, max]."""
+
+    name: str
+    min: dict[str, float] = field(default_factory=dict)
+    max: dict[str, float] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        bad = sorted({k for k in (*self.min, *self.max) if k not in GRADE_TRAITS})
+        if bad:
+            raise ValueError(f"grade {self.name!r}: unknown trait(s) {', '.join(bad)} (expected one of: "
+                             f"{', '.join(GRADE_TRAITS)})")
+        if not self.min and not self.max:
+            raise ValueError(f"grade {self.name!r}: no thresholds (give min: and/or max:)")
+
+
+@dataclass(frozen=True)
+class GradingConfig:
+    """Grades tried in order; the first whose thresholds all hold is the plant's grade.
+    The values are the nursery's to set (docs/config.md); `example: true` marks shipped ones."""
+
+    grades: tuple[GradeRule, ...] = ()
+    otherwise: str = "below grade"
+    example: bool = False
+
+    def __post_init__(self) -> None:
+        names = [g.name for g in self.grades]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ValueError(f"grades: name(s) given twice: {', '.join(dup)}")
+
+
 @dataclass(frozen=True)
 class TraitsConfig:
     leaf_area: bool = False
     ground_slice_mm: float = field(default=5.0, metadata=_pos(0.1))
+    grading: GradingConfig | None = None
 
 
 @dataclass(frozen=True)
@@ -229,15 +289,18 @@ class ReconstructConfig:
     # shaded needles (docs/reconstruction.md)
     background_min_rgb: tuple[int, int, int] = field(default=(0, 0, 0), metadata={"min": 0, "max": 255})
     background_max_rgb: tuple[int, int, int] = field(default=(12, 12, 12), metadata={"min": 0, "max": 255})
-    # the platter: where a pixel's ray meets it (radius about the axis, top at y = 0), dark
-    # neutral grey is background too; 0 turns the rule off
+    # the platter: where a pixel's ray meets it (radius about the axis, top at y = 0), neutral
+    # grey (chroma <= platter_max_chroma) up to the platter's grey + platter_tolerance is
+    # background too; radius 0 turns the rule off
     platter_radius_mm: float = field(default=160.0, metadata={"min": 0.0, "max": 2000.0})
     platter_thickness_mm: float = field(default=15.0, metadata={"min": 0.0, "max": 500.0})
-    platter_max_rgb: tuple[int, int, int] = field(default=(30, 30, 30), metadata={"min": 0, "max": 255})
+    platter_tolerance: int = field(default=8, metadata={"min": 0, "max": 255})  # above its grey (found per view)
     platter_max_chroma: int = field(default=6, metadata={"min": 0, "max": 255})
     voxel_mm: float = field(default=1.0, metadata={"min": 0.05, "max": 50.0})
     mask_tolerance_px: float = field(default=0.4, metadata={"min": 0.0, "max": 5.0})
     allowed_misses: int = field(default=1, metadata={"min": 0, "max": 10})
+    # where the snapped surface sits relative to the mask's edge (px, + outwards)
+    snap_tolerance_px: float = field(default=0.0, metadata={"min": -2.0, "max": 5.0})
     # SfM: "auto" only when a camera has no turntable calibration, "check" also cross-checks
     # calibrated encoder poses (costs about a minute per 72 views), "never" refuses uncalibrated scans
     sfm: Literal["auto", "check", "never"] = "auto"

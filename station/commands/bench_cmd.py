@@ -14,6 +14,8 @@ BENCHMARKS = {
     "render": "station.bench.render",
     "scan": "station.bench.scan",
     "process": "station.bench.process",
+    "farm": "station.bench.farm",
+    "traits": "station.bench.traits",
 }
 
 

@@ -72,8 +72,10 @@ def _cpu_s() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def run_stage(folder: ScanFolder, stage: Stage) -> dict:
-    """Run one stage and write stages/<name>.json (also when it fails). Returns the record."""
+def run_stage(folder: ScanFolder, stage: Stage, attempt: dict | None = None) -> dict:
+    """Run one stage and write stages/<name>.json (also when it fails). Returns the record.
+
+    `attempt` (which job attempt / farm task delivery runs it) goes into the JSON as is."""
     ctx = StageContext(folder)
     started, t0, c0 = time.time(), time.perf_counter(), _cpu_s()
     status, error = "ok", None
@@ -89,6 +91,8 @@ def run_stage(folder: ScanFolder, stage: Stage) -> dict:
               "pid": os.getpid(), **result}
     if error:
         record["error"] = error
+    if attempt is not None:
+        record["attempt"] = attempt
     write_json_atomic(ctx.out_dir / f"{stage.name}.json", record)
     log.info("stage %s on %s: %s in %.2f s", stage.name, folder.path.name, status, record["wall_s"])
     if raise_after is not None:
@@ -106,21 +110,36 @@ def stage_order(names: list[str] | None = None, stages: Mapping[str, Stage] | No
 
 
 def run_stages(folder: ScanFolder, from_stage: str | None = None, only: list[str] | None = None,
-               stages: Mapping[str, Stage] | None = None) -> list[dict]:
-    """Run the stages in order (from `from_stage` on, or just `only`); stops at the first failure."""
+               stages: Mapping[str, Stage] | None = None,
+               on_stage: Callable[[str, dict | None], None] | None = None) -> list[dict]:
+    """Run the stages in order (from `from_stage` on, or just `only`); stops at the first
+    failure. `on_stage(name, None)` is told before each stage runs and `on_stage(name,
+    record)` after it succeeded (a command's progress)."""
     stages = STAGES if stages is None else stages
     names = stage_order(only, stages)
     if from_stage is not None:
         if from_stage not in names:
             raise KeyError(f"unknown stage {from_stage!r}; stages are: {', '.join(names)}")
         names = names[names.index(from_stage):]
-    return [run_stage(folder, stages[n]) for n in names]
+    out = []
+    for n in names:
+        if on_stage is not None:
+            on_stage(n, None)
+        out.append(run_stage(folder, stages[n]))
+        if on_stage is not None:
+            on_stage(n, out[-1])
+    return out
 
 
 def _registry() -> dict[str, Stage]:
-    from station.stages import contact_sheet, reconstruction, verify
+    from station.stages import contact_sheet, reconstruction, traits, verify
 
-    return {s.name: s for s in (verify.STAGE, contact_sheet.STAGE, reconstruction.STAGE)}
+    found = [verify.STAGE, contact_sheet.STAGE, reconstruction.STAGE]
+    # `segmentation` (issue 10) goes here; `traits` reads its stages/segments.ply, so it is
+    # listed only after it (without it every job would fail at traits)
+    if any(s.name == "segmentation" for s in found):
+        found.append(traits.STAGE)
+    return {s.name: s for s in found}
 
 
 STAGES: dict[str, Stage] = _registry()

@@ -24,6 +24,13 @@ PROFILE = REPO / "profiles" / "massoniana-1y.yaml"
 SIZE = (320, 229)
 
 
+def patient(station):
+    """The station with a 1 s Modbus reply timeout: on a loaded 2-core CI machine the
+    simulator's thread can miss 0.3 s four times running; these tests are not about
+    reply timing (tests/hardware and tests/firmware_sim are)."""
+    return dataclasses.replace(station, turntable=dataclasses.replace(station.turntable, timeout_s=1.0))
+
+
 def wait_for(cond, timeout_s: float = 60.0, what: str = "condition"):
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
@@ -36,8 +43,8 @@ def wait_for(cond, timeout_s: float = 60.0, what: str = "condition"):
 
 class Rig:
     def __init__(self, data_dir: Path, views: int = 6, seed: int = 3, profile=None, resume_policy="ask"):
-        self.clock = VirtualClock()
-        self.sim = SimulatedStation(load_station(STATION), self.clock, seed=seed, camera_size=SIZE,
+        self.clock = VirtualClock(real_pause_s=0.002)  # the idle loop polls: let the simulators run
+        self.sim = SimulatedStation(patient(load_station(STATION)), self.clock, seed=seed, camera_size=SIZE,
                                     data_dir=data_dir)
         self.station = self.sim.start()
         self.devices = self.sim.devices()
@@ -62,13 +69,17 @@ class Rig:
     def lcd(self) -> str:
         return "\n".join(self.panel.lcd_lines())
 
-    def wait_lcd(self, text: str, timeout_s: float = 90.0) -> str:
+    def wait_lcd(self, *texts: str, timeout_s: float = 90.0) -> str:
+        """Wait until the LCD shows every one of `texts` on a whole screen: the station
+        sends one frame per changed line, so a screen is read only once all the lines
+        the station last sent (`SerialFrontPanel.shown`) have arrived."""
         def seen():
             if self.error is not None:
                 raise AssertionError(f"daemon died: {self.error!r}")
-            return text in self.lcd()
-        wait_for(seen, timeout_s, f"LCD to show {text!r} (shows {self.lcd()!r})")
-        return self.lcd()
+            lines = self.panel.lcd_lines()
+            screen = "\n".join(lines)
+            return screen if all(t in screen for t in texts) and lines == self.devices.panel.shown else None
+        return wait_for(seen, timeout_s, f"LCD to show {texts!r} (shows {self.lcd()!r})")
 
     def start(self) -> "Rig":
         self.thread.start()
