@@ -1,12 +1,15 @@
-"""`station train SUB`: training commands (need the `train` extra: torch).
+"""`station train SUB`: training commands (the organ-segmentation data and model).
 
-A group of sub-commands, one register function each in SUBCOMMANDS; torch is imported
-only when a training command runs, never when the parser is built.
+A group of sub-commands, one register function each in SUBCOMMANDS; heavy modules (the
+simulator for `data`, torch for `segmentation`) are imported only when a command runs,
+never when the parser is built.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
+
+from station.commands.train_data_cmd import register_data
 
 
 def _register_segmentation(tsub) -> None:
@@ -69,6 +72,7 @@ def _run_segmentation(args) -> int:
 
 
 SUBCOMMANDS = {
+    "data": register_data,
     "segmentation": _register_segmentation,
 }
 
