@@ -76,3 +76,15 @@ def test_bad_input_is_named(tmp_path, capsys):
     (tmp_path / "neg.txt").write_text("x y z label\n0 0 0 -1\n1 1 1 1\n")
     assert main(["analyze", str(tmp_path / "neg.txt"), "--units", "cm", "--labels", "label"]) == 2
     assert "whole numbers >= 0" in capsys.readouterr().err
+
+
+def test_real_maize_without_labels_goes_through_the_shipped_model(tmp_path):
+    """No --labels: the shipped ONNX model labels the cloud, then the same reports follow."""
+    out = tmp_path / "o"
+    assert main(["analyze", str(REAL / "maize_03-13_4k.ply"), "--units", "mm", "--up", "z", "--out", str(out)]) == 0
+    doc = json.loads((out / "traits.json").read_text())
+    labels = read_cloud(out / "segments.ply").fields["label"]
+    assert len(labels) > 3000 and set(np.unique(labels)) <= {0, 1, 2}
+    # a maize plant is mostly leaf, whatever the model makes of its stem
+    assert (labels == 2).mean() > 0.5
+    assert isinstance(doc["messages"], list) and doc["crown_height_mm"] > 20
