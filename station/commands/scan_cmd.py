@@ -211,3 +211,31 @@ def _print_outputs(scan: Path) -> None:
     print(f"processed: outputs in {stages}/")
     for p in entries:
         print(f"  {p}{'/' if p.is_dir() else ''}")
+    _print_results(stages)
+
+
+def _print_results(stages: Path) -> None:
+    """The numbers a grower looks at first: the traits and the grade, or why there are none."""
+    import json
+
+    for rec in ("reconstruction", "segment", "traits"):
+        try:
+            doc = json.loads((stages / f"{rec}.json").read_text())
+        except (OSError, ValueError):
+            continue
+        if doc.get("status") == "failed":
+            print(f"{rec}: failed: {doc.get('error')}")
+    try:
+        t = json.loads((stages / "traits.json").read_text())
+    except (OSError, ValueError):
+        return
+    if t.get("status") == "failed":
+        return
+    keys = ("plant_height_mm", "ground_diameter_mm", "stem_length_mm", "height_diameter_ratio", "leaf_area_mm2")
+    shown = [f"{k} {t[k]:.4g}" for k in keys if isinstance(t.get(k), (int, float))]
+    print("traits: " + (", ".join(shown) if shown else "none measured"))
+    for m in t.get("messages") or []:
+        print(f"  {m}")
+    grade = t.get("grade") or {}
+    if grade.get("text"):
+        print(f"grade: {grade['text']}")
