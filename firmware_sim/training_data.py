@@ -353,7 +353,7 @@ def make_seedling(job: Job) -> dict:
 
     data = Path(job.data)
     cfg = job.config
-    work = data / "work" / "scans" / f"{job.split}_{job.species}_{job.seed}_{cfg.key}"
+    work = data / "scratch" / "scans" / f"{job.split}_{job.species}_{job.seed}_{cfg.key}"
     key = f"{cfg.width}x{cfg.height}"
     data_dir = work / key / f"seed{job.seed}_v{cfg.views}"
     if _complete_scan(data_dir) is None and work.exists():
@@ -459,7 +459,7 @@ def _read_json(path: Path) -> dict:
 
 
 def _run_job(job: Job) -> tuple[Job, dict]:
-    claim = Path(job.data) / "work" / "claims" / f"{job.split}_{job.species}_{job.seed}.lock"
+    claim = Path(job.data) / "scratch" / "claims" / f"{job.split}_{job.species}_{job.seed}.lock"
     claim.parent.mkdir(parents=True, exist_ok=True)
     with open(claim, "a") as fh:
         try:  # another run making the same seedling into this folder: leave it to that one
@@ -583,8 +583,8 @@ def generate(data: Path, split: str, species: list[str], seeds: list[int], confi
     if not todo:
         print(f"train data: {split}: all {summary['skipped']} seedling(s) already made in {data}", file=stream)
         return summary
-    cal = Path(calibration) if calibration else data / "work" / "calibration"
-    station_file = patient_station_file(Path(station_file), data / "work" / "station-base.yaml")
+    cal = Path(calibration) if calibration else data / "scratch" / "calibration"
+    station_file = patient_station_file(Path(station_file), data / "scratch" / "station-base.yaml")
     ensure_calibration(cal, station_file, show=lambda m: print(m, file=stream, flush=True))
     code = code_version()
     profiles = {**SPECIES_PROFILE, **(profiles or {})}

@@ -25,13 +25,13 @@ def register_data(tsub) -> None:
                    help="profile: the species profile's (adaptive) settle; fixed: a fixed delay, no settle "
                         "frames rendered (cheaper; train only)")
     p.add_argument("--jobs", type=int, default=1, help="seedlings made in parallel (default 1)")
-    p.add_argument("--keep-scans", action="store_true", help="keep each scan folder under DATA/work/scans")
+    p.add_argument("--keep-scans", action="store_true", help="keep each scan folder under DATA/scratch/scans")
     p.add_argument("--redo", action="store_true", help="make the seedlings again even if already made")
     p.add_argument("--any-config", action="store_true",
                    help="allow validation / test seedlings at another configuration than the station's "
                         "(recorded per seedling; e.g. a quick validation set for early stopping)")
     p.add_argument("--calibration", type=Path,
-                   help="a data dir whose calibration/ every scan copies (default DATA/work/calibration, "
+                   help="a data dir whose calibration/ every scan copies (default DATA/scratch/calibration, "
                         "made once by the simulated technician)")
     p.set_defaults(func=_data)
 

@@ -147,4 +147,4 @@ def test_generator_end_to_end_and_resume(tmp_path):
     assert resumed["ok"] + resumed["qc_failed"] == 1 and (data / e2["file"]).is_file()
     assert e2["scan_s"] < e["scan_s"] / 2  # not scanned again
     assert e2["points"] == e["points"]
-    assert not list((data / "work" / "scans").iterdir())  # the scan is deleted after extraction
+    assert not list((data / "scratch" / "scans").iterdir())  # the scan is deleted after extraction
