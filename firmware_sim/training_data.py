@@ -90,7 +90,7 @@ def load_truth_pot_frame(scan: Path, transform: np.ndarray):
     frame offset: max |T v - (v - rim_y)| over the vertices, how far the estimated frame is
     from the true one)."""
     from station.reconstruct.align import apply_transform
-    from station.reconstruct.truth import TruthMesh
+    from station.reconstruct.truth import TruthError, TruthMesh, load_truth_mesh
 
     mesh_file, gt_file = scan / "ground_truth_mesh.npz", scan / "ground_truth.json"
     for f in (mesh_file, gt_file):
@@ -102,26 +102,13 @@ def load_truth_pot_frame(scan: Path, transform: np.ndarray):
     except (ValueError, KeyError, TypeError) as e:
         raise TrainingDataError(f"{gt_file}: rim_y_mm: unreadable ({e})") from None
     try:
-        with np.load(mesh_file, allow_pickle=False) as d:
-            missing = [k for k in ("vertices", "triangles", "labels") if k not in d.files]
-            if missing:
-                raise TrainingDataError(f"{mesh_file}: {', '.join(missing)}: missing array")
-            v, t, lab = d["vertices"], d["triangles"], d["labels"]
-    except TrainingDataError:
-        raise
-    except (OSError, ValueError) as e:
-        raise TrainingDataError(f"{mesh_file}: not a readable npz ({e})") from None
-    if v.ndim != 2 or v.shape[1] != 3 or t.ndim != 2 or t.shape[1] != 3 or lab.shape != (len(t),):
-        raise TrainingDataError(f"{mesh_file}: vertices/triangles/labels: expected (V,3), (T,3), (T,), "
-                                f"got {v.shape}, {t.shape}, {lab.shape}")
-    organ = np.full(len(lab), -1, np.int64)
-    for src, dst in MESH_TO_ORGAN.items():
-        organ[lab == src] = dst
-    keep = organ >= 0
-    V = np.asarray(v, np.float64)
+        truth = load_truth_mesh(mesh_file, MESH_TO_ORGAN)
+    except TruthError as e:
+        raise TrainingDataError(str(e)) from None
+    V = truth.vertices
     Vp = apply_transform(np.asarray(transform, np.float64), V)
     offset = float(np.max(np.linalg.norm(Vp - (V - np.array([0.0, rim_y, 0.0])), axis=1)))
-    return TruthMesh(Vp, t[keep].astype(np.int32), organ[keep]), offset
+    return TruthMesh(Vp, truth.triangles, truth.labels), offset
 
 
 def transfer_labels(points: np.ndarray, mesh) -> tuple[np.ndarray, np.ndarray]:

@@ -67,22 +67,27 @@ class TruthMesh:
         return np.concatenate(pts), np.concatenate(labs)
 
 
-def load_truth_mesh(path: str | Path) -> TruthMesh:
+def load_truth_mesh(path: str | Path, label_map: dict[int, int] | None = None) -> TruthMesh:
+    """The simulator's true surfaces; `label_map` (mesh label -> kept label, default the
+    accuracy's) chooses which triangles are kept and how they are labelled."""
     path = Path(path)
     try:
         with np.load(path, allow_pickle=False) as d:
+            missing = [k for k in ("vertices", "triangles", "labels") if k not in d.files]
+            if missing:
+                raise TruthError(f"{path}: {', '.join(missing)}: missing array")
             v, t, lab = d["vertices"], d["triangles"], d["labels"]
     except FileNotFoundError:
         raise TruthError(f"{path}: missing") from None
-    except KeyError as e:
-        raise TruthError(f"{path}: {e.args[0]}: missing array") from None
+    except TruthError:
+        raise
     except (OSError, ValueError) as e:
         raise TruthError(f"{path}: not a readable npz ({e})") from None
     if v.ndim != 2 or v.shape[1] != 3 or t.ndim != 2 or t.shape[1] != 3 or lab.shape != (len(t),):
         raise TruthError(f"{path}: vertices/triangles/labels: expected (V,3), (T,3), (T,), got "
                          f"{v.shape}, {t.shape}, {lab.shape}")
     mapped = np.full(len(lab), -1, np.int64)
-    for src, dst in _MESH_TO_ACCURACY.items():
+    for src, dst in (_MESH_TO_ACCURACY if label_map is None else label_map).items():
         mapped[lab == src] = dst
     keep = mapped >= 0
     return TruthMesh(v.astype(np.float64), t[keep].astype(np.int32), mapped[keep])
