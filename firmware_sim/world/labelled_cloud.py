@@ -116,73 +116,17 @@ def write_cloud_ply(path: str | Path, points: np.ndarray, labels: np.ndarray, co
     write_bytes_atomic(path, head + body)
 
 
-_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "<i2", "int16": "<i2",
-              "ushort": "<u2", "uint16": "<u2", "int": "<i4", "int32": "<i4", "uint": "<u4", "uint32": "<u4",
-              "float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8"}
-
-
 def read_cloud_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-    """(points, labels or None, colours 0..1 or None) from a vertex-only PLY; errors name the file."""
-    path = Path(path)
+    """(points, labels or None, colours 0..1 or None) from a PLY; errors name the file."""
+    from station.cloud_io import PlyFormatError, read_ply
+
     try:
-        data = path.read_bytes()
-    except OSError as e:
-        raise CloudFormatError(f"{path}: cannot read: {e}") from e
-    end = data.find(b"end_header\n")
-    if not data.startswith(b"ply\n") or end < 0:
-        raise CloudFormatError(f"{path}: not a PLY file (missing 'ply' magic or 'end_header')")
-    body_at = end + len(b"end_header\n")
-    try:
-        lines = data[:end].decode("ascii").splitlines()
-    except UnicodeDecodeError as e:
-        raise CloudFormatError(f"{path}: PLY header is not ASCII (byte {e.start})") from e
-    fmt, count, props, in_vertex = None, None, [], False
-    for no, line in enumerate(lines[1:], start=2):
-        w = line.split()
-        if not w or w[0] in ("comment", "obj_info"):
-            continue
-        if w[0] == "format" and len(w) == 3:
-            fmt = w[1]
-        elif w[0] == "element" and len(w) == 3:
-            in_vertex = w[1] == "vertex"
-            if in_vertex:
-                if count is not None or not w[2].isdigit():
-                    raise CloudFormatError(f"{path}: header line {no}: bad vertex element {line!r}")
-                count = int(w[2])
-            elif w[2] != "0":
-                raise CloudFormatError(f"{path}: header line {no}: only vertex elements are supported ({line!r})")
-        elif w[0] == "property" and len(w) == 3 and in_vertex:
-            if w[1] not in _PLY_TYPES:
-                raise CloudFormatError(f"{path}: header line {no}: unknown property type {w[1]!r}")
-            props.append((w[2], _PLY_TYPES[w[1]]))
-        else:
-            raise CloudFormatError(f"{path}: header line {no}: cannot parse {line!r}")
-    if fmt not in ("ascii", "binary_little_endian") or count is None:
-        raise CloudFormatError(f"{path}: need 'format ascii|binary_little_endian' and a vertex element")
-    names = [n for n, _ in props]
+        rec = read_ply(path)
+    except PlyFormatError as e:
+        raise CloudFormatError(str(e)) from None
+    names = list(rec)
     if not {"x", "y", "z"} <= set(names):
         raise CloudFormatError(f"{path}: vertex element lacks x, y, z properties")
-    dtype = np.dtype(props)
-    if fmt == "binary_little_endian":
-        need = count * dtype.itemsize
-        if len(data) - body_at < need:
-            raise CloudFormatError(f"{path}: truncated: {count} vertices need {need} bytes after byte {body_at}, "
-                                   f"found {len(data) - body_at}")
-        rec = np.frombuffer(data, dtype=dtype, count=count, offset=body_at)
-    else:
-        rows = data[body_at:].decode("ascii", errors="replace").split("\n")
-        rows = [r for r in rows if r.strip()]
-        if len(rows) < count:
-            raise CloudFormatError(f"{path}: truncated: {count} vertices declared, {len(rows)} lines found")
-        rec = np.empty(count, dtype=dtype)
-        for i, r in enumerate(rows[:count]):
-            vals = r.split()
-            if len(vals) != len(props):
-                raise CloudFormatError(f"{path}: vertex {i}: expected {len(props)} values, got {len(vals)}")
-            try:
-                rec[i] = tuple(float(v) if np.dtype(t).kind == "f" else int(v) for v, (_, t) in zip(vals, props))
-            except (ValueError, OverflowError) as e:
-                raise CloudFormatError(f"{path}: vertex {i}: bad value in {r!r}: {e}") from e
     pts = np.stack([rec["x"], rec["y"], rec["z"]], axis=1).astype(np.float64)
     labels = rec["label"].astype(np.uint8) if "label" in names else None
     colours = None

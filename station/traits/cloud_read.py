@@ -2,10 +2,10 @@
 
 Why our own reader: open3d reads PLY and PCD but keeps only points, colours and normals,
 so a per-point label (a PLY property, a PCD field, a text column) would be lost. PLY
-(ascii, binary little or big endian; vertex element read, other elements skipped when
-they come after it), PCD (ascii and binary; binary_compressed through open3d, without
-extra fields) and whitespace- or comma-separated text (x y z first, then named or
-numbered columns) are read here. Errors name the file and what is wrong.
+goes through the station's one PLY reader (`station.cloud_io.read_ply`: ascii, binary
+little or big endian, faces skipped); PCD (ascii and binary; binary_compressed through
+open3d, without extra fields) and whitespace- or comma-separated text (x y z first,
+then named or numbered columns) are read here. Errors name the file and what is wrong.
 """
 
 from __future__ import annotations
@@ -16,10 +16,6 @@ from pathlib import Path
 import numpy as np
 
 UNITS = {"mm": 1.0, "cm": 10.0, "m": 1000.0}
-
-_PLY = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
-        "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
-        "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
 
 
 class CloudReadError(ValueError):
@@ -67,62 +63,13 @@ def _split(path, names, get) -> Cloud:
 
 
 def _read_ply(path: Path) -> Cloud:
+    from station.cloud_io import PlyFormatError, read_ply
+
     try:
-        data = path.read_bytes()
-    except OSError as e:
-        raise CloudReadError(f"{path}: cannot read: {e}") from None
-    end = data.find(b"end_header")
-    if not data.startswith(b"ply") or end < 0:
-        raise CloudReadError(f"{path}: not a PLY file (no 'ply' magic or no 'end_header')")
-    nl = data.find(b"\n", end)
-    body = nl + 1
-    lines = data[:end].decode("ascii", errors="replace").splitlines()
-    fmt, elements = None, []  # [(name, count, [(prop, dtype)] or None for lists)]
-    for no, line in enumerate(lines[1:], start=2):
-        w = line.split()
-        if not w or w[0] in ("comment", "obj_info"):
-            continue
-        if w[0] == "format":
-            fmt = w[1]
-        elif w[0] == "element" and len(w) == 3:
-            elements.append([w[1], int(w[2]), []])
-        elif w[0] == "property" and elements:
-            if w[1] == "list":
-                elements[-1][2].append((w[-1], None))
-            elif len(w) == 3 and w[1] in _PLY:
-                elements[-1][2].append((w[2], _PLY[w[1]]))
-            else:
-                raise CloudReadError(f"{path}: header line {no}: cannot parse {line!r}")
-    if fmt not in ("ascii", "binary_little_endian", "binary_big_endian"):
-        raise CloudReadError(f"{path}: unknown PLY format {fmt!r}")
-    before = [e for e in elements[: [e[0] for e in elements].index("vertex")]] if any(
-        e[0] == "vertex" for e in elements) else None
-    if before is None:
-        raise CloudReadError(f"{path}: no vertex element")
-    vertex = next(e for e in elements if e[0] == "vertex")
-    if any(t is None for _, t in vertex[2]):
-        raise CloudReadError(f"{path}: list properties in the vertex element are not supported")
-    if fmt == "ascii":
-        skip_rows = sum(e[1] for e in before)
-        rows = data[body:].decode("ascii", errors="replace").split("\n")
-        rows = [r for r in rows if r.strip()][skip_rows: skip_rows + vertex[1]]
-        if len(rows) < vertex[1]:
-            raise CloudReadError(f"{path}: truncated: {vertex[1]} vertices declared, {len(rows)} rows found")
-        try:
-            arr = np.array([r.split()[: len(vertex[2])] for r in rows], dtype=np.float64)
-        except ValueError as e:
-            raise CloudReadError(f"{path}: bad vertex row: {e}") from None
-        cols = {n: arr[:, i] for i, (n, _) in enumerate(vertex[2])}
-        return _split(path, list(cols), cols.__getitem__)
-    if before and any(t is None for e in before for _, t in e[2]):
-        raise CloudReadError(f"{path}: list elements before the vertex element are not supported")
-    order = "<" if fmt == "binary_little_endian" else ">"
-    offset = body + sum(e[1] * np.dtype([(n, order + t) for n, t in e[2]]).itemsize for e in before)
-    dt = np.dtype([(n, order + t) for n, t in vertex[2]])
-    if len(data) - offset < vertex[1] * dt.itemsize:
-        raise CloudReadError(f"{path}: truncated: {vertex[1]} vertices need {vertex[1] * dt.itemsize} bytes")
-    rec = np.frombuffer(data, dtype=dt, count=vertex[1], offset=offset)
-    return _split(path, list(dt.names), lambda n: rec[n].astype(rec[n].dtype.newbyteorder("=")))
+        cols = read_ply(path)
+    except PlyFormatError as e:
+        raise CloudReadError(str(e)) from None
+    return _split(path, list(cols), cols.__getitem__)
 
 
 def _read_pcd(path: Path) -> Cloud:
