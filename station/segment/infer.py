@@ -1,11 +1,15 @@
 """Run a shipped segmentation model on a whole cloud with onnxruntime (no torch).
 
 The network sees a fixed number of points per pass. A cloud is covered by passes over
-random permutations of its points, so that every point is in at least one pass up to
-`max_passes`, and small clouds get several passes (`min_passes`); each point's class
-probabilities are summed over the passes it was in (voting). Points left out when a
-huge cloud hits `max_passes` take the inverse-distance mean of their 3 nearest voted
-points, so every point gets a label.
+random permutations of its points, so that every point is in about `coverage` passes
+(at least `min_passes`, at most `max_passes`); each point's class probabilities are
+summed over the passes it was in (voting). Points left out when a huge cloud hits
+`max_passes` take the inverse-distance mean of their 3 nearest voted points, so every
+point gets a label. Last, each point's probabilities are averaged with those of its
+`smooth_k` nearest neighbours within `smooth_radius` (normalised units, so the same
+share of the plant whatever the density): single stray labels inside an organ go.
+coverage 4 and smoothing (8, 0.01 ~ 1.5 mm on a station cloud) were chosen on the val
+seedlings (docs/segmentation.md: val mIoU 0.795 at coverage 1 -> 0.808 -> 0.818).
 """
 
 from __future__ import annotations
@@ -68,16 +72,18 @@ def load_model(model: str = "station", threads: int = 2):
     return _SESSIONS[key]
 
 
-def pass_order(n: int, n_in: int, min_passes: int, max_passes: int, rng: np.random.Generator) -> np.ndarray:
+def pass_order(n: int, n_in: int, min_passes: int, max_passes: int, rng: np.random.Generator,
+               coverage: float = 1.0) -> np.ndarray:
     """(passes, n_in) point indices: consecutive random permutations of range(n), chunked."""
-    passes = min(max(min_passes, math.ceil(n / n_in)), max_passes)
+    passes = min(max(min_passes, math.ceil(coverage * n / n_in)), max_passes)
     need = passes * n_in
     perms = [rng.permutation(n) for _ in range(math.ceil(need / n))]
     return np.concatenate(perms)[:need].reshape(passes, n_in)
 
 
 def segment_cloud(points, colours=None, model: str = "station", units_mm: float = 1.0, *, min_passes: int = 4,
-                  max_passes: int = 48, batch: int = 16, seed: int = 0, threads: int = 2) -> SegmentResult:
+                  max_passes: int = 96, coverage: float = 4.0, smooth_k: int = 8, smooth_radius: float = 0.01,
+                  batch: int = 16, seed: int = 0, threads: int = 2) -> SegmentResult:
     """Labels (0 pot, 1 stem, 2 leaf) for every point of one plant's cloud.
 
     points: (N, 3) in the aligned frame (y up, along the stem), in units of `units_mm` mm;
@@ -91,7 +97,7 @@ def segment_cloud(points, colours=None, model: str = "station", units_mm: float 
     xyz_n = (P - frame.origin) / frame.scale
     feats = prep.features(xyz_n, C if meta.get("colour", True) else None)
     rng = np.random.default_rng(seed)
-    order = pass_order(len(P), cfg.n_points, min_passes, max_passes, rng)
+    order = pass_order(len(P), cfg.n_points, min_passes, max_passes, rng, coverage)
     votes = np.zeros((len(P), 3), np.float64)
     t_prep = t_net = 0.0
     names = prep.input_names(cfg)
@@ -112,13 +118,30 @@ def segment_cloud(points, colours=None, model: str = "station", units_mm: float 
     if not voted.all():
         idx, w = prep.interp3(xyz_n[voted], xyz_n[~voted])
         probs[~voted] = (probs[voted][idx] * w[:, :, None]).sum(axis=1)
+    ts = time.perf_counter()
+    if smooth_k > 1 and smooth_radius > 0:
+        probs = smooth_probs(xyz_n, probs, smooth_k, smooth_radius)
+    t_smooth = time.perf_counter() - ts
     labels = probs.argmax(axis=1).astype(np.uint8)
     counts = np.bincount(labels, minlength=3)
     info = {"model": meta.get("name", str(model)), "model_version": meta.get("version"),
             "model_file": model_path(model).name, "points": int(len(P)), "passes": int(len(order)),
             "points_per_pass": cfg.n_points, "points_voted": int(voted.sum()), "units_mm": float(units_mm),
+            "coverage": coverage, "smooth": {"k": smooth_k, "radius": smooth_radius},
             "colour_used": C is not None, "normalisation": frame.to_dict(),
             "counts": {n: int(c) for n, c in zip(CLASS_NAMES, counts)},
-            "time_s": {"prep": round(t_prep, 3), "network": round(t_net, 3),
+            "time_s": {"prep": round(t_prep, 3), "network": round(t_net, 3), "smooth": round(t_smooth, 3),
                        "total": round(time.perf_counter() - t0, 3)}}
     return SegmentResult(labels, info, probs.astype(np.float32))
+
+
+def smooth_probs(xyz_n: np.ndarray, probs: np.ndarray, k: int, radius: float) -> np.ndarray:
+    """Each point's probabilities averaged over its k nearest points within `radius` (itself included)."""
+    from scipy.spatial import cKDTree
+
+    k = min(k, len(xyz_n))
+    d, i = cKDTree(xyz_n).query(xyz_n, k=k, distance_upper_bound=radius)
+    d, i = np.asarray(d).reshape(len(xyz_n), k), np.asarray(i).reshape(len(xyz_n), k)
+    ok = np.isfinite(d)
+    i = np.where(ok, i, np.arange(len(xyz_n))[:, None])
+    return (probs[i] * ok[..., None]).sum(axis=1) / ok.sum(axis=1, keepdims=True)
