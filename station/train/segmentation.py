@@ -92,15 +92,31 @@ def _tensors(b: dict[str, np.ndarray], cfg: prep.NetConfig) -> list[torch.Tensor
     return [torch.from_numpy(b[k]) for k in prep.input_names(cfg)]
 
 
-def evaluate(model: SegNet, fixed: list[tuple[dict, np.ndarray]], cfg: prep.NetConfig) -> dict:
-    """Metrics on fixed, prepared batches (graph inputs, labels)."""
+ALPHAS = tuple(float(a) for a in np.round(np.arange(0, 1.01, 0.1), 2))
+
+
+def val_outputs(model: SegNet, fixed: list, cfg: prep.NetConfig) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(logits (n, 3), labels (n,)) of every fixed val batch."""
     model.eval()
-    cm = np.zeros((3, 3), np.int64)
+    outs = []
     with torch.no_grad():
         for inputs, lab in fixed:
-            logits = model(*_tensors(inputs, cfg)).numpy()
-            cm += confusion(logits.argmax(-1).ravel(), lab.ravel())
-    return {**metrics(cm), "confusion": cm.tolist()}
+            outs.append((model(*_tensors(inputs, cfg)).numpy().reshape(-1, 3), lab.ravel()))
+    return outs
+
+
+def best_alpha(outs: list, weights: np.ndarray) -> tuple[float, dict, dict]:
+    """(alpha, metrics at alpha, metrics at 0) for logits - alpha * log w, alpha in ALPHAS
+    with the best mIoU on these outputs."""
+    logw = np.log(np.maximum(weights, 1e-6))
+    best, before = None, None
+    for alpha in ALPHAS:
+        m = metrics(sum(confusion((lg - alpha * logw).argmax(-1), lab) for lg, lab in outs))
+        if alpha == 0:
+            before = m
+        if best is None or m["miou"] > best[1]["miou"] + 1e-9:
+            best = (alpha, m)
+    return best[0], best[1], before
 
 
 def choose_prior_correction(model: SegNet, fixed: list, cfg: prep.NetConfig, weights: np.ndarray) -> dict:
@@ -109,25 +125,13 @@ def choose_prior_correction(model: SegNet, fixed: list, cfg: prep.NetConfig, wei
     A loss weighted by w_c learns scores shifted by log w_c (the rare stem over-predicted);
     logits - alpha * log w for the alpha in 0..1 with the best val mIoU is baked into the
     last layer's bias, so the exported model includes it."""
-    model.eval()
-    outs = []
-    with torch.no_grad():
-        for inputs, lab in fixed:
-            outs.append((model(*_tensors(inputs, cfg)).numpy().reshape(-1, 3), lab.ravel()))
+    alpha, m, before = best_alpha(val_outputs(model, fixed, cfg), weights)
     logw = np.log(np.maximum(weights, 1e-6))
-    best = None
-    for alpha in np.round(np.arange(0, 1.01, 0.1), 2):
-        cm = sum(confusion((lg - alpha * logw).argmax(-1), lab) for lg, lab in outs)
-        m = metrics(cm)
-        if alpha == 0:
-            before = m["miou"]
-        if best is None or m["miou"] > best[1]["miou"] + 1e-9:
-            best = (float(alpha), m)
-    alpha, m = best
     last = [mod for mod in model.head.modules() if isinstance(mod, torch.nn.Linear)][-1]
     with torch.no_grad():
         last.bias -= torch.tensor(alpha * logw, dtype=last.bias.dtype)
-    return {"alpha": alpha, "val_miou_before": before, "val_miou": m["miou"], "val_oa": m["oa"], "val_iou": m["iou"]}
+    return {"alpha": alpha, "val_miou_before": before["miou"], "val_miou": m["miou"], "val_oa": m["oa"],
+            "val_iou": m["iou"]}
 
 
 def export_onnx(model: SegNet, path: Path, meta: dict) -> bytes:
@@ -239,16 +243,19 @@ def train(data: Path, out: Path, cfg: TrainConfig, log=print) -> dict:
             if cfg.max_steps is not None and steps >= cfg.max_steps:
                 break
         tr = metrics(cm)
-        va = evaluate(model, fixed_val, net)
+        # the epoch is judged as it would ship: after its best prior correction (on val)
+        alpha, va, raw = best_alpha(val_outputs(model, fixed_val, net), weights)
         rec = {"epoch": epoch, "loss": round(tot_loss / max(s + 1, 1), 5), "train_oa": tr["oa"],
                "train_miou": tr["miou"], "val_oa": va["oa"], "val_miou": va["miou"], "val_iou": va["iou"],
+               "val_alpha": alpha, "val_miou_uncorrected": raw["miou"],
                "seconds": round(time.perf_counter() - t_ep, 1)}
         history.append(rec)
         improved = best is None or va["miou"] > best["val_miou"]
         log(f"epoch {epoch}: loss {rec['loss']:.4f} train OA {tr['oa']:.4f} mIoU {tr['miou']:.4f} | val OA "
-            f"{va['oa']:.4f} mIoU {va['miou']:.4f} IoU {va['iou']} ({rec['seconds']:.0f} s){' *' if improved else ''}")
+            f"{va['oa']:.4f} mIoU {va['miou']:.4f} IoU {va['iou']} (alpha {alpha}; uncorrected mIoU {raw['miou']:.4f}) "
+            f"({rec['seconds']:.0f} s){' *' if improved else ''}")
         if improved:
-            best, stale = {**rec, "val_confusion": va["confusion"]}, 0
+            best, stale = rec, 0
             best_state = {k: v.detach().clone() for k, v in model.state_dict().items()}
         else:
             stale += 1
@@ -290,7 +297,7 @@ def train(data: Path, out: Path, cfg: TrainConfig, log=print) -> dict:
                              "augment": asdict(cfg.augment), "net": net.to_dict(),
                              "class_weights": [round(float(v), 4) for v in weights],
                              "optimiser": "AdamW, one-cycle learning rate", "loss": "class-weighted cross-entropy"},
-        "metrics": {"val_samples": {k: best[k] for k in ("epoch", "val_oa", "val_miou", "val_iou")},
+        "metrics": {"val_samples": {k: best[k] for k in ("epoch", "val_oa", "val_miou", "val_iou", "val_alpha")},
                     "prior_correction": prior,
                     "history": history},
         "training": {"seconds": round(train_s, 1), "steps": steps, "epochs_run": len(history),
@@ -377,17 +384,19 @@ def card_markdown(card: dict) -> str:
               "time_budget_min"):
         lines.append(f"- {k}: {h.get(k)}")
     lines += [f"- net: {h['net']}", f"- augmentation: {h['augment']}", "", "## Metrics (val split only)", "",
-              f"Best epoch {m['val_samples']['epoch']} on fixed {card['hyper_parameters']['n_points']}-point samples: "
+              f"Best epoch {m['val_samples']['epoch']} on fixed {card['hyper_parameters']['n_points']}-point samples, "
+              f"each epoch after its best prior correction (alpha {m['val_samples'].get('val_alpha')}): "
               f"OA {m['val_samples']['val_oa']}, mIoU {m['val_samples']['val_miou']}, "
               f"IoU {m['val_samples']['val_iou']}."]
     if "val_full_clouds" in m:
         v = m["val_full_clouds"]
         lines.append(f"Exported model on {v['clouds']} whole val clouds (onnxruntime, voting): OA {v['oa']}, "
                      f"mIoU {v['miou']}, IoU {v['iou']}, {v['infer_s_per_seedling']} s per seedling.")
-    lines += ["", "| epoch | loss | train OA | train mIoU | val OA | val mIoU | s |", "|---|---|---|---|---|---|---|"]
+    lines += ["", "| epoch | loss | train OA | train mIoU | val OA | val mIoU | alpha | val mIoU uncorrected | s |",
+              "|---|---|---|---|---|---|---|---|---|"]
     for r in m["history"]:
         lines.append(f"| {r['epoch']} | {r['loss']} | {r['train_oa']} | {r['train_miou']} | {r['val_oa']} | "
-                     f"{r['val_miou']} | {r['seconds']} |")
+                     f"{r['val_miou']} | {r.get('val_alpha', '')} | {r.get('val_miou_uncorrected', '')} | {r['seconds']} |")
     lines += ["", "## Training", f"{t['seconds']} s, {t['steps']} steps, {t['epochs_run']} epochs, torch {t['torch']}, "
               f"{t['machine']}.", ""]
     return "\n".join(lines)
