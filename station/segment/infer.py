@@ -120,7 +120,7 @@ def segment_cloud(points, colours=None, model: str = "station", units_mm: float 
         probs[~voted] = (probs[voted][idx] * w[:, :, None]).sum(axis=1)
     ts = time.perf_counter()
     if smooth_k > 1 and smooth_radius > 0:
-        probs = smooth_probs(xyz_n, probs, smooth_k, smooth_radius)
+        probs = smooth_probs(xyz_n, probs, smooth_k, smooth_radius, threads)
     t_smooth = time.perf_counter() - ts
     labels = probs.argmax(axis=1).astype(np.uint8)
     counts = np.bincount(labels, minlength=3)
@@ -135,12 +135,12 @@ def segment_cloud(points, colours=None, model: str = "station", units_mm: float 
     return SegmentResult(labels, info, probs.astype(np.float32))
 
 
-def smooth_probs(xyz_n: np.ndarray, probs: np.ndarray, k: int, radius: float) -> np.ndarray:
+def smooth_probs(xyz_n: np.ndarray, probs: np.ndarray, k: int, radius: float, threads: int = 1) -> np.ndarray:
     """Each point's probabilities averaged over its k nearest points within `radius` (itself included)."""
     from scipy.spatial import cKDTree
 
     k = min(k, len(xyz_n))
-    d, i = cKDTree(xyz_n).query(xyz_n, k=k, distance_upper_bound=radius)
+    d, i = cKDTree(xyz_n).query(xyz_n, k=k, distance_upper_bound=radius, workers=threads)
     d, i = np.asarray(d).reshape(len(xyz_n), k), np.asarray(i).reshape(len(xyz_n), k)
     ok = np.isfinite(d)
     i = np.where(ok, i, np.arange(len(xyz_n))[:, None])
