@@ -9,7 +9,7 @@ point gets a label. Last, each point's probabilities are averaged with those of 
 `smooth_k` nearest neighbours within `smooth_radius` (normalised units, so the same
 share of the plant whatever the density): single stray labels inside an organ go.
 coverage 4 and smoothing (8, 0.01 ~ 1.5 mm on a station cloud) were chosen on the val
-seedlings (docs/segmentation.md: val mIoU 0.795 at coverage 1 -> 0.808 -> 0.818).
+seedlings (docs/segmentation.md: val mIoU 0.795 at coverage 1 -> 0.808 -> 0.817).
 """
 
 from __future__ import annotations
