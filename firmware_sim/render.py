@@ -414,7 +414,12 @@ class _Group:
     """Some of the posed parts (the rigid ones, or the swaying ones) seen by one camera under
     one set of lights: their primary hits over the frame and the anti-aliasing samples
     cast so far, per pixel. Reused while the parts' posed vertices are equal: between
-    settle frames the table stands still, so only the swaying parts are cast again."""
+    settle frames the table stands still, so only the swaying parts are cast again.
+
+    Hits are cast first and shaded later, only where they win the depth test against the
+    other group (deferred shading: a needle in front of the pot leaves the pot's hit
+    behind it unshaded); a kept group shades a hit the first time it wins and keeps the
+    colour. A hit's colour depends on its ray and hit alone, so the image is the same."""
 
     def __init__(self, posed: Sequence[Posed], indices: list[int], vertices: list[np.ndarray], box,
                  lights: Sequence[Light], st: RenderSettings, total_power: float, store: bool) -> None:
@@ -424,9 +429,8 @@ class _Group:
         self.shade = _Shader(self.geom, lights, st, total_power)
         self.store = store
         self.lock = threading.Lock()
-        self._slot: np.ndarray | None = None  # pixel -> row of _st/_sc, -1 = not cast yet
-        self._st = np.zeros((0, 0), np.float32)
-        self._sc = np.zeros((0, 0, 3), np.float32)
+        self._slot: np.ndarray | None = None  # pixel -> row of the sample store, -1 = not cast yet
+        self._cap = 0
         self._n = 0
 
     def same(self, vertices: list[np.ndarray]) -> bool:
@@ -441,73 +445,123 @@ class _Group:
     def primary(self, grid: np.ndarray, origin: np.ndarray, R: np.ndarray, W: int, H: int, tile: int,
                 threads: int, extents=None) -> None:
         """Cast the pixel-centre rays inside this group's box; keep the hits (flat pixel, t,
-        colour, part)."""
+        part, and what shading them needs), unshaded."""
         self.commit()
         sel = _select_in_box(grid, W, H, self.box, tile, extents)
 
         def run(chunk):
             xy = grid[chunk // W + 1, chunk % W + 1]
             dirs, _ = _world_dirs(xy, R)
-            col, pid, t = self.shade(origin, dirs)
-            hit = np.flatnonzero(pid >= 0)
-            return chunk[hit], t[hit], col[hit], pid[hit]
+            r = self.geom.cast(origin, dirs)
+            i = r["idx"]
+            return chunk[i], r["t"], r["prim"], r["uv"], dirs[i]
 
         out = _map(run, _chunks(sel, tile, threads), threads)
         cat = (lambda k, dt, shape: np.concatenate([o[k] for o in out]) if out else np.zeros(shape, dt))
         self.hit_pix = cat(0, np.int64, (0,))
         self.hit_t = cat(1, np.float32, (0,))
-        self.hit_col = cat(2, np.float32, (0, 3))
-        self.hit_pid = cat(3, np.int16, (0,))
+        self.hit_prim = cat(2, np.int64, (0,))
+        self.hit_uv = cat(3, np.float32, (0, 2))
+        self.hit_dir = cat(4, np.float32, (0, 3))
+        self.hit_pid = self.geom.tri_part[self.hit_prim].astype(np.int16) if len(self.hit_prim) else \
+            np.zeros(0, np.int16)
+        self.hit_col = np.empty((len(self.hit_pix), 3), np.float32)
+        self.hit_done = np.zeros(len(self.hit_pix), bool)
+
+    def colours(self, rows: np.ndarray, origin: np.ndarray, tile: int, threads: int) -> np.ndarray:
+        """Colours of the primary hits `rows` (distinct), shading those not shaded yet."""
+        with self.lock:
+            todo = rows[~self.hit_done[rows]]
+            if len(todo):
+                self.hit_col[todo] = self._shade(origin, self.hit_dir[todo], self.hit_t[todo],
+                                                 self.hit_prim[todo], self.hit_uv[todo], tile, threads)
+                self.hit_done[todo] = True
+            return self.hit_col[rows]
+
+    def _shade(self, origin, dirs, t, prim, uv, tile, threads) -> np.ndarray:
+        parts = _chunks(np.arange(len(t)), tile, threads)
+        out = _map(lambda j: self.shade.hits(origin, dirs[j], t[j], prim[j], uv[j])[0], parts, threads)
+        return np.concatenate(out) if len(out) > 1 else out[0]
 
     def samples(self, pix: np.ndarray, rays_of, origin: np.ndarray, S2: int, npix: int, tile: int,
                 threads: int) -> tuple[np.ndarray, np.ndarray]:
-        """(t (n, S2), colour (n, S2, 3)) of the anti-aliasing samples of the pixels `pix`;
+        """(t (n, S2), store rows (n,)) of the anti-aliasing samples of the pixels `pix`;
         `rays_of(k)` gives the sample rays (xy, dirs; S2 per pixel in a row) of pix[k].
-        Misses read _MISS / background. Kept per pixel when the group is stored."""
+        Misses read _MISS. Kept per pixel when the group is stored; colours come from
+        `sample_colours` for the samples that win the depth test."""
         with self.lock:
-            if not self.store:
-                t = np.empty((len(pix), S2), np.float32)
-                c = np.empty((len(pix), S2, 3), np.float32)
-                self._fill(np.arange(len(pix)), np.arange(len(pix)), t, c, rays_of, origin, S2, tile, threads)
-                return t, c
-            if self._slot is None:
-                self._slot = np.full(npix, -1, np.int32)
-            slot = self._slot[pix]
-            new = np.flatnonzero(slot < 0)
+            if self.store:
+                if self._slot is None:
+                    self._slot = np.full(npix, -1, np.int32)
+                slot = self._slot[pix]
+                new = np.flatnonzero(slot < 0)
+            else:  # nothing is kept: the store holds this call's pixels only
+                self._n = 0
+                slot = np.full(len(pix), -1, np.int32)
+                new = np.arange(len(pix))
             if len(new):
-                if self._n + len(new) > len(self._st):
-                    cap = max(2 * len(self._st), self._n + len(new), 1024)
-                    st_, sc_ = np.empty((cap, S2), np.float32), np.empty((cap, S2, 3), np.float32)
-                    if self._n:
-                        st_[:self._n], sc_[:self._n] = self._st[:self._n], self._sc[:self._n]
-                    self._st, self._sc = st_, sc_
+                self._grow(self._n + len(new), S2)
                 rows = np.arange(self._n, self._n + len(new), dtype=np.int32)
-                self._fill(new, rows, self._st, self._sc, rays_of, origin, S2, tile, threads)
-                self._slot[pix[new]] = rows
+                self._fill(new, rows, rays_of, origin, S2, tile, threads)
+                if self.store:
+                    self._slot[pix[new]] = rows
                 slot[new] = rows
                 self._n += len(new)
-            return self._st[slot], self._sc[slot]
+            return self._st[slot], slot
 
-    def _fill(self, k: np.ndarray, rows: np.ndarray, t_out, c_out, rays_of, origin, S2, tile, threads) -> None:
-        """Cast the samples of pixels k into rows of (t_out, c_out), in chunks on the pool."""
+    def sample_colours(self, rows: np.ndarray, s: np.ndarray, origin: np.ndarray, tile: int,
+                       threads: int) -> np.ndarray:
+        """Colours of the hit samples (store row, sample index) = (rows, s), distinct pairs,
+        shading those not shaded yet."""
+        with self.lock:
+            todo = np.flatnonzero(~self._sdone[rows, s])
+            if len(todo):
+                r, k = rows[todo], s[todo]
+                self._sc[r, k] = self._shade(origin, self._sdir[r, k], self._st[r, k], self._sprim[r, k],
+                                             self._suv[r, k], tile, threads)
+                self._sdone[r, k] = True
+            return self._sc[rows, s]
+
+    def _grow(self, need: int, S2: int) -> None:
+        if need <= self._cap:
+            return
+        cap = max(2 * self._cap, need, 1024) if self.store else need
+        old = (self._st, self._sprim, self._suv, self._sdir, self._sc, self._sdone) if self._n else None
+        self._st = np.empty((cap, S2), np.float32)
+        self._sprim = np.empty((cap, S2), np.int64)
+        self._suv = np.empty((cap, S2, 2), np.float32)
+        self._sdir = np.empty((cap, S2, 3), np.float32)
+        self._sc = np.empty((cap, S2, 3), np.float32)
+        self._sdone = np.empty((cap, S2), bool)
+        if old is not None:
+            n = self._n
+            for a, b in zip((self._st, self._sprim, self._suv, self._sdir, self._sc, self._sdone), old):
+                a[:n] = b[:n]
+        self._cap = cap
+
+    def _fill(self, k: np.ndarray, rows: np.ndarray, rays_of, origin, S2, tile, threads) -> None:
+        """Cast the samples of pixels k into the store's `rows`, in chunks on the pool."""
         parts = _chunks(np.arange(len(k)), max(1, tile // S2), threads, min_chunk=max(1, 16384 // S2))
 
         def run(j):
             xy, dirs = rays_of(k[j])
-            return self._cast_samples(xy, dirs, origin, len(j), S2)
+            n = len(j) * S2
+            t = np.full(n, _MISS, np.float32)
+            prim = np.full(n, -1, np.int64)
+            uv = np.zeros((n, 2), np.float32)
+            sel = _in_box(xy, self.box)
+            if len(sel):
+                r = self.geom.cast(origin, dirs[sel])
+                h = sel[r["idx"]]
+                t[h], prim[h], uv[h] = r["t"], r["prim"], r["uv"]
+            rr = rows[j]
+            self._st[rr] = t.reshape(-1, S2)
+            self._sprim[rr] = prim.reshape(-1, S2)
+            self._suv[rr] = uv.reshape(-1, S2, 2)
+            self._sdir[rr] = dirs.reshape(-1, S2, 3)
+            self._sdone[rr] = False
 
-        for j, (t, c) in zip(parts, _map(run, parts, threads)):
-            t_out[rows[j]], c_out[rows[j]] = t, c
-
-    def _cast_samples(self, xy, dirs, origin, n, S2):
-        t = np.full(n * S2, _MISS, np.float32)
-        col = np.empty((n * S2, 3), np.float32)
-        col[:] = self.shade.background
-        sel = _in_box(xy, self.box)
-        if len(sel):
-            c, _, tt = self.shade(origin, dirs[sel])
-            t[sel], col[sel] = tt, c
-        return t.reshape(n, S2), col.reshape(n, S2, 3)
+        _map(run, parts, threads)
 
 
 class Renderer:
@@ -616,14 +670,21 @@ class Renderer:
         depth = np.full((H, W), _MISS, np.float32)
         rad_f, part_f, depth_f = radiance.reshape(npx, 3), part.reshape(npx), depth.reshape(npx)
         t_ray = np.full(npx, _MISS, np.float32)
-        for g in groups:  # the nearer hit wins
+        win = np.full(npx, -1, np.int8)  # which group's hit a pixel shows
+        for gi, g in enumerate(groups):  # the nearer hit wins
             if len(g.hit_pix) == 0:
                 continue
             near = np.flatnonzero(g.hit_t < t_ray[g.hit_pix])
             p = g.hit_pix[near]
             t_ray[p] = g.hit_t[near]
-            rad_f[p] = g.hit_col[near]
+            win[p] = gi
             part_f[p] = g.hit_pid[near]
+        for gi, g in enumerate(groups):  # shade the winners only
+            if len(g.hit_pix) == 0:
+                continue
+            rows = np.flatnonzero(win[g.hit_pix] == gi)
+            if len(rows):
+                rad_f[g.hit_pix[rows]] = g.colours(rows, origin, st.tile_rays, threads)
         rect = None
         if box is not None:
             p = _select_in_box(grid, W, H, box, st.tile_rays, extents)
@@ -648,29 +709,46 @@ class Renderer:
             pix = vs.astype(np.int64) * W + us
             centre = grid[vs + 1, us + 1]  # the pixel-centre rays
 
+            ray_xy = np.empty((n_edge, S2, 2), np.float32)
+            ray_dir = np.empty((n_edge, S2, 3), np.float32)
+            ray_made = np.zeros(n_edge, bool)
+
             def rays_of(k):
-                jit = _pixel_jitter(us[k], vs[k], S2, st.seed)
-                ou = (cells[0][None, :] + jit[:, :, 0]) / S - 0.5
-                ov = (cells[1][None, :] + jit[:, :, 1]) / S - 0.5
-                xy = _sample_xy(grid, (us[k][:, None] + ou).ravel(), (vs[k][:, None] + ov).ravel())
-                return xy, _world_dirs(xy, R)[0]
+                """The sample rays of edge pixels k, made once per frame for all groups."""
+                new = k[~ray_made[k]]
+                if len(new):
+                    jit = _pixel_jitter(us[new], vs[new], S2, st.seed)
+                    ou = (cells[0][None, :] + jit[:, :, 0]) / S - 0.5
+                    ov = (cells[1][None, :] + jit[:, :, 1]) / S - 0.5
+                    xy = _sample_xy(grid, (us[new][:, None] + ou).ravel(), (vs[new][:, None] + ov).ravel())
+                    ray_xy[new] = xy.reshape(-1, S2, 2)
+                    ray_dir[new] = _world_dirs(xy, R)[0].reshape(-1, S2, 3)
+                    ray_made[new] = True
+                return ray_xy[k].reshape(-1, 2), ray_dir[k].reshape(-1, 3)
 
             best_t = np.full((n_edge, S2), _MISS, np.float32)
-            best_c = np.empty((n_edge, S2, 3), np.float32)
-            best_c[:] = shade_bg
-            for g in groups:
+            best_g = np.full((n_edge, S2), -1, np.int8)
+            found = []
+            for gi, g in enumerate(groups):
                 # a sample lies within ~0.5 px of its pixel centre: pixels whose centre is
                 # outside the group's box widened by 2 px more cannot reach it
                 cand = _in_box(centre, g.wide_box)
                 if len(cand) == 0:
                     continue
-                t, col = g.samples(pix[cand], lambda k, cand=cand: rays_of(cand[k]), origin, S2, npx,
-                                   st.tile_rays, threads)
-                bt, bc = best_t[cand], best_c[cand]
+                t, rows = g.samples(pix[cand], lambda k, cand=cand: rays_of(cand[k]), origin, S2, npx,
+                                    st.tile_rays, threads)
+                bt, bg = best_t[cand], best_g[cand]
                 near = t < bt
                 bt[near] = t[near]
-                bc[near] = col[near]
-                best_t[cand], best_c[cand] = bt, bc
+                bg[near] = gi
+                best_t[cand], best_g[cand] = bt, bg
+                found.append((gi, g, cand, rows))
+            best_c = np.empty((n_edge, S2, 3), np.float32)
+            best_c[:] = shade_bg
+            for gi, g, cand, rows in found:  # shade the winning samples only
+                k, s = np.nonzero(best_g[cand] == gi)
+                if len(k):
+                    best_c[cand[k], s] = g.sample_colours(rows[k], s, origin, st.tile_rays, threads)
             radiance[vs, us] = best_c.mean(axis=1)
         t_aa = time.perf_counter()
 
@@ -719,10 +797,16 @@ class _Shader:
         idx = r["idx"]
         if len(idx) == 0:
             return col, pid, t_out
+        t_out[idx] = r["t"]
+        col[idx], pid[idx] = self.hits(origin, dirs[idx], r["t"], r["prim"], r["uv"])
+        return col, pid, t_out
+
+    def hits(self, origin: np.ndarray, d: np.ndarray, t: np.ndarray, prim: np.ndarray, uv: np.ndarray):
+        """(colour (n,3), part index (n,)) of n hits: ray directions d, distances t, triangles
+        prim and barycentrics uv (per hit alone: a hit's colour never depends on the others)."""
         g = self.geom
-        t, prim, uv = r["t"], r["prim"], r["uv"]
-        d = dirs[idx]
-        t_out[idx] = t
+        if len(t) == 0:
+            return np.zeros((0, 3), np.float32), np.zeros(0, np.int16)
         pos = d * t[:, None]
         pos += origin[None, :]
         w0 = (1.0 - uv[:, 0] - uv[:, 1])[:, None]
@@ -755,9 +839,7 @@ class _Shader:
             albedo[sel] = a
         np.clip(albedo, 0.0, 1.0, out=albedo)
         albedo *= self._irradiance(pos, nrm)[:, None]
-        col[idx] = albedo
-        pid[idx] = tpart
-        return col, pid, t_out
+        return albedo, tpart.astype(np.int16)
 
     def _irradiance(self, pos: np.ndarray, nrm: np.ndarray) -> np.ndarray:
         """Ambient + sum over light samples of w * max(0, n.L) / |L|^3 (L unnormalised),
