@@ -564,6 +564,61 @@ class _Group:
         _map(run, parts, threads)
 
 
+class _SampleRays:
+    """The anti-aliasing sample rays (normalised xy and world directions, S x S per pixel)
+    of one camera: they depend only on the pixel, the intrinsics, the camera's rotation
+    and the jitter seed, so a kept table serves every later frame of that camera (a
+    scan's cameras stand still while the table turns)."""
+
+    def __init__(self, npix: int, S: int, keep: bool) -> None:
+        self.S = S
+        self.keep = keep
+        self.slot = np.full(npix, -1, np.int32) if keep else None
+        self.xy = np.zeros((0, S * S, 2), np.float32)
+        self.dirs = np.zeros((0, S * S, 3), np.float32)
+        self.n = 0
+        self.lock = threading.Lock()
+
+    def rows(self, pix, us, vs, grid, R, seed: int, threads: int, tile: int) -> np.ndarray:
+        """Rows of `xy`/`dirs` holding the samples of the pixels pix = vs * W + us, made now
+        for those not in the table yet."""
+        S, S2 = self.S, self.S * self.S
+        with self.lock:
+            if self.keep:
+                rows = self.slot[pix]
+                new = np.flatnonzero(rows < 0)
+            else:
+                self.n = 0
+                rows = np.full(len(pix), -1, np.int32)
+                new = np.arange(len(pix))
+            if len(new):
+                need = self.n + len(new)
+                if need > len(self.xy):
+                    cap = max(2 * len(self.xy), need, 1024) if self.keep else need
+                    xy, dirs = np.empty((cap, S2, 2), np.float32), np.empty((cap, S2, 3), np.float32)
+                    xy[:self.n], dirs[:self.n] = self.xy[:self.n], self.dirs[:self.n]
+                    self.xy, self.dirs = xy, dirs
+                made = np.arange(self.n, need, dtype=np.int32)
+                cells = (np.arange(S2) % S, np.arange(S2) // S)
+
+                def run(j):
+                    k = new[j]
+                    jit = _pixel_jitter(us[k], vs[k], S2, seed)
+                    ou = (cells[0][None, :] + jit[:, :, 0]) / S - 0.5
+                    ov = (cells[1][None, :] + jit[:, :, 1]) / S - 0.5
+                    xy = _sample_xy(grid, (us[k][:, None] + ou).ravel(), (vs[k][:, None] + ov).ravel())
+                    self.xy[made[j]] = xy.reshape(-1, S2, 2)
+                    self.dirs[made[j]] = _world_dirs(xy, R)[0].reshape(-1, S2, 3)
+
+                _map(run, _chunks(np.arange(len(new)), max(1, tile // S2), threads, min_chunk=max(1, 16384 // S2)),
+                     threads)
+                if self.keep:
+                    self.slot[pix[new]] = made
+                rows[new] = made
+                self.n = need
+            return rows
+
+
 class Renderer:
     """Renders posed parts through a camera.
 
@@ -578,16 +633,33 @@ class Renderer:
     """
 
     cache_entries = 8  # groups kept (rigid + swaying, per camera and resolution)
+    ray_tables = 4  # per-camera sample-ray tables kept (a scan's cameras never move)
     cache_max_pixels = 1_500_000  # frames larger than this keep no groups (a 4K group is ~200 MB)
 
     def __init__(self, settings: RenderSettings | None = None) -> None:
         self.settings = settings or RenderSettings()
         self._groups: OrderedDict[tuple, _Group] = OrderedDict()
+        self._rays: OrderedDict[tuple, _SampleRays] = OrderedDict()
         self._lock = threading.Lock()
 
     def clear_cache(self) -> None:
+        """Forget every part group (the scene); the per-camera sample-ray tables stay, like
+        the per-intrinsics pixel grid: they depend on the camera alone."""
         with self._lock:
             self._groups.clear()
+
+    def _sample_rays(self, key, npix: int, S: int, store: bool) -> "_SampleRays":
+        if not store:
+            return _SampleRays(npix, S, keep=False)
+        key = key + (S, self.settings.seed)
+        with self._lock:
+            r = self._rays.get(key)
+            if r is None:
+                r = self._rays[key] = _SampleRays(npix, S, keep=True)
+                while len(self._rays) > self.ray_tables:
+                    self._rays.popitem(last=False)
+            self._rays.move_to_end(key)
+            return r
 
     def _group(self, kind, key, posed, indices, vertices, box, active, total_power, store) -> tuple[_Group, bool]:
         with self._lock:
@@ -644,8 +716,8 @@ class Renderer:
             box = _box_of(pc, margin)
             starts = np.concatenate([[0], np.cumsum(nv)])
             store = W * H <= self.cache_max_pixels
-            key = (W, H, intr.fx, intr.fy, intr.cx, intr.cy, tuple(intr.dist), R.tobytes(),
-                   camera.pose.t.tobytes(), tuple(active), total_power, dataclasses.astuple(st))
+            key_cam = (W, H, intr.fx, intr.fy, intr.cx, intr.cy, tuple(intr.dist), R.tobytes(), camera.pose.t.tobytes())
+            key = key_cam + (tuple(active), total_power, dataclasses.astuple(st))
             rigid = [i for i, p in enumerate(posed) if p.part.sway_weight is None and len(p.part.triangles)]
             sway = [i for i, p in enumerate(posed) if p.part.sway_weight is not None and len(p.part.triangles)]
             for kind, idx in (("rigid", rigid), ("sway", sway)):
@@ -705,26 +777,16 @@ class Renderer:
             vs, us = vs + a, us + c
             n_edge = len(vs)
             S2 = S * S
-            cells = (np.arange(S2) % S, np.arange(S2) // S)
             pix = vs.astype(np.int64) * W + us
             centre = grid[vs + 1, us + 1]  # the pixel-centre rays
 
-            ray_xy = np.empty((n_edge, S2, 2), np.float32)
-            ray_dir = np.empty((n_edge, S2, 3), np.float32)
-            ray_made = np.zeros(n_edge, bool)
+            rays = self._sample_rays(key_cam, npx, S, store)
+            ray_rows = rays.rows(pix, us, vs, grid, R, st.seed, threads, st.tile_rays)
 
             def rays_of(k):
-                """The sample rays of edge pixels k, made once per frame for all groups."""
-                new = k[~ray_made[k]]
-                if len(new):
-                    jit = _pixel_jitter(us[new], vs[new], S2, st.seed)
-                    ou = (cells[0][None, :] + jit[:, :, 0]) / S - 0.5
-                    ov = (cells[1][None, :] + jit[:, :, 1]) / S - 0.5
-                    xy = _sample_xy(grid, (us[new][:, None] + ou).ravel(), (vs[new][:, None] + ov).ravel())
-                    ray_xy[new] = xy.reshape(-1, S2, 2)
-                    ray_dir[new] = _world_dirs(xy, R)[0].reshape(-1, S2, 3)
-                    ray_made[new] = True
-                return ray_xy[k].reshape(-1, 2), ray_dir[k].reshape(-1, 3)
+                """The sample rays of edge pixels k (S2 per pixel in a row)."""
+                r = ray_rows[k]
+                return rays.xy[r].reshape(-1, 2), rays.dirs[r].reshape(-1, 3)
 
             best_t = np.full((n_edge, S2), _MISS, np.float32)
             best_g = np.full((n_edge, S2), -1, np.int8)
