@@ -169,6 +169,13 @@ class _FrameGeometry:
                 "uv": r["primitive_uvs"].numpy()[idx]}
 
 
+def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot product of (n,3) arrays, the same floats as (a * b).sum(axis=1) (that
+    sums a row's three products in order) at a fifth of its time (numpy's reductions over
+    a short axis are slow)."""
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
+
+
 def _unit(v: np.ndarray) -> np.ndarray:
     n = np.linalg.norm(v, axis=-1, keepdims=True)
     return v / np.where(n > 0, n, 1.0)
@@ -425,6 +432,9 @@ class _Group:
                  lights: Sequence[Light], st: RenderSettings, total_power: float, store: bool) -> None:
         self.vertices = [v.copy() for v in vertices] if store else vertices
         self.box = box
+        self.wide_box = box  # set by each render: the box widened by 2 px more
+        self.ready = threading.Event()  # set when the primary cast has ended
+        self.broken = False  # the primary cast failed: not to be used
         self.geom = _FrameGeometry(posed, indices)
         self.shade = _Shader(self.geom, lights, st, total_power)
         self.store = store
@@ -661,11 +671,21 @@ class Renderer:
             self._rays.move_to_end(key)
             return r
 
-    def _group(self, kind, key, posed, indices, vertices, box, active, total_power, store) -> tuple[_Group, bool]:
+    def _group(self, kind, key, posed, indices, vertices, box, active, total_power, store,
+               primary_args) -> tuple[_Group, bool]:
+        """The group for these parts, kept from an earlier frame or built and cast now. A
+        group is in the cache before its primary cast ends (a render on another thread,
+        e.g. another sub-instant of the same exposure, waits for it rather than casting
+        it again)."""
         with self._lock:
             g = self._groups.get((kind, key))
             if g is not None and g.same(vertices) and g.box == box:
                 self._groups.move_to_end((kind, key))
+            else:
+                g = None
+        if g is not None:
+            g.ready.wait()
+            if not g.broken:
                 return g, True
         g = _Group(posed, indices, vertices, box, active, self.settings, total_power, store)
         if store:
@@ -674,6 +694,16 @@ class Renderer:
                 self._groups.move_to_end((kind, key))
                 while len(self._groups) > self.cache_entries:
                     self._groups.popitem(last=False)
+        try:
+            g.primary(*primary_args)
+        except BaseException:
+            g.broken = True
+            with self._lock:
+                if self._groups.get((kind, key)) is g:
+                    del self._groups[(kind, key)]
+            raise
+        finally:
+            g.ready.set()
         return g, False
 
     def render(self, posed: Sequence[Posed], camera: CameraModel, lights: Sequence[Light],
@@ -726,10 +756,9 @@ class Renderer:
                 rows = np.concatenate([np.arange(starts[i], starts[i + 1]) for i in idx])
                 gkey = key + (tuple(idx), tuple(id(posed[i].part) for i in idx))
                 g, hit = self._group(kind, gkey, posed, idx, [verts[i] for i in idx], _box_of(pc[rows], margin),
-                                     active, total_power, store)
+                                     active, total_power, store,
+                                     (grid, origin, R, W, H, st.tile_rays, threads, extents))
                 g.wide_box = _box_of(pc[rows], 2.0 * margin)
-                if not hit:
-                    g.primary(grid, origin, R, W, H, st.tile_rays, threads, extents)
                 groups.append(g)
                 reused.append(kind if hit else None)
         shade_bg = _Shader.background_of(active, st, total_power)
@@ -877,12 +906,12 @@ class _Shader:
         nrm = vt[:, 0] * w0
         nrm += vt[:, 1] * w1
         nrm += vt[:, 2] * w2
-        nrm *= (np.float32(1.0) / np.sqrt(np.maximum((nrm * nrm).sum(axis=1), np.float32(1e-20))))[:, None]
+        nrm *= (np.float32(1.0) / np.sqrt(np.maximum(_dot3(nrm, nrm), np.float32(1e-20))))[:, None]
         fn = g.face_normals[prim]
-        crease = (nrm * fn).sum(axis=1) < 0.7  # sharp edge: keep the facet normal
+        crease = _dot3(nrm, fn) < 0.7  # sharp edge: keep the facet normal
         nrm[crease] = fn[crease]
         tpart = g.tri_part[prim]
-        flip = ((nrm * d).sum(axis=1) > 0) & g.two_sided[tpart]  # back face of a two-sided part
+        flip = (_dot3(nrm, d) > 0) & g.two_sided[tpart]  # back face of a two-sided part
         nrm[flip] *= np.float32(-1.0)
         rt = g.tri_rest[prim]
         rest = rt[:, 0] * w0
