@@ -56,34 +56,6 @@ def _noise_pool() -> ThreadPoolExecutor:
         return _NOISE_POOL
 
 
-_INSTANTS_POOL: ThreadPoolExecutor | None = None
-_INSTANTS_LOCK = threading.Lock()
-
-
-def _forget_instants_pool() -> None:
-    global _INSTANTS_POOL, _INSTANTS_LOCK
-    _INSTANTS_POOL, _INSTANTS_LOCK = None, threading.Lock()
-
-
-os.register_at_fork(after_in_child=_forget_instants_pool)
-
-
-def _instants_map(fn, items: list) -> list:
-    """fn over items in order: the first on this thread, the others on a small pool of its
-    own (not the renderer's, whose tasks each render waits on)."""
-    global _INSTANTS_POOL
-    workers = min(len(items) - 1, (os.cpu_count() or 1) - 1)
-    if workers < 1:
-        return [fn(i) for i in items]
-    with _INSTANTS_LOCK:
-        if _INSTANTS_POOL is None:
-            _INSTANTS_POOL = ThreadPoolExecutor(max_workers=2, thread_name_prefix="sim-instants")
-        pool = _INSTANTS_POOL
-    futures = [pool.submit(fn, i) for i in items[1:]]
-    first = fn(items[0])
-    return [first] + [f.result() for f in futures]
-
-
 class SimCamera:
     """`Camera` protocol over `StationWorld`; `pose` is world -> camera (OpenCV frame)."""
 
@@ -227,13 +199,16 @@ class SimCamera:
         if still:
             res = self.world.render_result(cam, times[n // 2])
             return res.radiance, res, 1
-        # the instants are independent renders: side by side on the instants pool (both
-        # cores on a settle frame, too small to split well), summed in order (same bytes)
-        results = _instants_map(lambda t: self.world.render_result(cam, t), times)
-        acc = results[0].radiance.copy()
-        for res in results[1:]:
-            acc += res.radiance
-        return acc / np.float32(n), results[n // 2], n
+        # one after the other: rendered side by side on two threads they cost ~30 % more CPU
+        # and ~40 % more wall time in a scan on a loaded 2-core machine (2026-12-16)
+        acc = None
+        mid = None
+        for k, t in enumerate(times):
+            res = self.world.render_result(cam, t)
+            acc = res.radiance.copy() if acc is None else acc + res.radiance
+            if k == n // 2:
+                mid = res
+        return acc / np.float32(n), mid, n
 
     def _require_open(self) -> None:
         if not self._present:
