@@ -109,9 +109,9 @@ class _FrameGeometry:
 
     def __init__(self, posed: Sequence[Posed], indices: Sequence[int] | None = None) -> None:
         self.parts = [p.part for p in posed]
-        verts, rest, tris, tri_part, tri_local = [], [], [], [], []
-        offset = 0
-        for i in (range(len(posed)) if indices is None else indices):
+        idx = tuple(range(len(posed)) if indices is None else indices)
+        verts = []
+        for i in idx:
             p = posed[i]
             vw = np.asarray(p.vertices_world, dtype=np.float64)
             if vw.shape != p.part.vertices.shape:
@@ -120,26 +120,15 @@ class _FrameGeometry:
             if not np.all(np.isfinite(vw)):
                 raise RenderError(f"part {p.part.name!r}: posed vertices contain NaN/inf")
             verts.append(vw)
-            rest.append(p.part.vertices)
-            tris.append(p.part.triangles.astype(np.int64) + offset)
-            tri_part.append(np.full(len(p.part.triangles), i, np.int32))
-            tri_local.append(np.arange(len(p.part.triangles), dtype=np.int32))
-            offset += len(vw)
         self.scene = o3d.t.geometry.RaycastingScene()
-        if offset == 0:
+        top = _topology(idx, [self.parts[i] for i in idx])
+        if top is None:
             self.empty = True
             return
         self.empty = False
+        self.rest, self.triangles, self.tri_part, self.tri_local, self.tri_rest, self.part_ids, tri_u32 = top
         self.vertices = np.concatenate(verts)
-        self.rest = np.concatenate(rest)
-        self.triangles = np.concatenate(tris)
-        self.tri_part = np.concatenate(tri_part)
-        self.tri_local = np.concatenate(tri_local)
-        if len(self.triangles):
-            self.scene.add_triangles(self.vertices.astype(np.float32), self.triangles.astype(np.uint32))
-        else:
-            self.empty = True
-            return
+        self.scene.add_triangles(self.vertices.astype(np.float32), tri_u32)
         self.two_sided = np.array([p.two_sided for p in self.parts], bool)
         self.labels = np.array([p.label for p in self.parts], np.int8)
         v = self.vertices[self.triangles]
@@ -150,10 +139,8 @@ class _FrameGeometry:
                 vn[:, c] += np.bincount(self.triangles[:, k], weights=fn[:, c], minlength=len(vn))
         self.face_normals = _unit(fn).astype(np.float32)
         self.vertex_normals = _unit(vn).astype(np.float32)
-        # per-triangle corner tables: one gather per hit instead of four
+        # per-triangle corner table: one gather per hit instead of four
         self.tri_vn = self.vertex_normals[self.triangles]
-        self.tri_rest = self.rest[self.triangles]
-        self.part_ids = np.unique(self.tri_part)
 
     def cast(self, origin: np.ndarray, dirs: np.ndarray) -> dict[str, np.ndarray]:
         n = len(dirs)
@@ -167,6 +154,40 @@ class _FrameGeometry:
         idx = np.flatnonzero(np.isfinite(t))
         return {"idx": idx, "t": t[idx], "prim": r["primitive_ids"].numpy()[idx].astype(np.int64),
                 "uv": r["primitive_uvs"].numpy()[idx]}
+
+
+_TOPOLOGY: OrderedDict = OrderedDict()
+_TOPOLOGY_LOCK = threading.Lock()
+
+
+def _topology(idx: tuple, parts: list):
+    """What a group's scene needs that does not move (rest vertices, triangles, their part
+    and local ids, rest corners, part ids): kept for the last few part sets, so the swaying
+    group, rebuilt every settle frame, only re-poses its vertices. None if no triangles."""
+    key = idx + tuple(id(p) for p in parts)
+    with _TOPOLOGY_LOCK:
+        hit = _TOPOLOGY.get(key)
+        if hit is not None and all(a is b for a, b in zip(hit[0], parts)):
+            _TOPOLOGY.move_to_end(key)
+            return hit[1]
+    rest, tris, tri_part, tri_local = [], [], [], []
+    offset = 0
+    for i, part in zip(idx, parts):
+        rest.append(part.vertices)
+        tris.append(part.triangles.astype(np.int64) + offset)
+        tri_part.append(np.full(len(part.triangles), i, np.int32))
+        tri_local.append(np.arange(len(part.triangles), dtype=np.int32))
+        offset += len(part.vertices)
+    top = None
+    if offset and sum(len(t) for t in tris):
+        rest, tris = np.concatenate(rest), np.concatenate(tris)
+        tri_part, tri_local = np.concatenate(tri_part), np.concatenate(tri_local)
+        top = (rest, tris, tri_part, tri_local, rest[tris], np.unique(tri_part), tris.astype(np.uint32))
+    with _TOPOLOGY_LOCK:
+        _TOPOLOGY[key] = (tuple(parts), top)  # the parts held: their ids stay theirs
+        while len(_TOPOLOGY) > 8:
+            _TOPOLOGY.popitem(last=False)
+    return top
 
 
 def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
