@@ -130,3 +130,23 @@ def test_settle_sees_the_same_frames_and_decides_the_same():
     assert len(fast_frames) == len(ref_frames)
     diff = [int((fa != fb).any(axis=2).sum()) for fa, fb in zip(fast_frames, ref_frames)]
     assert max(diff) <= 3, diff
+
+
+def test_renders_on_several_threads_share_a_kept_group_and_match_serial_ones():
+    """Cameras may render from their own threads: a render that finds a group another thread
+    is still casting waits for it and draws the same image. (Side-by-side sub-instants once
+    read a half-built group; this test does not force that interleaving, it checks that
+    sharing kept groups across threads changes no pixel.)"""
+    from concurrent.futures import ThreadPoolExecutor
+
+    world, t_end = _swaying_world(4)
+    cam = demo_cameras(200, 143)["front"]
+    times = [t_end + 0.1 + 0.02 * k for k in range(4)]  # the table still: one rigid group for all
+    one = Renderer(world.renderer.settings)
+    serial = [one.render(world.posed(t), cam, world.lights) for t in times]
+    shared = Renderer(world.renderer.settings)
+    with ThreadPoolExecutor(max_workers=4) as ex:
+        threaded = list(ex.map(lambda t: shared.render(world.posed(t), cam, world.lights), times))
+    for a, b in zip(serial, threaded):
+        for f in ("radiance", "labels", "depth", "part"):
+            assert np.array_equal(getattr(a, f), getattr(b, f)), f
