@@ -10,6 +10,8 @@ One frame:
    groups, each cast only inside its own pinhole bounding box (nearer hit wins), in
    tiles on a small thread pool; a group unchanged since an earlier frame (the rigid
    parts while the table stands still) keeps its hits and anti-aliasing samples;
+   shading is deferred: both groups are cast, and only the winning hit of a pixel or
+   sample is shaded (shading is ~2/3 of a frame's CPU, see docs/simulated-camera.md);
 2. Lambert shading of every hit from the strip lights (each a few point samples,
    inverse-square falloff) plus a small ambient term, albedo from the part's procedural
    texture at the REST-frame hit point (barycentric interpolation with primitive_uvs),
@@ -18,7 +20,8 @@ One frame:
    or a brightness jump: chessboard squares, pot labels) are re-rendered with S x S
    jittered-stratified samples (jitter hashed from the pixel: deterministic and local)
    and box-filtered, so thin stems keep their sub-pixel width and board corners their
-   sub-pixel position;
+   sub-pixel position; the sample rays are kept per camera (a scan's cameras stand
+   still). At 1280 x 916 these samples (~235 k) outnumber the primary hits (~105 k);
 4. `sensor_image` turns linear radiance into 8-bit RGB with gain and seeded Gaussian
    read noise (same seed, same bytes).
 

@@ -6,7 +6,8 @@ and synthetic data sets take. Measured through `SimCamera.grab` (render, anti-al
 sensor noise) on the default seedling, after one warm-up frame per resolution (that
 frame builds the per-pixel ray cache; its time is reported apart). Every timed frame is
 a fresh view, as in a scan: the table turns 5 degrees and the sway dies out before it,
-and the renderer keeps nothing from the frame before. The previous renderer
+and the renderer keeps nothing of the scene from the frame before (it keeps, as in a
+scan, what depends on the still camera alone: the pixel grid and the sample rays). The previous renderer
 (`firmware_sim.render_reference`) is timed on the same frames next to it, and a 72-view
 two-camera scan (the README's demo: 1280 x 916, adaptive settle, 320 px settle frames)
 gives the wall time that a newcomer waits.
