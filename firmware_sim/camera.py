@@ -199,6 +199,8 @@ class SimCamera:
         if still:
             res = self.world.render_result(cam, times[n // 2])
             return res.radiance, res, 1
+        # one after the other: rendered side by side on two threads they cost ~30 % more CPU
+        # and ~40 % more wall time in a scan on a loaded 2-core machine (2026-12-16)
         acc = None
         mid = None
         for k, t in enumerate(times):

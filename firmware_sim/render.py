@@ -10,6 +10,8 @@ One frame:
    groups, each cast only inside its own pinhole bounding box (nearer hit wins), in
    tiles on a small thread pool; a group unchanged since an earlier frame (the rigid
    parts while the table stands still) keeps its hits and anti-aliasing samples;
+   shading is deferred: both groups are cast, and only the winning hit of a pixel or
+   sample is shaded (shading is ~2/3 of a frame's CPU, see docs/simulated-camera.md);
 2. Lambert shading of every hit from the strip lights (each a few point samples,
    inverse-square falloff) plus a small ambient term, albedo from the part's procedural
    texture at the REST-frame hit point (barycentric interpolation with primitive_uvs),
@@ -18,7 +20,8 @@ One frame:
    or a brightness jump: chessboard squares, pot labels) are re-rendered with S x S
    jittered-stratified samples (jitter hashed from the pixel: deterministic and local)
    and box-filtered, so thin stems keep their sub-pixel width and board corners their
-   sub-pixel position;
+   sub-pixel position; the sample rays are kept per camera (a scan's cameras stand
+   still). At 1280 x 916 these samples (~235 k) outnumber the primary hits (~105 k);
 4. `sensor_image` turns linear radiance into 8-bit RGB with gain and seeded Gaussian
    read noise (same seed, same bytes).
 
@@ -109,9 +112,9 @@ class _FrameGeometry:
 
     def __init__(self, posed: Sequence[Posed], indices: Sequence[int] | None = None) -> None:
         self.parts = [p.part for p in posed]
-        verts, rest, tris, tri_part, tri_local = [], [], [], [], []
-        offset = 0
-        for i in (range(len(posed)) if indices is None else indices):
+        idx = tuple(range(len(posed)) if indices is None else indices)
+        verts = []
+        for i in idx:
             p = posed[i]
             vw = np.asarray(p.vertices_world, dtype=np.float64)
             if vw.shape != p.part.vertices.shape:
@@ -120,26 +123,15 @@ class _FrameGeometry:
             if not np.all(np.isfinite(vw)):
                 raise RenderError(f"part {p.part.name!r}: posed vertices contain NaN/inf")
             verts.append(vw)
-            rest.append(p.part.vertices)
-            tris.append(p.part.triangles.astype(np.int64) + offset)
-            tri_part.append(np.full(len(p.part.triangles), i, np.int32))
-            tri_local.append(np.arange(len(p.part.triangles), dtype=np.int32))
-            offset += len(vw)
         self.scene = o3d.t.geometry.RaycastingScene()
-        if offset == 0:
+        top = _topology(idx, [self.parts[i] for i in idx])
+        if top is None:
             self.empty = True
             return
         self.empty = False
+        self.rest, self.triangles, self.tri_part, self.tri_local, self.tri_rest, self.part_ids, tri_u32 = top
         self.vertices = np.concatenate(verts)
-        self.rest = np.concatenate(rest)
-        self.triangles = np.concatenate(tris)
-        self.tri_part = np.concatenate(tri_part)
-        self.tri_local = np.concatenate(tri_local)
-        if len(self.triangles):
-            self.scene.add_triangles(self.vertices.astype(np.float32), self.triangles.astype(np.uint32))
-        else:
-            self.empty = True
-            return
+        self.scene.add_triangles(self.vertices.astype(np.float32), tri_u32)
         self.two_sided = np.array([p.two_sided for p in self.parts], bool)
         self.labels = np.array([p.label for p in self.parts], np.int8)
         v = self.vertices[self.triangles]
@@ -150,10 +142,8 @@ class _FrameGeometry:
                 vn[:, c] += np.bincount(self.triangles[:, k], weights=fn[:, c], minlength=len(vn))
         self.face_normals = _unit(fn).astype(np.float32)
         self.vertex_normals = _unit(vn).astype(np.float32)
-        # per-triangle corner tables: one gather per hit instead of four
+        # per-triangle corner table: one gather per hit instead of four
         self.tri_vn = self.vertex_normals[self.triangles]
-        self.tri_rest = self.rest[self.triangles]
-        self.part_ids = np.unique(self.tri_part)
 
     def cast(self, origin: np.ndarray, dirs: np.ndarray) -> dict[str, np.ndarray]:
         n = len(dirs)
@@ -167,6 +157,47 @@ class _FrameGeometry:
         idx = np.flatnonzero(np.isfinite(t))
         return {"idx": idx, "t": t[idx], "prim": r["primitive_ids"].numpy()[idx].astype(np.int64),
                 "uv": r["primitive_uvs"].numpy()[idx]}
+
+
+_TOPOLOGY: OrderedDict = OrderedDict()
+_TOPOLOGY_LOCK = threading.Lock()
+
+
+def _topology(idx: tuple, parts: list):
+    """What a group's scene needs that does not move (rest vertices, triangles, their part
+    and local ids, rest corners, part ids): kept for the last few part sets, so the swaying
+    group, rebuilt every settle frame, only re-poses its vertices. None if no triangles."""
+    key = idx + tuple(id(p) for p in parts)
+    with _TOPOLOGY_LOCK:
+        hit = _TOPOLOGY.get(key)
+        if hit is not None and all(a is b for a, b in zip(hit[0], parts)):
+            _TOPOLOGY.move_to_end(key)
+            return hit[1]
+    rest, tris, tri_part, tri_local = [], [], [], []
+    offset = 0
+    for i, part in zip(idx, parts):
+        rest.append(part.vertices)
+        tris.append(part.triangles.astype(np.int64) + offset)
+        tri_part.append(np.full(len(part.triangles), i, np.int32))
+        tri_local.append(np.arange(len(part.triangles), dtype=np.int32))
+        offset += len(part.vertices)
+    top = None
+    if offset and sum(len(t) for t in tris):
+        rest, tris = np.concatenate(rest), np.concatenate(tris)
+        tri_part, tri_local = np.concatenate(tri_part), np.concatenate(tri_local)
+        top = (rest, tris, tri_part, tri_local, rest[tris], np.unique(tri_part), tris.astype(np.uint32))
+    with _TOPOLOGY_LOCK:
+        _TOPOLOGY[key] = (tuple(parts), top)  # the parts held: their ids stay theirs
+        while len(_TOPOLOGY) > 8:
+            _TOPOLOGY.popitem(last=False)
+    return top
+
+
+def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise dot product of (n,3) arrays, the same floats as (a * b).sum(axis=1) (that
+    sums a row's three products in order) at a fifth of its time (numpy's reductions over
+    a short axis are slow)."""
+    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -414,19 +445,26 @@ class _Group:
     """Some of the posed parts (the rigid ones, or the swaying ones) seen by one camera under
     one set of lights: their primary hits over the frame and the anti-aliasing samples
     cast so far, per pixel. Reused while the parts' posed vertices are equal: between
-    settle frames the table stands still, so only the swaying parts are cast again."""
+    settle frames the table stands still, so only the swaying parts are cast again.
+
+    Hits are cast first and shaded later, only where they win the depth test against the
+    other group (deferred shading: a needle in front of the pot leaves the pot's hit
+    behind it unshaded); a kept group shades a hit the first time it wins and keeps the
+    colour. A hit's colour depends on its ray and hit alone, so the image is the same."""
 
     def __init__(self, posed: Sequence[Posed], indices: list[int], vertices: list[np.ndarray], box,
                  lights: Sequence[Light], st: RenderSettings, total_power: float, store: bool) -> None:
         self.vertices = [v.copy() for v in vertices] if store else vertices
         self.box = box
+        self.wide_box = box  # set by each render: the box widened by 2 px more
+        self.ready = threading.Event()  # set when the primary cast has ended
+        self.broken = False  # the primary cast failed: not to be used
         self.geom = _FrameGeometry(posed, indices)
         self.shade = _Shader(self.geom, lights, st, total_power)
         self.store = store
         self.lock = threading.Lock()
-        self._slot: np.ndarray | None = None  # pixel -> row of _st/_sc, -1 = not cast yet
-        self._st = np.zeros((0, 0), np.float32)
-        self._sc = np.zeros((0, 0, 3), np.float32)
+        self._slot: np.ndarray | None = None  # pixel -> row of the sample store, -1 = not cast yet
+        self._cap = 0
         self._n = 0
 
     def same(self, vertices: list[np.ndarray]) -> bool:
@@ -441,73 +479,178 @@ class _Group:
     def primary(self, grid: np.ndarray, origin: np.ndarray, R: np.ndarray, W: int, H: int, tile: int,
                 threads: int, extents=None) -> None:
         """Cast the pixel-centre rays inside this group's box; keep the hits (flat pixel, t,
-        colour, part)."""
+        part, and what shading them needs), unshaded."""
         self.commit()
         sel = _select_in_box(grid, W, H, self.box, tile, extents)
 
         def run(chunk):
             xy = grid[chunk // W + 1, chunk % W + 1]
             dirs, _ = _world_dirs(xy, R)
-            col, pid, t = self.shade(origin, dirs)
-            hit = np.flatnonzero(pid >= 0)
-            return chunk[hit], t[hit], col[hit], pid[hit]
+            r = self.geom.cast(origin, dirs)
+            i = r["idx"]
+            return chunk[i], r["t"], r["prim"], r["uv"], dirs[i]
 
         out = _map(run, _chunks(sel, tile, threads), threads)
         cat = (lambda k, dt, shape: np.concatenate([o[k] for o in out]) if out else np.zeros(shape, dt))
         self.hit_pix = cat(0, np.int64, (0,))
         self.hit_t = cat(1, np.float32, (0,))
-        self.hit_col = cat(2, np.float32, (0, 3))
-        self.hit_pid = cat(3, np.int16, (0,))
+        self.hit_prim = cat(2, np.int64, (0,))
+        self.hit_uv = cat(3, np.float32, (0, 2))
+        self.hit_dir = cat(4, np.float32, (0, 3))
+        self.hit_pid = self.geom.tri_part[self.hit_prim].astype(np.int16) if len(self.hit_prim) else \
+            np.zeros(0, np.int16)
+        self.hit_col = np.empty((len(self.hit_pix), 3), np.float32)
+        self.hit_done = np.zeros(len(self.hit_pix), bool)
+
+    def colours(self, rows: np.ndarray, origin: np.ndarray, tile: int, threads: int) -> np.ndarray:
+        """Colours of the primary hits `rows` (distinct), shading those not shaded yet."""
+        with self.lock:
+            todo = rows[~self.hit_done[rows]]
+            if len(todo):
+                self.hit_col[todo] = self._shade(origin, self.hit_dir[todo], self.hit_t[todo],
+                                                 self.hit_prim[todo], self.hit_uv[todo], tile, threads)
+                self.hit_done[todo] = True
+            return self.hit_col[rows]
+
+    def _shade(self, origin, dirs, t, prim, uv, tile, threads) -> np.ndarray:
+        parts = _chunks(np.arange(len(t)), tile, threads)
+        out = _map(lambda j: self.shade.hits(origin, dirs[j], t[j], prim[j], uv[j])[0], parts, threads)
+        return np.concatenate(out) if len(out) > 1 else out[0]
 
     def samples(self, pix: np.ndarray, rays_of, origin: np.ndarray, S2: int, npix: int, tile: int,
                 threads: int) -> tuple[np.ndarray, np.ndarray]:
-        """(t (n, S2), colour (n, S2, 3)) of the anti-aliasing samples of the pixels `pix`;
+        """(t (n, S2), store rows (n,)) of the anti-aliasing samples of the pixels `pix`;
         `rays_of(k)` gives the sample rays (xy, dirs; S2 per pixel in a row) of pix[k].
-        Misses read _MISS / background. Kept per pixel when the group is stored."""
+        Misses read _MISS. Kept per pixel when the group is stored; colours come from
+        `sample_colours` for the samples that win the depth test."""
         with self.lock:
-            if not self.store:
-                t = np.empty((len(pix), S2), np.float32)
-                c = np.empty((len(pix), S2, 3), np.float32)
-                self._fill(np.arange(len(pix)), np.arange(len(pix)), t, c, rays_of, origin, S2, tile, threads)
-                return t, c
-            if self._slot is None:
-                self._slot = np.full(npix, -1, np.int32)
-            slot = self._slot[pix]
-            new = np.flatnonzero(slot < 0)
+            if self.store:
+                if self._slot is None:
+                    self._slot = np.full(npix, -1, np.int32)
+                slot = self._slot[pix]
+                new = np.flatnonzero(slot < 0)
+            else:  # nothing is kept: the store holds this call's pixels only
+                self._n = 0
+                slot = np.full(len(pix), -1, np.int32)
+                new = np.arange(len(pix))
             if len(new):
-                if self._n + len(new) > len(self._st):
-                    cap = max(2 * len(self._st), self._n + len(new), 1024)
-                    st_, sc_ = np.empty((cap, S2), np.float32), np.empty((cap, S2, 3), np.float32)
-                    if self._n:
-                        st_[:self._n], sc_[:self._n] = self._st[:self._n], self._sc[:self._n]
-                    self._st, self._sc = st_, sc_
+                self._grow(self._n + len(new), S2)
                 rows = np.arange(self._n, self._n + len(new), dtype=np.int32)
-                self._fill(new, rows, self._st, self._sc, rays_of, origin, S2, tile, threads)
-                self._slot[pix[new]] = rows
+                self._fill(new, rows, rays_of, origin, S2, tile, threads)
+                if self.store:
+                    self._slot[pix[new]] = rows
                 slot[new] = rows
                 self._n += len(new)
-            return self._st[slot], self._sc[slot]
+            return self._st[slot], slot
 
-    def _fill(self, k: np.ndarray, rows: np.ndarray, t_out, c_out, rays_of, origin, S2, tile, threads) -> None:
-        """Cast the samples of pixels k into rows of (t_out, c_out), in chunks on the pool."""
+    def sample_colours(self, rows: np.ndarray, s: np.ndarray, origin: np.ndarray, tile: int,
+                       threads: int) -> np.ndarray:
+        """Colours of the hit samples (store row, sample index) = (rows, s), distinct pairs,
+        shading those not shaded yet."""
+        with self.lock:
+            todo = np.flatnonzero(~self._sdone[rows, s])
+            if len(todo):
+                r, k = rows[todo], s[todo]
+                self._sc[r, k] = self._shade(origin, self._sdir[r, k], self._st[r, k], self._sprim[r, k],
+                                             self._suv[r, k], tile, threads)
+                self._sdone[r, k] = True
+            return self._sc[rows, s]
+
+    def _grow(self, need: int, S2: int) -> None:
+        if need <= self._cap:
+            return
+        cap = max(2 * self._cap, need, 1024) if self.store else need
+        old = (self._st, self._sprim, self._suv, self._sdir, self._sc, self._sdone) if self._n else None
+        self._st = np.empty((cap, S2), np.float32)
+        self._sprim = np.empty((cap, S2), np.int64)
+        self._suv = np.empty((cap, S2, 2), np.float32)
+        self._sdir = np.empty((cap, S2, 3), np.float32)
+        self._sc = np.empty((cap, S2, 3), np.float32)
+        self._sdone = np.empty((cap, S2), bool)
+        if old is not None:
+            n = self._n
+            for a, b in zip((self._st, self._sprim, self._suv, self._sdir, self._sc, self._sdone), old):
+                a[:n] = b[:n]
+        self._cap = cap
+
+    def _fill(self, k: np.ndarray, rows: np.ndarray, rays_of, origin, S2, tile, threads) -> None:
+        """Cast the samples of pixels k into the store's `rows`, in chunks on the pool."""
         parts = _chunks(np.arange(len(k)), max(1, tile // S2), threads, min_chunk=max(1, 16384 // S2))
 
         def run(j):
             xy, dirs = rays_of(k[j])
-            return self._cast_samples(xy, dirs, origin, len(j), S2)
+            n = len(j) * S2
+            t = np.full(n, _MISS, np.float32)
+            prim = np.full(n, -1, np.int64)
+            uv = np.zeros((n, 2), np.float32)
+            sel = _in_box(xy, self.box)
+            if len(sel):
+                r = self.geom.cast(origin, dirs[sel])
+                h = sel[r["idx"]]
+                t[h], prim[h], uv[h] = r["t"], r["prim"], r["uv"]
+            rr = rows[j]
+            self._st[rr] = t.reshape(-1, S2)
+            self._sprim[rr] = prim.reshape(-1, S2)
+            self._suv[rr] = uv.reshape(-1, S2, 2)
+            self._sdir[rr] = dirs.reshape(-1, S2, 3)
+            self._sdone[rr] = False
 
-        for j, (t, c) in zip(parts, _map(run, parts, threads)):
-            t_out[rows[j]], c_out[rows[j]] = t, c
+        _map(run, parts, threads)
 
-    def _cast_samples(self, xy, dirs, origin, n, S2):
-        t = np.full(n * S2, _MISS, np.float32)
-        col = np.empty((n * S2, 3), np.float32)
-        col[:] = self.shade.background
-        sel = _in_box(xy, self.box)
-        if len(sel):
-            c, _, tt = self.shade(origin, dirs[sel])
-            t[sel], col[sel] = tt, c
-        return t.reshape(n, S2), col.reshape(n, S2, 3)
+
+class _SampleRays:
+    """The anti-aliasing sample rays (normalised xy and world directions, S x S per pixel)
+    of one camera: they depend only on the pixel, the intrinsics, the camera's rotation
+    and the jitter seed, so a kept table serves every later frame of that camera (a
+    scan's cameras stand still while the table turns)."""
+
+    def __init__(self, npix: int, S: int, keep: bool) -> None:
+        self.S = S
+        self.keep = keep
+        self.slot = np.full(npix, -1, np.int32) if keep else None
+        self.xy = np.zeros((0, S * S, 2), np.float32)
+        self.dirs = np.zeros((0, S * S, 3), np.float32)
+        self.n = 0
+        self.lock = threading.Lock()
+
+    def rows(self, pix, us, vs, grid, R, seed: int, threads: int, tile: int) -> np.ndarray:
+        """Rows of `xy`/`dirs` holding the samples of the pixels pix = vs * W + us, made now
+        for those not in the table yet."""
+        S, S2 = self.S, self.S * self.S
+        with self.lock:
+            if self.keep:
+                rows = self.slot[pix]
+                new = np.flatnonzero(rows < 0)
+            else:
+                self.n = 0
+                rows = np.full(len(pix), -1, np.int32)
+                new = np.arange(len(pix))
+            if len(new):
+                need = self.n + len(new)
+                if need > len(self.xy):
+                    cap = max(2 * len(self.xy), need, 1024) if self.keep else need
+                    xy, dirs = np.empty((cap, S2, 2), np.float32), np.empty((cap, S2, 3), np.float32)
+                    xy[:self.n], dirs[:self.n] = self.xy[:self.n], self.dirs[:self.n]
+                    self.xy, self.dirs = xy, dirs
+                made = np.arange(self.n, need, dtype=np.int32)
+                cells = (np.arange(S2) % S, np.arange(S2) // S)
+
+                def run(j):
+                    k = new[j]
+                    jit = _pixel_jitter(us[k], vs[k], S2, seed)
+                    ou = (cells[0][None, :] + jit[:, :, 0]) / S - 0.5
+                    ov = (cells[1][None, :] + jit[:, :, 1]) / S - 0.5
+                    xy = _sample_xy(grid, (us[k][:, None] + ou).ravel(), (vs[k][:, None] + ov).ravel())
+                    self.xy[made[j]] = xy.reshape(-1, S2, 2)
+                    self.dirs[made[j]] = _world_dirs(xy, R)[0].reshape(-1, S2, 3)
+
+                _map(run, _chunks(np.arange(len(new)), max(1, tile // S2), threads, min_chunk=max(1, 16384 // S2)),
+                     threads)
+                if self.keep:
+                    self.slot[pix[new]] = made
+                rows[new] = made
+                self.n = need
+            return rows
 
 
 class Renderer:
@@ -524,22 +667,49 @@ class Renderer:
     """
 
     cache_entries = 8  # groups kept (rigid + swaying, per camera and resolution)
+    ray_tables = 4  # per-camera sample-ray tables kept (a scan's cameras never move)
     cache_max_pixels = 1_500_000  # frames larger than this keep no groups (a 4K group is ~200 MB)
 
     def __init__(self, settings: RenderSettings | None = None) -> None:
         self.settings = settings or RenderSettings()
         self._groups: OrderedDict[tuple, _Group] = OrderedDict()
+        self._rays: OrderedDict[tuple, _SampleRays] = OrderedDict()
         self._lock = threading.Lock()
 
     def clear_cache(self) -> None:
+        """Forget every part group (the scene); the per-camera sample-ray tables stay, like
+        the per-intrinsics pixel grid: they depend on the camera alone."""
         with self._lock:
             self._groups.clear()
 
-    def _group(self, kind, key, posed, indices, vertices, box, active, total_power, store) -> tuple[_Group, bool]:
+    def _sample_rays(self, key, npix: int, S: int, store: bool) -> "_SampleRays":
+        if not store:
+            return _SampleRays(npix, S, keep=False)
+        key = key + (S, self.settings.seed)
+        with self._lock:
+            r = self._rays.get(key)
+            if r is None:
+                r = self._rays[key] = _SampleRays(npix, S, keep=True)
+                while len(self._rays) > self.ray_tables:
+                    self._rays.popitem(last=False)
+            self._rays.move_to_end(key)
+            return r
+
+    def _group(self, kind, key, posed, indices, vertices, box, active, total_power, store,
+               primary_args) -> tuple[_Group, bool]:
+        """The group for these parts, kept from an earlier frame or built and cast now. A
+        group is in the cache before its primary cast ends (a render on another thread,
+        e.g. another sub-instant of the same exposure, waits for it rather than casting
+        it again)."""
         with self._lock:
             g = self._groups.get((kind, key))
             if g is not None and g.same(vertices) and g.box == box:
                 self._groups.move_to_end((kind, key))
+            else:
+                g = None
+        if g is not None:
+            g.ready.wait()
+            if not g.broken:
                 return g, True
         g = _Group(posed, indices, vertices, box, active, self.settings, total_power, store)
         if store:
@@ -548,6 +718,16 @@ class Renderer:
                 self._groups.move_to_end((kind, key))
                 while len(self._groups) > self.cache_entries:
                     self._groups.popitem(last=False)
+        try:
+            g.primary(*primary_args)
+        except BaseException:
+            g.broken = True
+            with self._lock:
+                if self._groups.get((kind, key)) is g:
+                    del self._groups[(kind, key)]
+            raise
+        finally:
+            g.ready.set()
         return g, False
 
     def render(self, posed: Sequence[Posed], camera: CameraModel, lights: Sequence[Light],
@@ -590,8 +770,8 @@ class Renderer:
             box = _box_of(pc, margin)
             starts = np.concatenate([[0], np.cumsum(nv)])
             store = W * H <= self.cache_max_pixels
-            key = (W, H, intr.fx, intr.fy, intr.cx, intr.cy, tuple(intr.dist), R.tobytes(),
-                   camera.pose.t.tobytes(), tuple(active), total_power, dataclasses.astuple(st))
+            key_cam = (W, H, intr.fx, intr.fy, intr.cx, intr.cy, tuple(intr.dist), R.tobytes(), camera.pose.t.tobytes())
+            key = key_cam + (tuple(active), total_power, dataclasses.astuple(st))
             rigid = [i for i, p in enumerate(posed) if p.part.sway_weight is None and len(p.part.triangles)]
             sway = [i for i, p in enumerate(posed) if p.part.sway_weight is not None and len(p.part.triangles)]
             for kind, idx in (("rigid", rigid), ("sway", sway)):
@@ -600,10 +780,9 @@ class Renderer:
                 rows = np.concatenate([np.arange(starts[i], starts[i + 1]) for i in idx])
                 gkey = key + (tuple(idx), tuple(id(posed[i].part) for i in idx))
                 g, hit = self._group(kind, gkey, posed, idx, [verts[i] for i in idx], _box_of(pc[rows], margin),
-                                     active, total_power, store)
+                                     active, total_power, store,
+                                     (grid, origin, R, W, H, st.tile_rays, threads, extents))
                 g.wide_box = _box_of(pc[rows], 2.0 * margin)
-                if not hit:
-                    g.primary(grid, origin, R, W, H, st.tile_rays, threads, extents)
                 groups.append(g)
                 reused.append(kind if hit else None)
         shade_bg = _Shader.background_of(active, st, total_power)
@@ -616,14 +795,21 @@ class Renderer:
         depth = np.full((H, W), _MISS, np.float32)
         rad_f, part_f, depth_f = radiance.reshape(npx, 3), part.reshape(npx), depth.reshape(npx)
         t_ray = np.full(npx, _MISS, np.float32)
-        for g in groups:  # the nearer hit wins
+        win = np.full(npx, -1, np.int8)  # which group's hit a pixel shows
+        for gi, g in enumerate(groups):  # the nearer hit wins
             if len(g.hit_pix) == 0:
                 continue
             near = np.flatnonzero(g.hit_t < t_ray[g.hit_pix])
             p = g.hit_pix[near]
             t_ray[p] = g.hit_t[near]
-            rad_f[p] = g.hit_col[near]
+            win[p] = gi
             part_f[p] = g.hit_pid[near]
+        for gi, g in enumerate(groups):  # shade the winners only
+            if len(g.hit_pix) == 0:
+                continue
+            rows = np.flatnonzero(win[g.hit_pix] == gi)
+            if len(rows):
+                rad_f[g.hit_pix[rows]] = g.colours(rows, origin, st.tile_rays, threads)
         rect = None
         if box is not None:
             p = _select_in_box(grid, W, H, box, st.tile_rays, extents)
@@ -644,33 +830,40 @@ class Renderer:
             vs, us = vs + a, us + c
             n_edge = len(vs)
             S2 = S * S
-            cells = (np.arange(S2) % S, np.arange(S2) // S)
             pix = vs.astype(np.int64) * W + us
             centre = grid[vs + 1, us + 1]  # the pixel-centre rays
 
+            rays = self._sample_rays(key_cam, npx, S, store)
+            ray_rows = rays.rows(pix, us, vs, grid, R, st.seed, threads, st.tile_rays)
+
             def rays_of(k):
-                jit = _pixel_jitter(us[k], vs[k], S2, st.seed)
-                ou = (cells[0][None, :] + jit[:, :, 0]) / S - 0.5
-                ov = (cells[1][None, :] + jit[:, :, 1]) / S - 0.5
-                xy = _sample_xy(grid, (us[k][:, None] + ou).ravel(), (vs[k][:, None] + ov).ravel())
-                return xy, _world_dirs(xy, R)[0]
+                """The sample rays of edge pixels k (S2 per pixel in a row)."""
+                r = ray_rows[k]
+                return rays.xy[r].reshape(-1, 2), rays.dirs[r].reshape(-1, 3)
 
             best_t = np.full((n_edge, S2), _MISS, np.float32)
-            best_c = np.empty((n_edge, S2, 3), np.float32)
-            best_c[:] = shade_bg
-            for g in groups:
+            best_g = np.full((n_edge, S2), -1, np.int8)
+            found = []
+            for gi, g in enumerate(groups):
                 # a sample lies within ~0.5 px of its pixel centre: pixels whose centre is
                 # outside the group's box widened by 2 px more cannot reach it
                 cand = _in_box(centre, g.wide_box)
                 if len(cand) == 0:
                     continue
-                t, col = g.samples(pix[cand], lambda k, cand=cand: rays_of(cand[k]), origin, S2, npx,
-                                   st.tile_rays, threads)
-                bt, bc = best_t[cand], best_c[cand]
+                t, rows = g.samples(pix[cand], lambda k, cand=cand: rays_of(cand[k]), origin, S2, npx,
+                                    st.tile_rays, threads)
+                bt, bg = best_t[cand], best_g[cand]
                 near = t < bt
                 bt[near] = t[near]
-                bc[near] = col[near]
-                best_t[cand], best_c[cand] = bt, bc
+                bg[near] = gi
+                best_t[cand], best_g[cand] = bt, bg
+                found.append((gi, g, cand, rows))
+            best_c = np.empty((n_edge, S2, 3), np.float32)
+            best_c[:] = shade_bg
+            for gi, g, cand, rows in found:  # shade the winning samples only
+                k, s = np.nonzero(best_g[cand] == gi)
+                if len(k):
+                    best_c[cand[k], s] = g.sample_colours(rows[k], s, origin, st.tile_rays, threads)
             radiance[vs, us] = best_c.mean(axis=1)
         t_aa = time.perf_counter()
 
@@ -719,10 +912,16 @@ class _Shader:
         idx = r["idx"]
         if len(idx) == 0:
             return col, pid, t_out
+        t_out[idx] = r["t"]
+        col[idx], pid[idx] = self.hits(origin, dirs[idx], r["t"], r["prim"], r["uv"])
+        return col, pid, t_out
+
+    def hits(self, origin: np.ndarray, d: np.ndarray, t: np.ndarray, prim: np.ndarray, uv: np.ndarray):
+        """(colour (n,3), part index (n,)) of n hits: ray directions d, distances t, triangles
+        prim and barycentrics uv (per hit alone: a hit's colour never depends on the others)."""
         g = self.geom
-        t, prim, uv = r["t"], r["prim"], r["uv"]
-        d = dirs[idx]
-        t_out[idx] = t
+        if len(t) == 0:
+            return np.zeros((0, 3), np.float32), np.zeros(0, np.int16)
         pos = d * t[:, None]
         pos += origin[None, :]
         w0 = (1.0 - uv[:, 0] - uv[:, 1])[:, None]
@@ -731,12 +930,12 @@ class _Shader:
         nrm = vt[:, 0] * w0
         nrm += vt[:, 1] * w1
         nrm += vt[:, 2] * w2
-        nrm *= (np.float32(1.0) / np.sqrt(np.maximum((nrm * nrm).sum(axis=1), np.float32(1e-20))))[:, None]
+        nrm *= (np.float32(1.0) / np.sqrt(np.maximum(_dot3(nrm, nrm), np.float32(1e-20))))[:, None]
         fn = g.face_normals[prim]
-        crease = (nrm * fn).sum(axis=1) < 0.7  # sharp edge: keep the facet normal
+        crease = _dot3(nrm, fn) < 0.7  # sharp edge: keep the facet normal
         nrm[crease] = fn[crease]
         tpart = g.tri_part[prim]
-        flip = ((nrm * d).sum(axis=1) > 0) & g.two_sided[tpart]  # back face of a two-sided part
+        flip = (_dot3(nrm, d) > 0) & g.two_sided[tpart]  # back face of a two-sided part
         nrm[flip] *= np.float32(-1.0)
         rt = g.tri_rest[prim]
         rest = rt[:, 0] * w0
@@ -755,9 +954,7 @@ class _Shader:
             albedo[sel] = a
         np.clip(albedo, 0.0, 1.0, out=albedo)
         albedo *= self._irradiance(pos, nrm)[:, None]
-        col[idx] = albedo
-        pid[idx] = tpart
-        return col, pid, t_out
+        return albedo, tpart.astype(np.int16)
 
     def _irradiance(self, pos: np.ndarray, nrm: np.ndarray) -> np.ndarray:
         """Ambient + sum over light samples of w * max(0, n.L) / |L|^3 (L unnormalised),
