@@ -168,6 +168,11 @@ class MotionPlan:
         with self._lock:
             return bool(self._moves) and self._moves[-1].t0 <= t < self._moves[-1].t_end
 
+    def moves(self) -> list[Move]:
+        """The moves kept in the history (the last 64), oldest first."""
+        with self._lock:
+            return list(self._moves)
+
     def accel_segments(self, since: float = -math.inf) -> list[tuple[float, float, float]]:
         """All (t_start, t_end, deg/s^2) segments that end after `since`."""
         with self._lock:

@@ -387,7 +387,7 @@ def _grid_rss(groups, fs: np.ndarray, zs: np.ndarray) -> np.ndarray:
 
 
 FREQ_RANGE_HZ = (0.5, 25.0)  # searched when the seedling's frequency is not known yet
-IDENTIFY_PERIODS = 1.25  # periods of the swing watched before its frequency and damping are trusted
+IDENTIFY_PERIODS = 2.5  # periods of the swing watched before its frequency and damping are trusted
 MAX_SWAY_HZ = 15.0  # stiffest seedling expected (the massoniana population tops out near 11 Hz)
 
 
@@ -427,8 +427,31 @@ def fit_sway(samples, prior: SwayEstimate | None = None, t_ref: float = 0.0,
         fstep = float(fs[1] / fs[0]) if len(fs) > 1 else 1.01
         fs = f * np.geomspace(1 / fstep, fstep, 15)
         zs = np.clip(z * np.geomspace(0.5, 2.0, 15), 0.003, 0.6)
+    f, z = _refine(groups, f, z, (lo, hi))
     coefs, rss, _ = _linear_fit(groups, f, z)
     return SwayFit(f, z, coefs, math.sqrt(rss / size), t_ref, n)
+
+
+def _refine(groups, f: float, z: float, freq_range_hz: tuple[float, float]) -> tuple[float, float]:
+    """Least-squares (f, ζ) from the grid's best point (scipy's trust-region solver over
+    the variable projection's residuals): the grid's steps are a percent in frequency and
+    a few in damping, and a short record's damping is worth the last digits."""
+    from scipy.optimize import least_squares
+
+    lo, hi = freq_range_hz
+
+    def resid(p):
+        return _linear_fit(groups, math.exp(p[0]), p[1])[2]
+
+    x0 = [math.log(f), z]
+    try:
+        sol = least_squares(resid, x0, bounds=([math.log(lo), 0.002], [math.log(hi), 0.7]), x_scale=[0.01, 0.01],
+                            diff_step=1e-4, max_nfev=60)
+    except (ValueError, np.linalg.LinAlgError):
+        return f, z
+    if not sol.success and sol.cost > 0.5 * float((resid(x0) ** 2).sum()):
+        return f, z
+    return float(math.exp(sol.x[0])), float(sol.x[1])
 
 
 def wait_predictive(camera: Camera | Sequence[Camera], clock: Clock, threshold_px: float, frame_interval_s: float,

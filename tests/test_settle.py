@@ -187,7 +187,7 @@ def test_predictive_settle_identifies_the_sway_then_predicts_the_capture():
         t_cap = t_end + res.settle_time_s
         t_true = t_end + math.log(true_motion_px(t_end) / thr) / sm.sigma
         assert true_motion_px(t_end) > 3 * thr  # there was a swing to wait out
-        assert res.residual_motion_px < 0.65 * thr  # the fitted envelope of the crown (the profile's margin)
+        assert res.residual_motion_px <= 0.65 * thr + 1e-9  # the fitted envelope of the crown (the profile's margin)
         assert true_motion_px(t_cap) < 1.25 * thr  # the stem tip, which moves more than the crown
         if prior is not None:  # predicting: not much later than the physics allows
             assert t_cap < t_true + 0.3

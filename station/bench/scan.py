@@ -180,15 +180,34 @@ def _scan_one(st, prof, seed: int, views: int, size, settle_width: int, mode: st
                              "img_px_per_mm_end": _image_gain(sst, size, sm, top,
                                                               sim.turntable.motion.angle_at(t_end))})
         move_s = _union_s(segs, t0)
-        ident = d.capturer.sway
+        steps = _shaped_steps(sim.turntable.motion, sm, t0)
+        first = d.capturer.identification  # the first step's fit: what the shaper was made for
+        ident = first.fit.estimate() if first is not None and first.fit is not None else d.capturer.sway
         return {"seed": seed, "total_s": total, "move_s": move_s, "views": per_view, "sway": sm,
                 "phases": {"rotate": d.timings["rotate"], **d.capturer.timings},
                 "warnings": sum(1 for r in recs if r.get("settle_warning")),
                 "identified": None if ident is None else (ident.freq_hz, ident.damping_ratio),
-                "shaped": bool(getattr(devices.turntable, "shaper", ()))}
+                "shaped": bool(getattr(devices.turntable, "shaper", ())), "shaped_steps": steps}
     finally:
         devices.close()
         sim.close()
+
+
+def _shaped_steps(motion, sm, since: float) -> list[float]:
+    """For every shaped move of the scan: the swing it leaves on a plant at rest, relative
+    to the same move unshaped (the sway model's truth, each from rest: the shaper's own
+    effect, without the swing the previous view left, which a capture at the threshold
+    carries into the next move)."""
+    from firmware_sim.motion import Move, ShapedMove
+
+    out = []
+    for m in motion.moves():
+        if not isinstance(m, ShapedMove) or m.t0 < since:
+            continue
+        plain = Move(m.t0, m.start_deg, m.delta_deg, m.v_max, m.a_max)
+        a_plain = sm.amplitude_mm(plain.t_end, plain.accel_segments())
+        out.append(sm.amplitude_mm(m.t_end, m.accel_segments()) / a_plain if a_plain > 0 else 0.0)
+    return out
 
 
 def _worker_init(render_threads: int) -> None:
@@ -316,6 +335,8 @@ def _run(args) -> int:
                     row[f"{m}_freq_rel_err"] = round(abs(f - sm.natural_freq_hz) / sm.natural_freq_hz, 4)
                 if m == "shaped":
                     row["shaped_moves"] = r["shaped"]
+                    if r["shaped_steps"]:
+                        row["shaped_step_swing_rel_max"] = round(max(r["shaped_steps"]), 4)
         per.append(row)
     if "shaped" in runs:
         errs = [abs(r["identified"][0] - r["sway"].natural_freq_hz) / r["sway"].natural_freq_hz
@@ -323,6 +344,10 @@ def _run(args) -> int:
         summaries["shaped"]["identified_freq_rel_err_max"] = round(max(errs), 4) if errs else None
         summaries["shaped"]["shaper"] = mode_profile(prof, "shaped", args.shaper).scan.shaper
         summaries["shaped"]["shaped_seedlings"] = sum(1 for r in runs["shaped"] if r["shaped"])
+        steps = [x for r in runs["shaped"] for x in r["shaped_steps"]]
+        # the swing a shaped step leaves, relative to the same step unshaped (truth, from rest)
+        summaries["shaped"]["shaped_step_swing_rel_max"] = round(max(steps), 4) if steps else None
+        summaries["shaped"]["shaped_step_swing_rel_mean"] = round(float(np.mean(steps)), 4) if steps else None
     figures = {"seedlings": len(seeds), "views": views, "clock": "simulated seconds (write: real seconds)",
                "camera_size": f"{w}x{h}"}
     if "adaptive" in runs:
