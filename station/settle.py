@@ -432,16 +432,30 @@ def fit_sway(samples, prior: SwayEstimate | None = None, t_ref: float = 0.0,
     return SwayFit(f, z, coefs, math.sqrt(rss / size), t_ref, n)
 
 
-def _refine(groups, f: float, z: float, freq_range_hz: tuple[float, float]) -> tuple[float, float]:
+DAMPING_PRIOR = (0.06, 0.02)  # seedlings' damping ratio: mean, spread (the population's 0.05-0.07)
+
+
+def _refine(groups, f: float, z: float, freq_range_hz: tuple[float, float],
+            damping_prior: tuple[float, float] | None = DAMPING_PRIOR) -> tuple[float, float]:
     """Least-squares (f, ζ) from the grid's best point (scipy's trust-region solver over
-    the variable projection's residuals): the grid's steps are a percent in frequency and
-    a few in damping, and a short record's damping is worth the last digits."""
+    the variable projection's residuals), with a prior on ζ (a MAP estimate).
+
+    A step's frames span a few periods of a swing often barely above the tracker's noise:
+    the frequency comes out within a few percent, but the damping alone (which sets when
+    the predicted envelope crosses the threshold, and a shaper's amplitudes) came out
+    anywhere from 0.006 to 0.16 on seedlings whose true damping is 0.05-0.07. The prior
+    term, (ζ - mean) / spread in units of the fit's noise, leaves a clear swing's
+    damping to its data and pulls a faint one's towards the population's."""
     from scipy.optimize import least_squares
 
     lo, hi = freq_range_hz
+    noise = math.sqrt(max(_linear_fit(groups, f, z)[1], 1e-12) / max(sum(g[1].size for g in groups), 1))
 
     def resid(p):
-        return _linear_fit(groups, math.exp(p[0]), p[1])[2]
+        r = _linear_fit(groups, math.exp(p[0]), p[1])[2]
+        if damping_prior is None:
+            return r
+        return np.append(r, noise * (p[1] - damping_prior[0]) / damping_prior[1])
 
     x0 = [math.log(f), z]
     try:
