@@ -20,9 +20,8 @@ def test_shaped_scan_identifies_the_sway_and_shapes_later_moves(tmp_path):
     st = binned(load_station(ROOT / "profiles" / "station-sim.yaml"), 160, 115)
     prof = load_profile(ROOT / "profiles" / "massoniana-1y.yaml")
     prof = mode_profile(dataclasses.replace(prof, scan=dataclasses.replace(prof.scan, views=2)), "shaped", "zv")
-    # seed 0: 1.56 Hz, a real swing, identified within 0.3 %. Not every seedling does as well
-    # (seed 15, 3.5 Hz, comes out 18 % high at these 160 px settle frames; seed 7's shaped step
-    # still leaves 76 % of a plain step's swing): `station bench scan` reports both over a batch
+    # seed 0: 1.56 Hz, a real swing, identified within 0.3 %. `station bench scan` reports the
+    # identification of every seedling of a batch and the swing its shaped steps start
     run = _scan_one(st, prof, 0, 2, (160, 115), 96, "shaped", None, tmp_path)
     sm = run["sway"]
     f, _ = run["identified"]
@@ -33,7 +32,11 @@ def test_shaped_scan_identifies_the_sway_and_shapes_later_moves(tmp_path):
     step = plan.plan(0.0, 5.0, prof.scan.speed_dps, prof.scan.accel_dps2)
     plain = sm.amplitude_mm(step.t_end, plan.accel_segments())  # what a plain step leaves
     for v in run["views"][1:]:
-        assert v["amp_end"] < 0.5 * plain  # measured on the simulated plant (seed 0: 32 % of plain)
+        # measured on the simulated plant (seed 0: 32 % of plain): most of it is the swing the
+        # previous view left at its capture (at the threshold), which runs on through the move
+        assert v["amp_end"] < 0.5 * plain
+    # what the shaped steps themselves start, against the same steps unshaped (from rest)
+    assert run["shaped_steps"] and max(run["shaped_steps"]) < 0.05
     folder = next((tmp_path / "scans").iterdir())
     events = [line for line in (folder / "events.jsonl").read_text().splitlines() if "sway_identified" in line]
     assert len(events) == 1 and '"impulses": [[0.0' in events[0]

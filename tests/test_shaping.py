@@ -79,3 +79,28 @@ def test_shaper_table_codec_and_what_the_controller_refuses():
     with pytest.raises(ValueError, match="unknown shaper"):
         shaper("bang", 2.0, 0.05)
     assert math.isclose(sum(a for _, a in shaper("ei", 3.0, 0.1)), 1.0)
+
+
+@pytest.mark.parametrize("f,zeta", [(1.56, 0.053), (11.0, 0.056)])
+@pytest.mark.parametrize("name", SHAPERS)
+def test_a_shaped_step_through_the_register_table_leaves_almost_no_swing_of_its_own(name, f, zeta):
+    """The turntable gets the shaper as 0.1 ms / 1e-4 counts (MOVE_SHAPED's table): at the
+    stiffest seedling's 11 Hz that quantisation must not spoil the cancellation. And the
+    bench's measure of a shaped step is the swing the step itself starts: a swing the
+    previous view left (a capture at the threshold leaves one) runs on through the move;
+    counted in, it made well-tuned shaped steps look like 32-76 % of a plain one."""
+    from station.bench.scan import _shaped_steps
+
+    sm = SwayModel(f, zeta, 0.01)
+    table = R.decode_shaper_block(R.shaper_block(shaper(name, f, zeta)))
+    plan = MotionPlan()
+    first = plan.plan(0.0, 30.0, 45.0, 180.0)  # a plain step: it swings, then the shaped one starts
+    shaped = plan.plan(first.t_end + 0.05, 30.0, 45.0, 180.0, impulses=table)
+    (own,) = _shaped_steps(plan, sm, 0.0)
+    assert own < (0.06 if name == "ei" else 0.01)  # EI keeps a designed 5 %
+    alone = MotionPlan()
+    plain = alone.plan(0.0, 30.0, 45.0, 180.0)
+    plain_swing = sm.amplitude_mm(plain.t_end, alone.accel_segments())
+    carried = sm.amplitude_mm(shaped.t_end, plan.accel_segments())
+    if f < 2:  # a floppy seedling: the first step's swing is still there at the shaped step's end
+        assert carried > 0.3 * plain_swing
