@@ -144,6 +144,28 @@ def test_fit_recovers_a_damped_oscillation_from_uneven_samples():
     assert fit_sway((t[:3], d[:3])) is None  # too few samples to say anything
 
 
+def _damped(f, z, amp, noise, span, n, seed):
+    rng = np.random.default_rng(seed)
+    w = 2 * math.pi * f
+    t = np.sort(rng.uniform(0.0, span, n))
+    x = 0.1 + amp * np.exp(-z * w * t) * np.cos(w * math.sqrt(1 - z * z) * t + 0.7)
+    return t, np.stack([x, -0.5 * x], axis=1) + rng.normal(0, noise, (n, 2))
+
+
+def test_identified_damping_is_the_data_s_when_clear_and_near_the_population_s_when_faint():
+    """The refinement's prior on ζ (settle.DAMPING_PRIOR): a clear swing keeps its own
+    damping, even far from the prior; one at the tracker's noise no longer comes out
+    anywhere between 0.006 and 0.16 (the bench's seeds 17 and 15 before the prior)."""
+    from station.settle import DAMPING_PRIOR
+
+    clear = fit_sway(_damped(3.0, 0.15, 1.0, 0.005, 2.5 / 3.0, 80, 1))
+    assert clear.damping_ratio == pytest.approx(0.15, abs=0.01) and clear.freq_hz == pytest.approx(3.0, rel=0.01)
+    faint = [fit_sway(_damped(3.5, 0.057, 0.1, 0.05, 2.5 / 3.5, 36, s)) for s in range(8)]  # without: 0.04-0.24
+    zs = [fit.damping_ratio for fit in faint]
+    assert all(abs(z - DAMPING_PRIOR[0]) < DAMPING_PRIOR[1] for z in zs), zs
+    assert all(fit.freq_hz == pytest.approx(3.5, rel=0.1) for fit in faint)
+
+
 def _fast_rig(spec, frame_interval_s=0.01, size=(96, 69), exposure_us=5000.0):
     """Both cameras of the station, `size` settle frames of a 320 x 229 station, fast frames."""
     st = load_station(STATION)
