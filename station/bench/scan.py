@@ -16,7 +16,8 @@ range of their true settle times) with the real daemon, drivers and simulators:
    moves; settle frames at the profile's settle.sample_interval_s);
 5. shaped: predictive settle, and every move after the first step shaped (ZV/ZVD/EI,
    `--shaper`) for the sway mode identified on that step; identified against true
-   frequency per seedling.
+   frequency per seedling, and the swing each shaped step starts relative to the same step
+   unshaped (`shaped_step_swing_rel_*`; the sway model's truth, from rest: docs/settle.md).
 
 Physical limit: motion time + each view's true settle time (the sway model's envelope
 of frame-to-frame motion falling below the profile's threshold) + one exposure. The
