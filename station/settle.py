@@ -387,7 +387,7 @@ def _grid_rss(groups, fs: np.ndarray, zs: np.ndarray) -> np.ndarray:
 
 
 FREQ_RANGE_HZ = (0.5, 25.0)  # searched when the seedling's frequency is not known yet
-IDENTIFY_PERIODS = 1.25  # periods of the swing watched before its frequency and damping are trusted
+IDENTIFY_PERIODS = 2.5  # periods of the swing watched before its frequency and damping are trusted
 MAX_SWAY_HZ = 15.0  # stiffest seedling expected (the massoniana population tops out near 11 Hz)
 
 
@@ -427,8 +427,45 @@ def fit_sway(samples, prior: SwayEstimate | None = None, t_ref: float = 0.0,
         fstep = float(fs[1] / fs[0]) if len(fs) > 1 else 1.01
         fs = f * np.geomspace(1 / fstep, fstep, 15)
         zs = np.clip(z * np.geomspace(0.5, 2.0, 15), 0.003, 0.6)
+    f, z = _refine(groups, f, z, (lo, hi))
     coefs, rss, _ = _linear_fit(groups, f, z)
     return SwayFit(f, z, coefs, math.sqrt(rss / size), t_ref, n)
+
+
+DAMPING_PRIOR = (0.06, 0.02)  # seedlings' damping ratio: mean, spread (the population's 0.05-0.07)
+
+
+def _refine(groups, f: float, z: float, freq_range_hz: tuple[float, float],
+            damping_prior: tuple[float, float] | None = DAMPING_PRIOR) -> tuple[float, float]:
+    """Least-squares (f, ζ) from the grid's best point (scipy's trust-region solver over
+    the variable projection's residuals), with a prior on ζ (a MAP estimate).
+
+    A step's frames span a few periods of a swing often barely above the tracker's noise:
+    the frequency comes out within a few percent, but the damping alone (which sets when
+    the predicted envelope crosses the threshold, and a shaper's amplitudes) came out
+    anywhere from 0.006 to 0.16 on seedlings whose true damping is 0.05-0.07. The prior
+    term, (ζ - mean) / spread in units of the fit's noise, leaves a clear swing's
+    damping to its data and pulls a faint one's towards the population's."""
+    from scipy.optimize import least_squares
+
+    lo, hi = freq_range_hz
+    noise = math.sqrt(max(_linear_fit(groups, f, z)[1], 1e-12) / max(sum(g[1].size for g in groups), 1))
+
+    def resid(p):
+        r = _linear_fit(groups, math.exp(p[0]), p[1])[2]
+        if damping_prior is None:
+            return r
+        return np.append(r, noise * (p[1] - damping_prior[0]) / damping_prior[1])
+
+    x0 = [math.log(f), z]
+    try:
+        sol = least_squares(resid, x0, bounds=([math.log(lo), 0.002], [math.log(hi), 0.7]), x_scale=[0.01, 0.01],
+                            diff_step=1e-4, max_nfev=60)
+    except (ValueError, np.linalg.LinAlgError):
+        return f, z
+    if not sol.success and sol.cost > 0.5 * float((resid(x0) ** 2).sum()):
+        return f, z
+    return float(math.exp(sol.x[0])), float(sol.x[1])
 
 
 def wait_predictive(camera: Camera | Sequence[Camera], clock: Clock, threshold_px: float, frame_interval_s: float,
