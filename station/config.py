@@ -301,6 +301,8 @@ class ReconstructConfig:
     allowed_misses: int = field(default=1, metadata={"min": 0, "max": 10})
     # where the snapped surface sits relative to the mask's edge (px, + outwards)
     snap_tolerance_px: float = field(default=0.0, metadata={"min": -2.0, "max": 5.0})
+    # the stem inside the needle crown from bark-coloured votes in the hull (reconstruct/bark.py)
+    hidden_stem: bool = True
     # SfM: "auto" only when a camera has no turntable calibration, "check" also cross-checks
     # calibrated encoder poses (costs about a minute per 72 views), "never" refuses uncalibrated scans
     sfm: Literal["auto", "check", "never"] = "auto"

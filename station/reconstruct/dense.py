@@ -99,6 +99,12 @@ class DenseResult:
     # the views used, as (pinhole CameraModel, Silhouette of its undistorted mask): what the
     # quality check reprojects the cloud into (`Silhouette.full_mask()` one view at a time)
     silhouettes: list[tuple[object, Silhouette]] = field(default_factory=list)
+    # the carving's finest kept cells (int indices, edge voxel_mm) and the views as (pinhole
+    # model, undistorted image or None when not kept, silhouette, source view): what the bark
+    # votes inside the hull (station.reconstruct.bark) work on
+    hull_cells: np.ndarray | None = None
+    voxel_mm: float = 1.0
+    colour_views: list[tuple[object, np.ndarray | None, Silhouette, object]] = field(default_factory=list)
 
 
 @dataclass
@@ -362,4 +368,5 @@ def dense_cloud(views, profile_or_params=None, *, voxel_mm: float | None = None,
         times[k] = round(times[k], 3)
     info["counts"]["points"] = int(len(pts))
     return DenseResult(pts, colors, normals.astype(np.float32), info, spread, seen, jump,
-                       [(v.model, v.sil) for v in prepared])
+                       [(v.model, v.sil) for v in prepared], cr.cells, p.voxel_mm,
+                       [(v.model, v.image, v.sil, v.src) for v in prepared])

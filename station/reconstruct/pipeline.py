@@ -228,6 +228,17 @@ def reconstruct(folder, out_dir: Path, *, progress: Progress | None = None) -> R
         colours = colours[keep] if colours is not None else None
         normals = normals[keep] if normals is not None else None
 
+    if getattr(rc, "hidden_stem", True) and dense.hull_cells is not None and len(P):
+        with timer("hidden_stem"):
+            add_w, add_c, add_n = _hidden_stem(dense, T, frame, world, record)
+        if len(add_w):
+            P = np.concatenate([P, align_mod.apply_transform(T, add_w)])
+            world = np.concatenate([world, add_w])
+            colours = np.concatenate([colours, add_c]) if colours is not None else None
+            normals = np.concatenate([normals, _rotate_normals(T, add_n)]) if normals is not None else None
+        record["points"]["hidden_stem"] = int(len(add_w))
+        record["points"]["clean"] = int(len(P))
+
     # --- quality check -----------------------------------------------------------------
     with timer("qc"):
         qc_views = ((model, sil.full_mask()) for model, sil in dense.silhouettes) if dense.silhouettes else None
@@ -268,6 +279,36 @@ def _lid_keep(P, T, views, frame, record) -> np.ndarray:
     record["clean"]["output"] = int(keep.sum())
     record["points"]["clean"] = int(keep.sum())
     return keep
+
+
+def _hidden_stem(dense, T, frame, surface_world, record):
+    """The stem inside the needle crown (station.reconstruct.bark) from the hull's cells
+    above the pot's cap and within 1.2 rim radii of the axis (the block and the pot's own
+    colours stay out of the vote); (world points, colours, normals)."""
+    from station.reconstruct.align import apply_transform
+    from station.reconstruct.bark import hidden_stem_points
+    from station.reconstruct.views import load_view
+
+    vox = float(dense.voxel_mm)
+    cells = dense.hull_cells
+    C = apply_transform(T, (cells.astype(np.float64) + 0.5) * vox)
+    R = float(frame["alignment"]["rim"]["radius"]) * float(frame.get("scale", 1.0))
+    lid = next((s for s in record.get("clean", {}).get("steps", []) if s.get("step") == "lid_over_soil"), {})
+    floor = float(lid.get("cap_top_mm", 0.0)) + 1.0
+    sel = (C[:, 1] > floor) & (np.hypot(C[:, 0], C[:, 2]) < 1.2 * R)
+
+    def views():
+        for model, image, sil, src in dense.colour_views:
+            if image is None:  # not kept in memory (large images): read it again
+                try:
+                    image = load_view(src).image
+                except (ValueError, OSError):
+                    continue
+            yield model, image, sil.full_mask()
+
+    pts, col, nrm, info = hidden_stem_points(views(), cells[sel], vox, surface_world)
+    record["hidden_stem"] = {**info, "floor_mm": floor, "radius_mm": 1.2 * R}
+    return pts, col, nrm
 
 
 def accuracy_if_simulated(scan_path: Path, points_pot_frame: np.ndarray, scale_source: str) -> dict | None:

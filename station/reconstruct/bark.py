@@ -1,0 +1,168 @@
+"""The stem inside the needle crown, from bark-coloured votes (photo-consistency inside the hull).
+
+Why: the needles around the upper stem close its visual hull; no background ray passes
+between them, so silhouettes never make the stem a surface there (on the demo scan the
+cloud came within 2 mm of 90 % of the stem in the crown but within 1 mm of only 20 %).
+The stem still shows through the gaps: on simulated seedlings a point of the stem inside
+the crown is seen in 10-30 % of the views, and bark is redder than needles (red/green
+about 0.75 against 0.45). So each of the hull's finest cells counts the views in which
+it projects onto a bark-coloured foreground pixel (what any view sees there in front of
+it is what it would need to be to be that surface: voxel colouring's test, with the
+colour class standing in for the colour). Cells on the stem collect votes from every
+view that sees the stem through the needles; cells beside it only from the views whose
+ray grazes the stem. Cells whose share of such views reaches `min_score` are the
+stem's volume; its boundary cells (a face on a cell that is not bark, or outside the
+hull) are the stem's surface points, at half the carving voxel. Points within
+`dedup_mm` of the silhouette surface are left out (the hull already has that surface
+there: the stem below the crown, a brown pot's wall).
+
+Two passes keep the cost near the hull's surface: the carving's finest cells vote on a
+bark mask dilated by half a cell, and only those that reach `coarse_score` are split
+into 8 and vote again, sharply, on their centres.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+_OFFSETS = np.array([[a, b, c] for a in (0, 1) for b in (0, 1) for c in (0, 1)], np.int64)
+_FACES = np.array([(-1, 0, 0), (1, 0, 0), (0, -1, 0), (0, 1, 0), (0, 0, -1), (0, 0, 1)], np.int64)
+
+
+@dataclass(frozen=True)
+class BarkParams:
+    # a foreground pixel is bark when red >= min_red_green * green, green >= blue +
+    # min_green_blue and red >= min_red (bark of a pine seedling: brown at the base,
+    # green-brown at the top; needles and leaves have red/green below 0.5)
+    min_red_green: float = 0.62
+    min_green_blue: int = 8
+    min_red: int = 16
+    min_score: float = 0.3  # share of the views in frame that see bark on the cell
+    coarse_score: float = 0.2  # first pass (whole cells, dilated masks)
+    dedup_mm: float = 0.7
+
+
+def bark_mask(image: np.ndarray, foreground: np.ndarray, p: BarkParams) -> np.ndarray:
+    """(H, W) bool: foreground pixels of bark colour (see BarkParams)."""
+    im = np.asarray(image)
+    r, g, b = (im[..., k].astype(np.int16) for k in range(3))
+    return (foreground & (100 * r >= np.int16(round(100 * p.min_red_green)) * g)
+            & (g >= b + np.int16(p.min_green_blue)) & (r >= np.int16(p.min_red)))
+
+
+def _votes(X: np.ndarray, masks: list, colours: bool = False):
+    """(bark hits, views in frame[, colour sums of the hits]) of world points X over views
+    (P 3x4, cropped mask, its (row, col, height, width) in the image, the image's
+    (height, width), the image cropped alike)."""
+    hits = np.zeros(len(X), np.int32)
+    seen = np.zeros(len(X), np.int32)
+    csum = np.zeros((len(X), 3), np.float64) if colours else None
+    for P, crop, (r0, c0, h, w), (H, W), rgb in masks:
+        hc = X @ P[:, :3].T + P[:, 3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.floor(hc[:, 0] / hc[:, 2] + 0.5)
+            v = np.floor(hc[:, 1] / hc[:, 2] + 0.5)
+        front = hc[:, 2] > 1e-6
+        seen += front & (u >= 0) & (v >= 0) & (u < W) & (v < H)
+        cu, cv_ = u - c0, v - r0
+        ok = front & (cu >= 0) & (cv_ >= 0) & (cu < w) & (cv_ < h)
+        idx = np.flatnonzero(ok)
+        rr, cc = cv_[idx].astype(np.int64), cu[idx].astype(np.int64)
+        hit = crop[rr, cc] > 0
+        hits[idx[hit]] += 1
+        if colours:
+            csum[idx[hit]] += rgb[rr[hit], cc[hit]]
+    return (hits, seen, csum) if colours else (hits, seen)
+
+
+def hidden_stem_points(views, cells: np.ndarray, voxel_mm: float, surface_pts: np.ndarray,
+                       p: BarkParams = BarkParams()) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+    """Stem surface points inside the hull: (points (M,3), colours uint8, normals, figures).
+
+    `views`: (pinhole model, undistorted RGB image, foreground mask) triples (an iterable:
+    each image is needed once); `cells`: the carving's finest kept cells (int
+    indices, edge `voxel_mm`); `surface_pts`: the silhouette surface already in the cloud."""
+    info: dict = {"cells": int(len(cells))}
+    empty = (np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros((0, 3), np.float32))
+    if len(cells) == 0 or not views:
+        return (*empty, {**info, "points": 0})
+    fine_masks, coarse_masks = [], []
+    for model, image, fg in views:
+        i = model.intrinsics
+        P = i.K @ np.hstack([model.pose.R, model.pose.t[:, None]])
+        bark = bark_mask(image, fg, p)
+        rows, cols = np.flatnonzero(bark.any(axis=1)), np.flatnonzero(bark.any(axis=0))
+        if len(rows) == 0:
+            crop, roi, rgb = np.zeros((0, 0), np.uint8), (0, 0, 0, 0), np.zeros((0, 0, 3), np.uint8)
+            fine_masks.append((P, crop, roi, bark.shape, rgb))
+            coarse_masks.append((P, crop, roi, bark.shape, rgb))
+            continue
+        # the dilation: half a cell's diagonal at the scene's depth, in pixels
+        f = 0.5 * (i.fx + i.fy)
+        depth = float(np.linalg.norm(model.pose.t))
+        rad = max(1, int(math.ceil(0.87 * voxel_mm * f / depth)))
+        pad = rad + 1
+        r0, r1 = max(0, rows[0] - pad), min(bark.shape[0], rows[-1] + 1 + pad)
+        c0, c1 = max(0, cols[0] - pad), min(bark.shape[1], cols[-1] + 1 + pad)
+        crop = np.ascontiguousarray(bark[r0:r1, c0:c1]).astype(np.uint8)
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * rad + 1, 2 * rad + 1))
+        roi = (r0, c0, r1 - r0, c1 - c0)
+        rgb = np.ascontiguousarray(np.asarray(image)[r0:r1, c0:c1])
+        fine_masks.append((P, crop, roi, bark.shape, rgb))
+        coarse_masks.append((P, cv2.dilate(crop, k), roi, bark.shape, None))
+    # pass 1: whole cells
+    X1 = (cells.astype(np.float64) + 0.5) * voxel_mm
+    h1, n1 = _votes(X1, coarse_masks)
+    s1 = h1 / np.maximum(n1, 1)
+    cand = cells[s1 >= p.coarse_score]
+    info["cells_pass1"] = int(len(cand))
+    if len(cand) == 0:
+        return (*empty, {**info, "points": 0})
+    # pass 2: half cells, sharp
+    ch = (cand[:, None, :] * 2 + _OFFSETS[None]).reshape(-1, 3)
+    half = voxel_mm / 2
+    X2 = (ch.astype(np.float64) + 0.5) * half
+    h2, n2, c2 = _votes(X2, fine_masks, colours=True)
+    s2 = h2 / np.maximum(n2, 1)
+    sel = s2 >= p.min_score
+    info["half_cells_bark"] = int(sel.sum())
+    if not sel.any():
+        return (*empty, {**info, "points": 0})
+    bark_cells = ch[sel]
+    bark_rgb = np.clip(np.round(c2[sel] / np.maximum(h2[sel], 1)[:, None]), 0, 255).astype(np.uint8)
+    from station.reconstruct.carve import _keys, _member
+
+    bark_keys = np.sort(_keys(bark_cells))
+    # boundary: a face on a half cell that is not bark (a non-bark half cell of a split
+    # cell, or a cell outside the hull); faces on unsplit hull cells (interior to the
+    # hull at the carving's scale) are not boundary: those cells were never voted on
+    all_keys = np.sort(_keys(cells))
+    exposed = np.zeros(len(bark_cells), np.uint8)
+    for bit, d in enumerate(_FACES):
+        nb = bark_cells + d
+        is_bark = _member(_keys(nb), bark_keys)
+        parent_in_hull = _member(_keys(np.floor_divide(nb, 2)), all_keys)
+        split = _member(_keys(np.floor_divide(nb, 2)), np.sort(_keys(cand)))
+        # a neighbour that is not bark counts when it was voted (split) or is outside the hull
+        open_face = ~is_bark & (split | ~parent_in_hull)
+        exposed |= open_face.astype(np.uint8) << bit
+    edge = exposed > 0
+    pts = (bark_cells[edge].astype(np.float64) + 0.5) * half
+    colours = bark_rgb[edge]
+    bits = ((exposed[edge][:, None] >> np.arange(6, dtype=np.uint8)[None, :]) & 1).astype(np.float64)
+    normals = bits @ _FACES.astype(np.float64)
+    normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+    info["boundary"] = int(len(pts))
+    if len(surface_pts) and len(pts):
+        from scipy.spatial import cKDTree
+
+        dist, _ = cKDTree(np.asarray(surface_pts, np.float64)).query(pts, distance_upper_bound=p.dedup_mm)
+        new = ~np.isfinite(dist)
+        info["near_surface"] = int((~new).sum())
+        pts, normals, colours = pts[new], normals[new], colours[new]
+    info["points"] = int(len(pts))
+    return pts, colours, normals.astype(np.float32), info
