@@ -155,6 +155,9 @@ def hidden_stem_points(views, cells: np.ndarray, voxel_mm: float, surface_pts: n
     colours = bark_rgb[edge]
     bits = ((exposed[edge][:, None] >> np.arange(6, dtype=np.uint8)[None, :]) & 1).astype(np.float64)
     normals = bits @ _FACES.astype(np.float64)
+    flat = np.linalg.norm(normals, axis=1) < 1e-9  # open on opposite faces (a one-cell-thin part)
+    if flat.any():
+        normals[flat] = _FACES[np.argmax(bits[flat] > 0, axis=1)]
     normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
     info["boundary"] = int(len(pts))
     if len(surface_pts) and len(pts):
