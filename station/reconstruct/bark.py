@@ -11,10 +11,11 @@ it is what it would need to be to be that surface: voxel colouring's test, with 
 colour class standing in for the colour). Cells on the stem collect votes from every
 view that sees the stem through the needles; cells beside it only from the views whose
 ray grazes the stem. Cells whose share of such views reaches `min_score` are the
-stem's volume; its boundary cells (a face on a cell that is not bark, or outside the
-hull) are the stem's surface points, at half the carving voxel. Points within
-`dedup_mm` of the silhouette surface are left out (the hull already has that surface
-there: the stem below the crown, a brown pot's wall).
+stem's volume; its boundary cells with a face towards a cell that is not bark but
+lies inside the hull are the stem's hidden surface, at half the carving voxel. Faces
+towards the outside of the hull are the hull's own surface, which the snapped
+silhouette points already give (the stem below the crown, a brown pot's wall), and
+points within `dedup_mm` of those are left out too.
 
 Two passes keep the cost near the hull's surface: the carving's finest cells vote on a
 bark mask dilated by half a cell, and only those that reach `coarse_score` are split
@@ -24,6 +25,7 @@ into 8 and vote again, sharply, on their centres.
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 
 import cv2
@@ -42,6 +44,7 @@ class BarkParams:
     min_green_blue: int = 8
     min_red: int = 16
     min_score: float = 0.3  # share of the views in frame that see bark on the cell
+    allowed_misses: int = 1  # the carving's: a half cell inside the hull may miss this many views
     coarse_score: float = 0.2  # first pass (whole cells, dilated masks)
     dedup_mm: float = 0.7
 
@@ -54,71 +57,92 @@ def bark_mask(image: np.ndarray, foreground: np.ndarray, p: BarkParams) -> np.nd
             & (g >= b + np.int16(p.min_green_blue)) & (r >= np.int16(p.min_red)))
 
 
-def _votes(X: np.ndarray, masks: list, colours: bool = False):
-    """(bark hits, views in frame[, colour sums of the hits]) of world points X over views
-    (P 3x4, cropped mask, its (row, col, height, width) in the image, the image's
-    (height, width), the image cropped alike)."""
+@dataclass
+class _ViewMasks:
+    """One view cropped to its foreground: projection, bark (sharp and dilated), foreground, colour."""
+
+    P: np.ndarray  # 3x4 pinhole
+    shape: tuple[int, int]  # the image's (height, width)
+    r0: int
+    c0: int
+    bark: np.ndarray  # uint8 crop
+    bark_wide: np.ndarray  # uint8 crop, dilated by half a cell
+    fg: np.ndarray  # uint8 crop
+    rgb: np.ndarray  # uint8 (h, w, 3) crop
+
+
+def _votes(X: np.ndarray, views: list[_ViewMasks], which: str) -> tuple[np.ndarray, ...]:
+    """Per world point over the views: (hits of the `which` crop, views in frame[, colour
+    sums of the hits when which == "bark"])."""
     hits = np.zeros(len(X), np.int32)
     seen = np.zeros(len(X), np.int32)
-    csum = np.zeros((len(X), 3), np.float64) if colours else None
-    for P, crop, (r0, c0, h, w), (H, W), rgb in masks:
-        hc = X @ P[:, :3].T + P[:, 3]
+    csum = np.zeros((len(X), 3), np.float64) if which == "bark" else None
+    for vm in views:
+        crop = getattr(vm, which)
+        H, W = vm.shape
+        h, w = crop.shape
+        hc = X @ vm.P[:, :3].T + vm.P[:, 3]
         with np.errstate(divide="ignore", invalid="ignore"):
             u = np.floor(hc[:, 0] / hc[:, 2] + 0.5)
             v = np.floor(hc[:, 1] / hc[:, 2] + 0.5)
         front = hc[:, 2] > 1e-6
         seen += front & (u >= 0) & (v >= 0) & (u < W) & (v < H)
-        cu, cv_ = u - c0, v - r0
+        cu, cv_ = u - vm.c0, v - vm.r0
         ok = front & (cu >= 0) & (cv_ >= 0) & (cu < w) & (cv_ < h)
         idx = np.flatnonzero(ok)
         rr, cc = cv_[idx].astype(np.int64), cu[idx].astype(np.int64)
         hit = crop[rr, cc] > 0
         hits[idx[hit]] += 1
-        if colours:
-            csum[idx[hit]] += rgb[rr[hit], cc[hit]]
-    return (hits, seen, csum) if colours else (hits, seen)
+        if csum is not None:
+            csum[idx[hit]] += vm.rgb[rr[hit], cc[hit]]
+    return (hits, seen, csum) if csum is not None else (hits, seen)
+
+
+def _view_masks(model, image: np.ndarray, fg, voxel_mm: float, p: BarkParams) -> _ViewMasks:
+    """`fg`: the view's (H, W) foreground mask, or its Silhouette (cropped already)."""
+    i = model.intrinsics
+    P = i.K @ np.hstack([model.pose.R, model.pose.t[:, None]])
+    if hasattr(fg, "roi") and hasattr(fg, "_crop"):
+        r0, r1, c0, c1 = fg.roi
+        fgc = fg._crop.astype(bool)
+    else:
+        fg = np.asarray(fg, bool)
+        rows, cols = np.flatnonzero(fg.any(axis=1)), np.flatnonzero(fg.any(axis=0))
+        r0, r1, c0, c1 = (0, 0, 0, 0) if len(rows) == 0 else (rows[0], rows[-1] + 1, cols[0], cols[-1] + 1)
+        fgc = fg[r0:r1, c0:c1]
+    rgb = np.ascontiguousarray(np.asarray(image)[r0:r1, c0:c1])
+    bark = bark_mask(rgb, fgc, p).astype(np.uint8)
+    # the dilation: half a cell's diagonal at the scene's depth, in pixels
+    depth = float(np.linalg.norm(model.pose.t))
+    rad = max(1, int(math.ceil(0.87 * voxel_mm * 0.5 * (i.fx + i.fy) / depth)))
+    k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * rad + 1, 2 * rad + 1))
+    wide = cv2.dilate(bark, k) if bark.size else bark
+    return _ViewMasks(P, (i.height, i.width), int(r0), int(c0), bark, wide, fgc.astype(np.uint8), rgb)
 
 
 def hidden_stem_points(views, cells: np.ndarray, voxel_mm: float, surface_pts: np.ndarray,
                        p: BarkParams = BarkParams()) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
     """Stem surface points inside the hull: (points (M,3), colours uint8, normals, figures).
 
-    `views`: (pinhole model, undistorted RGB image, foreground mask) triples (an iterable:
-    each image is needed once); `cells`: the carving's finest kept cells (int
-    indices, edge `voxel_mm`); `surface_pts`: the silhouette surface already in the cloud."""
+    `views`: (pinhole model, undistorted RGB image, foreground mask or its Silhouette)
+    triples (an iterable: each image is needed once); `cells`: the carving's finest kept
+    cells (int indices, edge `voxel_mm`); `surface_pts`: the silhouette surface already in
+    the cloud."""
     info: dict = {"cells": int(len(cells))}
     empty = (np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros((0, 3), np.float32))
-    if len(cells) == 0 or not views:
+    if len(cells) == 0:
         return (*empty, {**info, "points": 0})
-    fine_masks, coarse_masks = [], []
-    for model, image, fg in views:
-        i = model.intrinsics
-        P = i.K @ np.hstack([model.pose.R, model.pose.t[:, None]])
-        bark = bark_mask(image, fg, p)
-        rows, cols = np.flatnonzero(bark.any(axis=1)), np.flatnonzero(bark.any(axis=0))
-        if len(rows) == 0:
-            crop, roi, rgb = np.zeros((0, 0), np.uint8), (0, 0, 0, 0), np.zeros((0, 0, 3), np.uint8)
-            fine_masks.append((P, crop, roi, bark.shape, rgb))
-            coarse_masks.append((P, crop, roi, bark.shape, rgb))
-            continue
-        # the dilation: half a cell's diagonal at the scene's depth, in pixels
-        f = 0.5 * (i.fx + i.fy)
-        depth = float(np.linalg.norm(model.pose.t))
-        rad = max(1, int(math.ceil(0.87 * voxel_mm * f / depth)))
-        pad = rad + 1
-        r0, r1 = max(0, rows[0] - pad), min(bark.shape[0], rows[-1] + 1 + pad)
-        c0, c1 = max(0, cols[0] - pad), min(bark.shape[1], cols[-1] + 1 + pad)
-        crop = np.ascontiguousarray(bark[r0:r1, c0:c1]).astype(np.uint8)
-        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * rad + 1, 2 * rad + 1))
-        roi = (r0, c0, r1 - r0, c1 - c0)
-        rgb = np.ascontiguousarray(np.asarray(image)[r0:r1, c0:c1])
-        fine_masks.append((P, crop, roi, bark.shape, rgb))
-        coarse_masks.append((P, cv2.dilate(crop, k), roi, bark.shape, None))
+    t0 = time.perf_counter()
+    masks = [_view_masks(m, im, fg, voxel_mm, p) for m, im, fg in views]
+    info["masks_s"] = round(time.perf_counter() - t0, 3)
+    if not masks:
+        return (*empty, {**info, "points": 0})
     # pass 1: whole cells
     X1 = (cells.astype(np.float64) + 0.5) * voxel_mm
-    h1, n1 = _votes(X1, coarse_masks)
+    h1, n1 = _votes(X1, masks, "bark_wide")
     s1 = h1 / np.maximum(n1, 1)
     cand = cells[s1 >= p.coarse_score]
+    info["pass1_s"] = round(time.perf_counter() - t0 - info["masks_s"], 3)
     info["cells_pass1"] = int(len(cand))
     if len(cand) == 0:
         return (*empty, {**info, "points": 0})
@@ -126,7 +150,7 @@ def hidden_stem_points(views, cells: np.ndarray, voxel_mm: float, surface_pts: n
     ch = (cand[:, None, :] * 2 + _OFFSETS[None]).reshape(-1, 3)
     half = voxel_mm / 2
     X2 = (ch.astype(np.float64) + 0.5) * half
-    h2, n2, c2 = _votes(X2, fine_masks, colours=True)
+    h2, n2, c2 = _votes(X2, masks, "bark")
     s2 = h2 / np.maximum(n2, 1)
     sel = s2 >= p.min_score
     info["half_cells_bark"] = int(sel.sum())
@@ -136,21 +160,32 @@ def hidden_stem_points(views, cells: np.ndarray, voxel_mm: float, surface_pts: n
     bark_rgb = np.clip(np.round(c2[sel] / np.maximum(h2[sel], 1)[:, None]), 0, 255).astype(np.uint8)
     from station.reconstruct.carve import _keys, _member
 
+    # which voted half cells lie inside the silhouette hull themselves (foreground in all
+    # views but `allowed_misses`): a bark face towards one of them is hidden from every
+    # silhouette (the crown's inside); a face towards a half cell outside the hull is on
+    # the hull's own surface, which the snapped silhouette points already give
+    f2, nf2 = _votes(X2, masks, "fg")
+    in_hull_half = (nf2 - f2) <= p.allowed_misses
     bark_keys = np.sort(_keys(bark_cells))
-    # boundary: a face on a half cell that is not bark (a non-bark half cell of a split
-    # cell, or a cell outside the hull); faces on unsplit hull cells (interior to the
-    # hull at the carving's scale) are not boundary: those cells were never voted on
-    all_keys = np.sort(_keys(cells))
+    voted_keys = _keys(ch)
+    order = np.argsort(voted_keys)
+    voted_sorted = voted_keys[order]
+    cell_keys = np.sort(_keys(cells))
     exposed = np.zeros(len(bark_cells), np.uint8)
+    hidden = np.zeros(len(bark_cells), bool)
     for bit, d in enumerate(_FACES):
         nb = bark_cells + d
-        is_bark = _member(_keys(nb), bark_keys)
-        parent_in_hull = _member(_keys(np.floor_divide(nb, 2)), all_keys)
-        split = _member(_keys(np.floor_divide(nb, 2)), np.sort(_keys(cand)))
-        # a neighbour that is not bark counts when it was voted (split) or is outside the hull
-        open_face = ~is_bark & (split | ~parent_in_hull)
+        k = _keys(nb)
+        is_bark = _member(k, bark_keys)
+        j = np.searchsorted(voted_sorted, k).clip(0, len(voted_sorted) - 1)
+        voted = voted_sorted[j] == k
+        nb_in_hull = np.where(voted, in_hull_half[order[j]],
+                              _member(_keys(np.floor_divide(nb, 2)), cell_keys))
+        open_face = ~is_bark & (voted | ~nb_in_hull)
         exposed |= open_face.astype(np.uint8) << bit
-    edge = exposed > 0
+        hidden |= open_face & nb_in_hull
+    edge = (exposed > 0) & hidden
+    info["boundary_on_hull_surface"] = int(((exposed > 0) & ~hidden).sum())
     pts = (bark_cells[edge].astype(np.float64) + 0.5) * half
     colours = bark_rgb[edge]
     bits = ((exposed[edge][:, None] >> np.arange(6, dtype=np.uint8)[None, :]) & 1).astype(np.float64)
@@ -168,4 +203,5 @@ def hidden_stem_points(views, cells: np.ndarray, voxel_mm: float, surface_pts: n
         info["near_surface"] = int((~new).sum())
         pts, normals, colours = pts[new], normals[new], colours[new]
     info["points"] = int(len(pts))
+    info["s"] = round(time.perf_counter() - t0, 3)
     return pts, colours, normals.astype(np.float32), info

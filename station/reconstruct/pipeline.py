@@ -304,7 +304,7 @@ def _hidden_stem(dense, T, frame, surface_world, record):
                     image = load_view(src).image
                 except (ValueError, OSError):
                     continue
-            yield model, image, sil.full_mask()
+            yield model, image, sil
 
     pts, col, nrm, info = hidden_stem_points(views(), cells[sel], vox, surface_world)
     record["hidden_stem"] = {**info, "floor_mm": floor, "radius_mm": 1.2 * R}
