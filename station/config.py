@@ -264,6 +264,10 @@ class CleanConfig:
     background_rgb_min: tuple[int, int, int] | None = None
     background_rgb_max: tuple[int, int, int] | None = None
     drop_lid: bool = True  # remove the visual hull's lid over the soil inside the rim
+    # Statistical Outlier Removal off by default: on carved clouds it removes only true
+    # surface (tuning seed 102: the removed points lie 0.25 mm from the truth, the cloud's
+    # mean is 1.2 mm), above all the needle tips at the leader (height -5.5 % -> -2.8 %)
+    sor: bool = False
     sor_neighbours: int = field(default=6, metadata={"min": 1, "max": 100})
     sor_std_ratio: float = field(default=2.0, metadata=_pos(0.1))
     voxel_mm: float = field(default=0.0, metadata=_pos(0.0))  # 0: no down-sampling

@@ -18,8 +18,9 @@ silhouette points already give (the stem below the crown, a brown pot's wall), a
 points within `dedup_mm` of those are left out too.
 
 Two passes keep the cost near the hull's surface: the carving's finest cells vote on a
-bark mask dilated by half a cell, and only those that reach `coarse_score` are split
-into 8 and vote again, sharply, on their centres.
+bark mask dilated by half a cell (which bounds the sharp vote of each of its halves),
+and only those that reach `min_score` are split into 8 and vote again, sharply, on
+their centres.
 """
 
 from __future__ import annotations
@@ -45,7 +46,6 @@ class BarkParams:
     min_red: int = 16
     min_score: float = 0.3  # share of the views in frame that see bark on the cell
     allowed_misses: int = 1  # the carving's: a half cell inside the hull may miss this many views
-    coarse_score: float = 0.2  # first pass (whole cells, dilated masks)
     dedup_mm: float = 0.7
 
 
@@ -71,31 +71,36 @@ class _ViewMasks:
     rgb: np.ndarray  # uint8 (h, w, 3) crop
 
 
-def _votes(X: np.ndarray, views: list[_ViewMasks], which: str) -> tuple[np.ndarray, ...]:
-    """Per world point over the views: (hits of the `which` crop, views in frame[, colour
-    sums of the hits when which == "bark"])."""
+def _votes(X: np.ndarray, views: list["_ViewMasks"], sharp: bool) -> tuple[np.ndarray, ...]:
+    """Per world point over the views: (bark hits, views in frame); `sharp`: the sharp bark
+    masks, and also (foreground hits, colour sums of the bark hits); else the dilated ones."""
+    X = np.asarray(X, np.float32)
     hits = np.zeros(len(X), np.int32)
     seen = np.zeros(len(X), np.int32)
-    csum = np.zeros((len(X), 3), np.float64) if which == "bark" else None
+    fg = np.zeros(len(X), np.int32) if sharp else None
+    csum = np.zeros((len(X), 3), np.float32) if sharp else None
     for vm in views:
-        crop = getattr(vm, which)
+        crop = vm.bark if sharp else vm.bark_wide
         H, W = vm.shape
         h, w = crop.shape
-        hc = X @ vm.P[:, :3].T + vm.P[:, 3]
+        P = vm.P.astype(np.float32)
+        hc = X @ P[:, :3].T + P[:, 3]
+        front = hc[:, 2] > 1e-6
         with np.errstate(divide="ignore", invalid="ignore"):
             u = np.floor(hc[:, 0] / hc[:, 2] + 0.5)
             v = np.floor(hc[:, 1] / hc[:, 2] + 0.5)
-        front = hc[:, 2] > 1e-6
         seen += front & (u >= 0) & (v >= 0) & (u < W) & (v < H)
-        cu, cv_ = u - vm.c0, v - vm.r0
-        ok = front & (cu >= 0) & (cv_ >= 0) & (cu < w) & (cv_ < h)
-        idx = np.flatnonzero(ok)
-        rr, cc = cv_[idx].astype(np.int64), cu[idx].astype(np.int64)
+        u -= vm.c0
+        v -= vm.r0
+        idx = np.flatnonzero(front & (u >= 0) & (v >= 0) & (u < w) & (v < h))
+        rr, cc = v[idx].astype(np.intp), u[idx].astype(np.intp)
         hit = crop[rr, cc] > 0
-        hits[idx[hit]] += 1
-        if csum is not None:
-            csum[idx[hit]] += vm.rgb[rr[hit], cc[hit]]
-    return (hits, seen, csum) if csum is not None else (hits, seen)
+        hi = idx[hit]
+        hits[hi] += 1
+        if sharp:
+            fg[idx[vm.fg[rr, cc] > 0]] += 1
+            csum[hi] += vm.rgb[rr[hit], cc[hit]]
+    return (hits, seen, fg, csum) if sharp else (hits, seen)
 
 
 def _view_masks(model, image: np.ndarray, fg, voxel_mm: float, p: BarkParams) -> _ViewMasks:
@@ -139,9 +144,10 @@ def hidden_stem_points(views, cells: np.ndarray, voxel_mm: float, surface_pts: n
         return (*empty, {**info, "points": 0})
     # pass 1: whole cells
     X1 = (cells.astype(np.float64) + 0.5) * voxel_mm
-    h1, n1 = _votes(X1, masks, "bark_wide")
+    h1, n1 = _votes(X1, masks, sharp=False)
     s1 = h1 / np.maximum(n1, 1)
-    cand = cells[s1 >= p.coarse_score]
+    # the dilated mask bounds the sharp test of every half cell: lossless
+    cand = cells[s1 >= p.min_score]
     info["pass1_s"] = round(time.perf_counter() - t0 - info["masks_s"], 3)
     info["cells_pass1"] = int(len(cand))
     if len(cand) == 0:
@@ -150,7 +156,7 @@ def hidden_stem_points(views, cells: np.ndarray, voxel_mm: float, surface_pts: n
     ch = (cand[:, None, :] * 2 + _OFFSETS[None]).reshape(-1, 3)
     half = voxel_mm / 2
     X2 = (ch.astype(np.float64) + 0.5) * half
-    h2, n2, c2 = _votes(X2, masks, "bark")
+    h2, n2, f2, c2 = _votes(X2, masks, sharp=True)
     s2 = h2 / np.maximum(n2, 1)
     sel = s2 >= p.min_score
     info["half_cells_bark"] = int(sel.sum())
@@ -164,8 +170,7 @@ def hidden_stem_points(views, cells: np.ndarray, voxel_mm: float, surface_pts: n
     # views but `allowed_misses`): a bark face towards one of them is hidden from every
     # silhouette (the crown's inside); a face towards a half cell outside the hull is on
     # the hull's own surface, which the snapped silhouette points already give
-    f2, nf2 = _votes(X2, masks, "fg")
-    in_hull_half = (nf2 - f2) <= p.allowed_misses
+    in_hull_half = (n2 - f2) <= p.allowed_misses
     bark_keys = np.sort(_keys(bark_cells))
     voted_keys = _keys(ch)
     order = np.argsort(voted_keys)

@@ -82,7 +82,7 @@ def voxel_downsample(points: np.ndarray, colours: np.ndarray | None, voxel: floa
 
 def clean_cloud(points: np.ndarray, colours: np.ndarray | None = None, *, background_rgb_min=(0, 0, 0),
                 background_rgb_max=(12, 12, 12), sor_neighbours: int = 6, sor_std_ratio: float = 2.0,
-                voxel_mm: float = 0.0) -> CleanResult:
+                voxel_mm: float = 0.0, sor: bool = True) -> CleanResult:
     """Background colour (when colours are given), then SOR, then optional voxels.
 
     `sor_std_ratio` is the SOR's n-sigma: the seed does not give it; 1.0 (CloudCompare's
@@ -99,9 +99,10 @@ def clean_cloud(points: np.ndarray, colours: np.ndarray | None = None, *, backgr
     else:
         steps.append({"step": "background_colour", "removed": 0, "remaining": int(len(pts)),
                       "skipped": "no colours"})
-    keep = sor_inliers(pts, sor_neighbours, sor_std_ratio)
+    keep = sor_inliers(pts, sor_neighbours, sor_std_ratio) if sor else np.ones(len(pts), bool)
     steps.append({"step": "statistical_outlier_removal", "removed": int((~keep).sum()), "remaining": int(keep.sum()),
-                  "neighbours": int(sor_neighbours), "std_ratio": float(sor_std_ratio)})
+                  "neighbours": int(sor_neighbours), "std_ratio": float(sor_std_ratio),
+                  **({} if sor else {"skipped": "off in the profile (reconstruct.clean.sor)"})})
     pts, kept = pts[keep], kept[keep]
     col = col[keep] if col is not None else None
     if voxel_mm and voxel_mm > 0 and len(pts):
@@ -123,7 +124,8 @@ def clean_with_config(points: np.ndarray, colours: np.ndarray | None, cfg, backg
     else:
         lo, hi = background
     return clean_cloud(points, colours, background_rgb_min=tuple(lo), background_rgb_max=tuple(hi),
-                       sor_neighbours=cfg.sor_neighbours, sor_std_ratio=cfg.sor_std_ratio, voxel_mm=cfg.voxel_mm)
+                       sor_neighbours=cfg.sor_neighbours, sor_std_ratio=cfg.sor_std_ratio, voxel_mm=cfg.voxel_mm,
+                       sor=getattr(cfg, "sor", True))
 
 
 def lid_points(points: np.ndarray, rim_radius_mm: float, cap_slope: float, *, wall_mm: float = 3.0,
