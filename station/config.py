@@ -292,7 +292,9 @@ class ReconstructConfig:
     # range is background; (12, 12, 12) is the box's noise, the seed's (40, 45, 50) lost the
     # shaded needles (docs/reconstruction.md)
     background_min_rgb: tuple[int, int, int] = field(default=(0, 0, 0), metadata={"min": 0, "max": 255})
-    background_max_rgb: tuple[int, int, int] = field(default=(12, 12, 12), metadata={"min": 0, "max": 255})
+    # (8, 8, 8): the box's noise never exceeds it (tuning seed 102: 1 of 10 M background pixels
+    # reaches 8, none 9); partial needle tips at the leader then stay foreground
+    background_max_rgb: tuple[int, int, int] = field(default=(8, 8, 8), metadata={"min": 0, "max": 255})
     # the platter: where a pixel's ray meets it (radius about the axis, top at y = 0), neutral
     # grey (chroma <= platter_max_chroma) up to the platter's grey + platter_tolerance is
     # background too; radius 0 turns the rule off
@@ -301,7 +303,9 @@ class ReconstructConfig:
     platter_tolerance: int = field(default=8, metadata={"min": 0, "max": 255})  # above its grey (found per view)
     platter_max_chroma: int = field(default=6, metadata={"min": 0, "max": 255})
     voxel_mm: float = field(default=1.0, metadata={"min": 0.05, "max": 50.0})
-    mask_tolerance_px: float = field(default=0.4, metadata={"min": 0.0, "max": 5.0})
+    # the carving's finest test: 0.7 px around the voxel centre keeps the leader's needle
+    # tips (tuning seed 102 with (8, 8, 8): height -2.2 % at 0.4 px, -0.7 % at 0.7 px)
+    mask_tolerance_px: float = field(default=0.7, metadata={"min": 0.0, "max": 5.0})
     allowed_misses: int = field(default=1, metadata={"min": 0, "max": 10})
     # where the snapped surface sits relative to the mask's edge (px, + outwards)
     snap_tolerance_px: float = field(default=0.0, metadata={"min": -2.0, "max": 5.0})

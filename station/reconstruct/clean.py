@@ -4,7 +4,7 @@ and, once the cloud is in the pot frame, the visual hull's lid over the soil.
 The seed paper removes every point whose colour lies in the box RGB (0,0,0)...(40,45,50)
 (the black box showing through), then runs Statistical Outlier Removal with k = 6
 neighbours. The station's box is the masks' (`reconstruct.background_*_rgb`, default
-(0,0,0)...(12,12,12)): the seed's box also removed shaded needles. Each step here
+(0,0,0)...(8,8,8)): the seed's box also removed shaded needles. Each step here
 reports how many points it removed, so a stage can record what cleaning did to a scan. Deterministic: same cloud in, same cloud out.
 """
 
@@ -81,7 +81,7 @@ def voxel_downsample(points: np.ndarray, colours: np.ndarray | None, voxel: floa
 
 
 def clean_cloud(points: np.ndarray, colours: np.ndarray | None = None, *, background_rgb_min=(0, 0, 0),
-                background_rgb_max=(12, 12, 12), sor_neighbours: int = 6, sor_std_ratio: float = 2.0,
+                background_rgb_max=(8, 8, 8), sor_neighbours: int = 6, sor_std_ratio: float = 2.0,
                 voxel_mm: float = 0.0, sor: bool = True) -> CleanResult:
     """Background colour (when colours are given), then SOR, then optional voxels.
 
@@ -120,7 +120,7 @@ def clean_with_config(points: np.ndarray, colours: np.ndarray | None, cfg, backg
     (None: the section's old keys if set, else the default box)."""
     if background is None:
         lo = getattr(cfg, "background_rgb_min", None) or (0, 0, 0)
-        hi = getattr(cfg, "background_rgb_max", None) or (12, 12, 12)
+        hi = getattr(cfg, "background_rgb_max", None) or (8, 8, 8)
     else:
         lo, hi = background
     return clean_cloud(points, colours, background_rgb_min=tuple(lo), background_rgb_max=tuple(hi),

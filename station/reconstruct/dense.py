@@ -56,7 +56,7 @@ class DenseParams:
     platter_tolerance: int = PLATTER_TOLERANCE  # grey levels above the platter's own (found per view)
     platter_max_chroma: int = PLATTER_MAX_CHROMA
     voxel_mm: float = 1.0
-    tolerance_px: float = 0.4
+    tolerance_px: float = 0.7
     # where the snapped surface sits relative to the mask's edge (px, + outwards); 0: on it
     # (tuned on simulated seeds 100-199: 0.4 px made the stem 8 % wide, 0 px 0.3 %)
     snap_tolerance_px: float = 0.0

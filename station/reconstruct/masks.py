@@ -7,7 +7,7 @@ are below (40, 45, 50)), so they read as background and the carving cut the crow
 Two rules now make a pixel background:
 
 - the box's black: every channel inside `reconstruct.background_min_rgb` ..
-  `background_max_rgb` (default (0, 0, 0) .. (12, 12, 12): the box's noise, not the
+  `background_max_rgb` (default (0, 0, 0) .. (8, 8, 8): the box's noise, not the
   plant's shade);
 - the platter's grey, told apart by geometry and colour: where a pixel's ray meets the
   platter (a disc of `platter_radius_mm` on the plane y = 0 of the plant frame, known
@@ -28,7 +28,7 @@ import numpy as np
 SEED_BACKGROUND_MIN = (0, 0, 0)
 SEED_BACKGROUND_MAX = (40, 45, 50)  # the seed's cloud-cleaning box (its point colours)
 BACKGROUND_MIN = (0, 0, 0)
-BACKGROUND_MAX = (12, 12, 12)  # the black box's noise in the images
+BACKGROUND_MAX = (8, 8, 8)  # the black box's noise in the images (none of 10 M pixels above 8)
 PLATTER_MAX_CHROMA = 6
 PLATTER_TOLERANCE = 8
 

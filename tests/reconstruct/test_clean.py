@@ -1,5 +1,7 @@
 """Cloud cleaning: background colour box, SOR (k = 6), voxels; every step counts."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -63,14 +65,19 @@ def test_profile_section_drives_cleaning():
     rc = prof.reconstruct
     c = rc.clean
     # one background box for masks and cleaning: reconstruct.background_*_rgb
-    assert (rc.background_min_rgb, rc.background_max_rgb, c.sor_neighbours) == ((0, 0, 0), (12, 12, 12), 6)
+    assert (rc.background_min_rgb, rc.background_max_rgb, c.sor_neighbours) == ((0, 0, 0), (8, 8, 8), 6)
     rng = np.random.default_rng(2)
     pts = _surface(3000, rng)
-    col = np.full((3000, 3), 10, np.uint8)
+    col = np.full((3000, 3), 6, np.uint8)
     col[:1000] = 30  # a shaded needle's colour: kept
     res = clean_with_config(pts, col, c, background=(rc.background_min_rgb, rc.background_max_rgb))
     assert res.steps[0]["removed"] == 2000 and [s["step"] for s in res.steps] == [
         "background_colour", "statistical_outlier_removal"]
+    # SOR is off in the profile (it removed only true surface on carved clouds): reported, skipped
+    assert not c.sor and res.steps[1]["removed"] == 0 and "skipped" in res.steps[1]
+    on = clean_with_config(pts, col, dataclasses.replace(c, sor=True), background=(rc.background_min_rgb,
+                                                                                  rc.background_max_rgb))
+    assert "skipped" not in on.steps[1]
 
 
 def test_the_old_cleaning_box_key_must_match_the_one_box(tmp_path):

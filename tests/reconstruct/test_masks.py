@@ -37,8 +37,8 @@ def test_seed_background_range_is_inclusive_per_channel():
 
 def test_default_box_keeps_shaded_needles():
     """Shaded needles (dark green, under the seed's (40, 45, 50)) are foreground; the box's noise is not."""
-    im = np.array([[[3, 4, 2], [12, 12, 12], [13, 30, 11], [20, 38, 14], [30, 30, 30]]], np.uint8)
-    assert foreground_mask(im).tolist() == [[False, False, True, True, True]]
+    im = np.array([[[3, 4, 2], [8, 8, 8], [9, 5, 4], [13, 30, 11], [20, 38, 14], [30, 30, 30]]], np.uint8)
+    assert foreground_mask(im).tolist() == [[False, False, True, True, True, True]]
 
 
 def test_platter_grey_is_background_only_where_the_rays_meet_the_platter():
