@@ -21,9 +21,9 @@ from station.reconstruct.masks import SEED_BACKGROUND_MAX
 
 # At 256 px a pixel is about 1.8 mm: the station's low black box (12, 12, 12) would widen
 # every edge by ~0.6 mm here, so this coarse check of the stack masks with the seed's
-# box and its snap; the station's masks are checked in test_thin_dark.py and measured on
+# box, its snap and 0.4 px carving tolerance; the station's masks are checked in test_thin_dark.py and measured on
 # full-size scans (docs/reconstruction.md).
-PARAMS = DenseParams(voxel_mm=1.5, background_max_rgb=SEED_BACKGROUND_MAX, snap_tolerance_px=0.4)
+PARAMS = DenseParams(voxel_mm=1.5, background_max_rgb=SEED_BACKGROUND_MAX, tolerance_px=0.4, snap_tolerance_px=0.4)
 
 
 @pytest.fixture(scope="module")

@@ -75,7 +75,9 @@ def test_stage_writes_the_cloud_its_pictures_and_record(processed):
     cloud = o3d.io.read_point_cloud(str(out / "cloud.ply"))
     raw = o3d.io.read_point_cloud(str(out / "cloud_raw.ply"))
     assert cloud.has_colors() and cloud.has_normals() and len(cloud.points) == on_disk["points"]["clean"]
-    assert len(raw.points) == on_disk["points"]["raw"] >= len(cloud.points) > 10_000
+    # the cleaned cloud: the raw one less what cleaning removed, plus the stem hidden in the crown
+    assert len(raw.points) == on_disk["points"]["raw"]
+    assert on_disk["points"]["raw"] + on_disk["points"].get("hidden_stem", 0) >= len(cloud.points) > 10_000
     P = np.asarray(cloud.points)
     # the pot frame: the rim at y = 0 (most points there at the rim's radius: the lid inside it
     # is removed, and the needles that now hang over the rim are few), the plant above it,
