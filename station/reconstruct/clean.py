@@ -4,7 +4,7 @@ and, once the cloud is in the pot frame, the visual hull's lid over the soil.
 The seed paper removes every point whose colour lies in the box RGB (0,0,0)...(40,45,50)
 (the black box showing through), then runs Statistical Outlier Removal with k = 6
 neighbours. The station's box is the masks' (`reconstruct.background_*_rgb`, default
-(0,0,0)...(12,12,12)): the seed's box also removed shaded needles. Each step here
+(0,0,0)...(8,8,8)): the seed's box also removed shaded needles. Each step here
 reports how many points it removed, so a stage can record what cleaning did to a scan. Deterministic: same cloud in, same cloud out.
 """
 
@@ -81,8 +81,8 @@ def voxel_downsample(points: np.ndarray, colours: np.ndarray | None, voxel: floa
 
 
 def clean_cloud(points: np.ndarray, colours: np.ndarray | None = None, *, background_rgb_min=(0, 0, 0),
-                background_rgb_max=(12, 12, 12), sor_neighbours: int = 6, sor_std_ratio: float = 2.0,
-                voxel_mm: float = 0.0) -> CleanResult:
+                background_rgb_max=(8, 8, 8), sor_neighbours: int = 6, sor_std_ratio: float = 2.0,
+                voxel_mm: float = 0.0, sor: bool = True) -> CleanResult:
     """Background colour (when colours are given), then SOR, then optional voxels.
 
     `sor_std_ratio` is the SOR's n-sigma: the seed does not give it; 1.0 (CloudCompare's
@@ -99,9 +99,10 @@ def clean_cloud(points: np.ndarray, colours: np.ndarray | None = None, *, backgr
     else:
         steps.append({"step": "background_colour", "removed": 0, "remaining": int(len(pts)),
                       "skipped": "no colours"})
-    keep = sor_inliers(pts, sor_neighbours, sor_std_ratio)
+    keep = sor_inliers(pts, sor_neighbours, sor_std_ratio) if sor else np.ones(len(pts), bool)
     steps.append({"step": "statistical_outlier_removal", "removed": int((~keep).sum()), "remaining": int(keep.sum()),
-                  "neighbours": int(sor_neighbours), "std_ratio": float(sor_std_ratio)})
+                  "neighbours": int(sor_neighbours), "std_ratio": float(sor_std_ratio),
+                  **({} if sor else {"skipped": "off in the profile (reconstruct.clean.sor)"})})
     pts, kept = pts[keep], kept[keep]
     col = col[keep] if col is not None else None
     if voxel_mm and voxel_mm > 0 and len(pts):
@@ -119,11 +120,12 @@ def clean_with_config(points: np.ndarray, colours: np.ndarray | None, cfg, backg
     (None: the section's old keys if set, else the default box)."""
     if background is None:
         lo = getattr(cfg, "background_rgb_min", None) or (0, 0, 0)
-        hi = getattr(cfg, "background_rgb_max", None) or (12, 12, 12)
+        hi = getattr(cfg, "background_rgb_max", None) or (8, 8, 8)
     else:
         lo, hi = background
     return clean_cloud(points, colours, background_rgb_min=tuple(lo), background_rgb_max=tuple(hi),
-                       sor_neighbours=cfg.sor_neighbours, sor_std_ratio=cfg.sor_std_ratio, voxel_mm=cfg.voxel_mm)
+                       sor_neighbours=cfg.sor_neighbours, sor_std_ratio=cfg.sor_std_ratio, voxel_mm=cfg.voxel_mm,
+                       sor=getattr(cfg, "sor", True))
 
 
 def lid_points(points: np.ndarray, rim_radius_mm: float, cap_slope: float, *, wall_mm: float = 3.0,
