@@ -30,7 +30,7 @@ from station.bench.report import emit
 
 
 def register(sub) -> None:
-    from station.commands.scan_cmd import DEFAULT_PROFILE, DEFAULT_STATION
+    from station.config import DEFAULT_PROFILE, DEFAULT_STATION
 
     p = sub.add_parser("farm", help="queued scans through the Celery farm: 1 worker vs several")
     p.add_argument("--scans", type=int, default=6, help="scans queued by the one station (default 6)")

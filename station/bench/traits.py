@@ -96,7 +96,7 @@ def stage_map(segmentation: str) -> dict:
 
 
 def register(sub) -> None:
-    from station.commands.scan_cmd import DEFAULT_STATION, PROFILES
+    from station.config import DEFAULT_STATION, PROFILES
 
     p = sub.add_parser("traits", help="traits against the truth over n simulated seedlings (the seed's 30)")
     p.add_argument("--n", type=int, default=30, help="seedlings (default 30)")

@@ -23,7 +23,7 @@ _UP = {"y": None, "+y": None, "-y": np.diag([1.0, -1.0, -1.0]),
 
 
 def register(sub) -> None:
-    from station.commands.scan_cmd import DEFAULT_PROFILE
+    from station.config import DEFAULT_PROFILE
 
     p = sub.add_parser("analyze", help="traits of a cloud from another scanner (PLY, PCD, XYZ/TXT)")
     p.add_argument("cloud", type=Path, metavar="CLOUD")

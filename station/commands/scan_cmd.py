@@ -18,9 +18,7 @@ from pathlib import Path
 
 log = logging.getLogger("station.scan_cmd")
 
-PROFILES = Path(__file__).resolve().parents[2] / "profiles"
-DEFAULT_STATION = PROFILES / "station-sim.yaml"
-DEFAULT_PROFILE = PROFILES / "massoniana-1y.yaml"
+from station.config import DEFAULT_PROFILE, DEFAULT_STATION, PROFILES  # noqa: F401 - re-exported
 
 
 def add_station_args(p: argparse.ArgumentParser, required: bool = False) -> None:
