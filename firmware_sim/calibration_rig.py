@@ -4,7 +4,7 @@ The turntable is the firmware simulator's Modbus slave driven through the real
 `ModbusTurntable` driver (so encoder angles come from the device, as on a real box);
 the cameras are `SimCamera`s at the simulated station's true cameras
 (`firmware_sim.station.true_cameras`: the station file's nominal poses moved by up to
-3 mm / 0.4 deg, seeded by its `sim_seed`, and its true `sim_*` lens), the very cameras
+3 mm / 0.4 deg, seeded by its `sim.seed`, and the true lens of its `sim:` section), the very cameras
 `station scan --sim` renders with, so a simulated scan's calibration is its cameras'.
 `seed` draws the rest (table start angle, block placement, sensor noise).
 """
@@ -75,7 +75,7 @@ def build_sim_rig(station, width: int | None = None, height: int | None = None, 
                   supersample: int = 3, exposure_us: float = 80_000.0, noise_sigma: float = 1.0,
                   board_margin_mm: float | None = None, with_panel: bool = False) -> SimRig:
     """A simulated box for `station` (a StationConfig). `width`/`height` bin the sensors
-    (tests use small images); the true cameras are the station's (`sim_seed`); `seed` fixes
+    (tests use small images); the true cameras are the station's (`sim.seed`); `seed` fixes
     the table's start, the block's placement and the sensor noise."""
     rng = np.random.default_rng(seed)
     clock = VirtualClock()

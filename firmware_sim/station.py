@@ -10,8 +10,8 @@ ground truth, the true camera parameters) is available for tests and is written 
 every simulated scan at its creation (ground_truth.json).
 
 One world: the true cameras (`true_cameras`) are the station file's nominal poses moved
-by a small perturbation seeded by the station file's `sim_seed`, with the configured
-true lens; `station calibrate --sim` (firmware_sim/calibration_rig.py) and the scans
+by a small perturbation seeded by the station file's `sim.seed`, with the true lens of
+its `sim:` section; `station calibrate --sim` (firmware_sim/calibration_rig.py) and the scans
 here use the same ones, so a simulated scan's calibration is its cameras'. Frames
 smaller than the station file's sensor are that sensor binned, as on the calibration rig.
 """
@@ -67,14 +67,22 @@ class TrueCamera:
         return i if (i.width, i.height) == (width, height) else i.scaled(width, height)
 
 
+def true_intrinsics(station: StationConfig, name: str) -> Intrinsics:
+    """Camera `name`'s true lens at its width x height: the station file's nominal lens with
+    the `sim:` section's distortion and principal offset (what calibration must recover)."""
+    cc, sim = station.camera(name), station.sim.camera(name)
+    return Intrinsics.from_lens(cc.width, cc.height, cc.focal_mm, cc.pixel_um, sim.distortion,
+                                sim.principal_offset_px)
+
+
 def true_cameras(station: StationConfig, seed: int | None = None) -> dict[str, TrueCamera]:
-    """The simulated station's true cameras (seed: the station file's `sim_seed`). Each camera
+    """The simulated station's true cameras (seed: the station file's `sim.seed`). Each camera
     draws from its own stream, so adding a camera does not move the others."""
-    seed = int(station.sim_seed if seed is None else seed)
+    seed = int(station.sim.seed if seed is None else seed)
     out = {}
     for cc in station.cameras:
         rng = np.random.default_rng([seed, zlib.crc32(cc.name.encode("utf-8"))])
-        out[cc.name] = TrueCamera(cc.name, cc.sim_true_intrinsics(),
+        out[cc.name] = TrueCamera(cc.name, true_intrinsics(station, cc.name),
                                   perturbed_pose(cc.nominal_pose(), rng, TRUE_POSE_SHIFT_MM, TRUE_POSE_TURN_DEG))
     return out
 
@@ -82,10 +90,18 @@ def true_cameras(station: StationConfig, seed: int | None = None) -> dict[str, T
 def binned_camera(cc: CameraConfig, width: int, height: int) -> CameraConfig:
     """The camera entry for its sensor binned to `width` x `height`: bigger pixels, same lens,
     so the nominal lens of the copy next to a scan still describes the images."""
-    k = cc.width / width
-    dx, dy = cc.sim_principal_offset_px
-    return dataclasses.replace(cc, width=width, height=height, pixel_um=cc.pixel_um * k,
-                               sim_principal_offset_px=(dx / k, dy * height / cc.height))
+    return dataclasses.replace(cc, width=width, height=height, pixel_um=cc.pixel_um * cc.width / width)
+
+
+def binned_station(station: StationConfig, width: int, height: int) -> StationConfig:
+    """The station with every camera binned to `width` x `height` (binned_camera), its `sim:`
+    lenses' principal offsets scaled with them."""
+    cams = {c.name: c for c in station.cameras}
+    sim = {n: dataclasses.replace(s, principal_offset_px=(s.principal_offset_px[0] * width / cams[n].width,
+                                                          s.principal_offset_px[1] * height / cams[n].height))
+           for n, s in station.sim.cameras.items()}
+    return dataclasses.replace(station, cameras=tuple(binned_camera(c, width, height) for c in station.cameras),
+                               sim=dataclasses.replace(station.sim, cameras=sim))
 
 
 class _WiredWorld(StationWorld):
@@ -144,7 +160,8 @@ class SimulatedStation:
                 changes["panel"] = None
             if self.camera_size is not None:
                 w, h = self.camera_size
-                changes["cameras"] = tuple(binned_camera(c, w, h) for c in st.cameras)
+                binned = binned_station(st, w, h)
+                changes["cameras"], changes["sim"] = binned.cameras, binned.sim
             if self.data_dir is not None:
                 changes["data_dir"] = Path(self.data_dir)
             self.station = dataclasses.replace(st, **changes)
@@ -188,7 +205,7 @@ class SimulatedStation:
         if self._gt is None:
             sizes = {c.name: (c.width, c.height) for c in self.station.cameras}
             self._gt = {**ground_truth(self.seedling),
-                        **station_truth(self.true_cameras, sizes, self.world.block, self.base.sim_seed)}
+                        **station_truth(self.true_cameras, sizes, self.world.block, self.base.sim.seed)}
         return self._gt
 
     def scan_files(self) -> dict[str, bytes]:

@@ -31,8 +31,6 @@ station:
       position_mm: [0.0, 170.0, -1150.0]
       look_at_mm: [0.0, 170.0, 0.0]
       focal_tolerance_rel: 0.05
-      sim_distortion: [-0.28, 0.12, 0.0004, -0.0003, 0.0]
-      sim_principal_offset_px: [12.0, -9.0]
     - name: oblique
       driver: sim
       width: 3840
@@ -42,8 +40,6 @@ station:
       position_mm: [0.0, 760.0, -880.0]
       look_at_mm: [0.0, 110.0, 0.0]
       focal_tolerance_rel: 0.05
-      sim_distortion: [-0.22, 0.08, -0.0002, 0.0005, 0.0]
-      sim_principal_offset_px: [-15.0, 6.0]
   calibration_block:
     size_mm: [40.0, 60.0, 30.0]
     position_mm: [95.0, 0.0]
@@ -57,3 +53,14 @@ station:
     min_images: 15
     max_rms_px: 0.5
     max_age_days: 180
+  # Read only by the simulator (station sim, --sim; docs/config.md): the true lens of
+  # each camera, which calibration must recover. A real station leaves it out.
+  sim:
+    seed: 0
+    cameras:
+      front:
+        distortion: [-0.28, 0.12, 0.0004, -0.0003, 0.0]
+        principal_offset_px: [12.0, -9.0]
+      oblique:
+        distortion: [-0.22, 0.08, -0.0002, 0.0005, 0.0]
+        principal_offset_px: [-15.0, 6.0]

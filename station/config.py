@@ -17,7 +17,13 @@ from station.camera_model import Intrinsics, Pose
 from station.schema import ConfigError, compose_file, load_node, load_yaml, root_keys, to_plain
 
 __all__ = ["ConfigError", "StationConfig", "Profile", "load_station", "load_profile",
-           "load_any", "to_plain"]
+           "load_any", "to_plain", "PROFILES", "DEFAULT_STATION", "DEFAULT_PROFILE"]
+
+# The shipped station file and profile: the defaults of the commands and the benches
+# (here, below both, so that a bench need not import a command for them).
+PROFILES = Path(__file__).resolve().parents[1] / "profiles"
+DEFAULT_STATION = PROFILES / "station-sim.yaml"
+DEFAULT_PROFILE = PROFILES / "massoniana-1y.yaml"
 
 
 def _pos(x: float = 0.0) -> dict:
@@ -70,9 +76,6 @@ class CameraConfig:
     pixel_format: str | None = None
     exposure_us: float | None = None
     focal_tolerance_rel: float = field(default=0.05, metadata={"min": 0.0, "max": 1.0})
-    # The simulator's true lens (the station does not know these; calibration finds them).
-    sim_distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)
-    sim_principal_offset_px: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self) -> None:
         if self.driver == "genicam" and self.cti is None:
@@ -82,13 +85,35 @@ class CameraConfig:
         """What the lens and sensor datasheets predict: no distortion, centred."""
         return Intrinsics.from_lens(self.width, self.height, self.focal_mm, self.pixel_um)
 
-    def sim_true_intrinsics(self) -> Intrinsics:
-        """The simulator's true camera (sim only)."""
-        return Intrinsics.from_lens(self.width, self.height, self.focal_mm, self.pixel_um,
-                                    self.sim_distortion, self.sim_principal_offset_px)
-
     def nominal_pose(self) -> Pose:
         return Pose.look_at(self.position_mm, self.look_at_mm)
+
+
+@dataclass(frozen=True)
+class SimCameraConfig:
+    """One simulated camera's true lens: the station does not know it, calibration finds it."""
+
+    distortion: tuple[float, float, float, float, float] = (0.0, 0.0, 0.0, 0.0, 0.0)  # k1 k2 p1 p2 k3
+    principal_offset_px: tuple[float, float] = (0.0, 0.0)  # at the camera's width x height
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """The `sim:` section: read only by the simulator (`station sim`, `--sim`); a real
+    station leaves it out (docs/config.md)."""
+
+    # seed of the true camera poses (nominal + up to 3 mm / 0.4 deg), the same for
+    # calibration and scanning (firmware_sim.station.true_cameras)
+    seed: int = field(default=0, metadata=_pos(0))
+    cameras: dict[str, SimCameraConfig] = field(default_factory=dict)
+
+    def camera(self, name: str) -> SimCameraConfig:
+        """The true lens of camera `name` (an ideal one where the section names none)."""
+        return self.cameras.get(name, SimCameraConfig())
+
+
+class ConfigDeprecationWarning(FutureWarning):
+    """An old station file key that still loads (shown by default, unlike DeprecationWarning)."""
 
 
 @dataclass(frozen=True)
@@ -149,10 +174,8 @@ class StationConfig:
     lights: LightsConfig = field(default_factory=LightsConfig)
     calibration_block: BlockConfig = field(default_factory=BlockConfig)
     calibration: CalibrationConfig = field(default_factory=CalibrationConfig)
-    # The simulator's seed for its true camera poses (nominal + up to 3 mm / 0.4 deg), the
-    # same for calibration and scanning (firmware_sim.station.true_cameras).
-    sim_seed: int = field(default=0, metadata=_pos(0))
     processing: ProcessingConfig = field(default_factory=ProcessingConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
 
     def __post_init__(self) -> None:
         if not self.cameras:
@@ -161,6 +184,10 @@ class StationConfig:
         dupes = sorted(n for n, k in names.items() if k > 1)
         if dupes:
             raise ValueError(f"cameras: names must be unique, repeated: {', '.join(dupes)}")
+        stray = sorted(set(self.sim.cameras) - set(names))
+        if stray:
+            raise ValueError(f"sim.cameras: no camera named {', '.join(map(repr, stray))} in cameras "
+                             f"(cameras: {', '.join(names)})")
 
     def camera(self, name: str) -> CameraConfig:
         for c in self.cameras:
@@ -338,8 +365,74 @@ class Profile:
                              f"first step identifies the sway to shape for), got settle.mode: {self.settle.mode}")
 
 
+def _move_sim_keys(path: str | Path, node) -> None:
+    """Move the old simulator keys of a station file's nodes into its `sim:` section (a
+    warning for each names the file, line and new place); both places at once is an error."""
+    import warnings
+
+    import yaml
+
+    keys = root_keys(path, node)
+    st = keys.get("station")
+    if not isinstance(st, yaml.MappingNode):
+        return  # the loader reports it
+    def key(n, name):
+        return next(((k, v) for k, v in n.value if isinstance(k, yaml.ScalarNode) and k.value == name), None)
+    moved: list[tuple[yaml.Node, str, str, list[str], yaml.Node]] = []  # (key, old, new, where, value)
+    seed = key(st, "sim_seed")
+    if seed is not None:
+        moved.append((seed[0], "station.sim_seed", "station.sim.seed", ["seed"], seed[1]))
+    cams = key(st, "cameras")
+    if cams is not None and isinstance(cams[1], yaml.SequenceNode):
+        for i, cam in enumerate(cams[1].value):
+            if not isinstance(cam, yaml.MappingNode):
+                continue
+            nm = key(cam, "name")
+            name = nm[1].value if nm is not None and isinstance(nm[1], yaml.ScalarNode) else str(i)
+            for old, new in (("sim_distortion", "distortion"), ("sim_principal_offset_px", "principal_offset_px")):
+                kv = key(cam, old)
+                if kv is not None:
+                    moved.append((kv[0], f"station.cameras[{i}].{old}", f"station.sim.cameras.{name}.{new}",
+                                  ["cameras", name, new], kv[1]))
+    if not moved:
+        return
+    drop = {id(k) for k, *_ in moved}
+    for n in [st] + ([c for c in cams[1].value if isinstance(c, yaml.MappingNode)] if cams else []):
+        n.value = [(k, v) for k, v in n.value if id(k) not in drop]
+    sim = key(st, "sim")
+    if sim is None:
+        sim = (yaml.ScalarNode("tag:yaml.org,2002:str", "sim", moved[0][0].start_mark),
+               yaml.MappingNode("tag:yaml.org,2002:map", [], moved[0][0].start_mark))
+        st.value.append(sim)
+    problems = []
+    for kn, old, new, where, value in moved:
+        at = sim[1]
+        for part in where[:-1]:
+            sub = key(at, part) if isinstance(at, yaml.MappingNode) else None
+            if sub is None and isinstance(at, yaml.MappingNode):
+                sub = (yaml.ScalarNode("tag:yaml.org,2002:str", part, kn.start_mark),
+                       yaml.MappingNode("tag:yaml.org,2002:map", [], kn.start_mark))
+                at.value.append(sub)
+            at = sub[1] if sub is not None else None
+        if not isinstance(at, yaml.MappingNode) or key(at, where[-1]) is not None:
+            problems.append(f"{path}:{kn.start_mark.line + 1}: {old}: this key moved to {new}, "
+                            f"which the file sets too; keep only {new}")
+            continue
+        at.value.append((yaml.ScalarNode("tag:yaml.org,2002:str", where[-1], kn.start_mark), value))
+        warnings.warn(f"{path}:{kn.start_mark.line + 1}: {old}: simulator-only key, moved to {new} "
+                      f"(docs/config.md); the file still loads", ConfigDeprecationWarning, stacklevel=4)
+    if problems:
+        raise ConfigError(problems)
+
+
+def _load_station_node(path: str | Path, node) -> StationConfig:
+    if node is not None:
+        _move_sim_keys(path, node)
+    return load_node(path, node, StationConfig, root_key="station")
+
+
 def load_station(path: str | Path) -> StationConfig:
-    return load_yaml(path, StationConfig, root_key="station")
+    return _load_station_node(path, compose_file(path))
 
 
 def load_profile(path: str | Path) -> Profile:
@@ -353,7 +446,7 @@ def load_any(path: str | Path) -> StationConfig | Profile:
     if "profile" in keys:
         return load_node(path, node, Profile, root_key="profile")
     if "station" in keys:
-        return load_node(path, node, StationConfig, root_key="station")
+        return _load_station_node(path, node)
     got = ", ".join(repr(k)[:40] for k in sorted(keys)[:5])
     raise ConfigError([f"{path}:{node.start_mark.line + 1}: expected a top-level key 'station' or "
                        f"'profile', got {got}"])

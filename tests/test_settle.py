@@ -10,6 +10,7 @@ import pytest
 
 from firmware_sim.camera import SimCamera
 from firmware_sim.motion import MotionPlan
+from firmware_sim.station import true_intrinsics
 from firmware_sim.world.population import draw_spec
 from firmware_sim.world.scene import StationWorld
 from firmware_sim.world.seedling import build_seedling
@@ -32,11 +33,12 @@ def seedling():
 
 
 def _rig(seedling, settle_res=(160, 115)):
-    cc = load_station(STATION).camera("front")
+    st = load_station(STATION)
+    cc = st.camera("front")
     clock = VirtualClock()
     motion = MotionPlan()
     world = StationWorld(seedling, motion, clock)
-    cam = SimCamera("front", world, cc.sim_true_intrinsics().scaled(*FULL), cc.nominal_pose(), clock,
+    cam = SimCamera("front", world, true_intrinsics(st, cc.name).scaled(*FULL), cc.nominal_pose(), clock,
                     frame_interval_s=0.05, seed=1)
     cam.open()
     cam.configure(CameraSettings(width=settle_res[0], height=settle_res[1]))
@@ -153,7 +155,7 @@ def _fast_rig(spec, frame_interval_s=0.01, size=(96, 69), exposure_us=5000.0):
     world = StationWorld(seedling, motion, clock)
     cams = []
     for i, cc in enumerate(st.cameras):
-        cam = SimCamera(cc.name, world, cc.sim_true_intrinsics().scaled(*FULL), cc.nominal_pose(), clock,
+        cam = SimCamera(cc.name, world, true_intrinsics(st, cc.name).scaled(*FULL), cc.nominal_pose(), clock,
                         frame_interval_s=frame_interval_s, seed=i, sub_instants=1)
         cam.open()
         cam.configure(CameraSettings(width=size[0], height=size[1], exposure_us=exposure_us,

@@ -41,7 +41,7 @@ print("BENCH-PROCESS " + json.dumps({"total_s": time.perf_counter() - t0, "statu
 
 
 def register(sub) -> None:
-    from station.commands.scan_cmd import DEFAULT_PROFILE, DEFAULT_STATION
+    from station.config import DEFAULT_PROFILE, DEFAULT_STATION
 
     p = sub.add_parser("process", help="process a simulated 72-view two-camera scan: time per stage, memory")
     p.add_argument("--sizes", default=",".join(f"{w}x{h}" for w, h in SIZES),
@@ -76,9 +76,9 @@ def station_file_for(base: Path, size: tuple[int, int], out: Path) -> Path:
     for cam in doc["station"]["cameras"]:
         f = cam["width"] / size[0]
         cam["pixel_um"] = round(float(cam["pixel_um"]) * f, 6)
-        for key in ("sim_principal_offset_px",):
-            if key in cam:
-                cam[key] = [float(v) / f for v in cam[key]]
+        sim = ((doc["station"].get("sim") or {}).get("cameras") or {}).get(cam["name"]) or {}
+        if "principal_offset_px" in sim:  # the true lens's offset, in pixels of the binned sensor
+            sim["principal_offset_px"] = [float(v) / f for v in sim["principal_offset_px"]]
         cam["width"], cam["height"] = size
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(yaml.safe_dump(doc, sort_keys=False))

@@ -108,9 +108,10 @@ def binned(st, w: int, h: int):
     cams = []
     for c in st.cameras:
         sx = c.width / w
-        cams.append(dataclasses.replace(c, width=w, height=h, pixel_um=c.pixel_um * sx,
-                                        sim_principal_offset_px=tuple(o / sx for o in c.sim_principal_offset_px)))
-    return dataclasses.replace(st, cameras=tuple(cams))
+        cams.append(dataclasses.replace(c, width=w, height=h, pixel_um=c.pixel_um * sx))
+    sim = {n: dataclasses.replace(s, principal_offset_px=tuple(o * w / st.camera(n).width for o in s.principal_offset_px))
+           for n, s in st.sim.cameras.items()}
+    return dataclasses.replace(st, cameras=tuple(cams), sim=dataclasses.replace(st.sim, cameras=sim))
 
 
 def _union_s(segs, since: float) -> float:
@@ -130,6 +131,7 @@ def _union_s(segs, since: float) -> float:
 def _image_gain(station, size, sm, spec_top, angle_deg: float) -> float:
     """px (at the bench resolution) per mm of sway along the sway direction, at the stem
     tip, in the camera that sees it most (true cameras)."""
+    from firmware_sim.station import true_intrinsics
     from station.camera_model import CameraModel, rotation_y
 
     rot = rotation_y(angle_deg)
@@ -137,7 +139,7 @@ def _image_gain(station, size, sm, spec_top, angle_deg: float) -> float:
     d = sm.direction @ rot.T
     worst = 0.0
     for cc in station.cameras:
-        cam = CameraModel(cc.sim_true_intrinsics().scaled(*size), cc.nominal_pose())
+        cam = CameraModel(true_intrinsics(station, cc.name).scaled(*size), cc.nominal_pose())
         uv = cam.project(np.stack([top - 0.5 * d, top + 0.5 * d]))
         worst = max(worst, float(np.linalg.norm(uv[1] - uv[0])))
     return worst

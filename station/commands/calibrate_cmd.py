@@ -53,7 +53,7 @@ def register(sub) -> None:
         q.add_argument("--width", type=int, help="sim: bin the sensors to this width (with --height)")
         q.add_argument("--height", type=int)
         q.add_argument("--seed", type=int, default=0, help="sim: seed of the board poses, block placement and "
-                       "noise (the true cameras come from the station file's sim_seed)")
+                       "noise (the true cameras come from the station file's sim.seed)")
         q.add_argument("--board-margin-mm", type=float, help="white margin around the squares (default: one square)")
         q.add_argument("--stand-mm", type=float, default=60.0 if what == "turntable" else 0.0,
                        help="turntable: height of the board's lower edge above the platter")

@@ -83,7 +83,7 @@ def test_the_true_cameras_are_one_set_from_the_station_file():
         for n, t in truth.items():
             assert rig.true_poses[n] is t.pose or np.array_equal(rig.true_poses[n].R, t.pose.R)
             assert rig.true_intrinsics[n] == t.at_size(320, 229) == t.intrinsics.scaled(320, 229)
-    other = true_cameras(dataclasses.replace(st, sim_seed=5))
+    other = true_cameras(dataclasses.replace(st, sim=dataclasses.replace(st.sim, seed=5)))
     for cc in st.cameras:
         nominal = cc.nominal_pose()
         for t in (truth[cc.name], other[cc.name]):
@@ -98,7 +98,7 @@ def test_the_calibration_finds_the_cameras_ground_truth_records(calibrated):
     st, data, fig, before, outcome, seen = calibrated
     assert before == ["front", "oblique"] and needs_calibration(data, st) == []
     gt = json.loads((outcome.folder.path / "ground_truth.json").read_text())
-    assert gt["sim_seed"] == st.sim_seed and set(gt["cameras"]) == {"front", "oblique"}
+    assert gt["sim_seed"] == st.sim.seed and set(gt["cameras"]) == {"front", "oblique"}
     for n, cam in gt["cameras"].items():
         true_intr = Intrinsics.from_dict(cam["sensor_intrinsics"])
         true_pose = Pose.from_dict(cam["pose_at_zero"])

@@ -27,11 +27,10 @@ def calibrate_from_truth(data_dir: Path, station) -> None:
 
 def station_at(size: tuple[int, int], station_file: Path = ROOT / "profiles/station-sim.yaml"):
     """The station file's cameras binned to `size` (same lens, bigger pixels)."""
-    from firmware_sim.station import binned_camera
+    from firmware_sim.station import binned_station
     from station.config import load_station
 
-    st = load_station(station_file)
-    return dataclasses.replace(st, cameras=tuple(binned_camera(c, *size) for c in st.cameras))
+    return binned_station(load_station(station_file), *size)
 
 
 def sim_scan(data_dir: Path, *, seed: int = 0, views: int = 24, size=(640, 458), species: str = "massoniana",

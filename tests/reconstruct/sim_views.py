@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from firmware_sim.render import RenderSettings
+from firmware_sim.station import true_intrinsics
 from firmware_sim.world.population import draw_spec
 from firmware_sim.world.scene import BlockSpec, StationWorld
 from firmware_sim.world.seedling import build_seedling
@@ -68,7 +69,7 @@ def render_views(out: Path, seed: int = 0, size: tuple[int, int] = (320, 229), v
         cc = st.camera(name)
         cc = dataclasses.replace(cc, width=size[0], height=size[1])
         intr = dataclasses.replace(st.camera(name), width=cc.width, height=cc.height)
-        full = st.camera(name).sim_true_intrinsics()
+        full = true_intrinsics(st, name)
         intr = full.scaled(*size)
         pose = st.camera(name).nominal_pose()
         cam = CameraModel(intr, pose)
