@@ -155,7 +155,7 @@ def test_worker_killed_mid_job_is_retried(rig_factory):
     # the rig has no calibration: without SfM the reconstruction refuses the scan at once, for good
     prof = load_profile(PROFILE)
     prof = dataclasses.replace(prof, reconstruct=dataclasses.replace(prof.reconstruct, sfm="never"))
-    rig = rig_factory(views=12, profile=prof)
+    rig = rig_factory(views=4, profile=prof)  # the stages' work is not the point: few views
     rig.panel.type_digits("8")
     rig.panel.press("start")
     rig.wait_lcd("Scan complete")
@@ -187,4 +187,4 @@ def test_worker_killed_mid_job_is_retried(rig_factory):
     scan = ScanFolder.open(_scan_dirs(data)[0]).path
     verify = json.loads((scan / "stages" / "verify.json").read_text())
     assert (scan / "stages" / "contact_sheet.png").is_file()
-    assert verify["counts"]["ok"] == verify["counts"]["expected"] == 24 and verify["problems"] == []
+    assert verify["counts"]["ok"] == verify["counts"]["expected"] == 8 and verify["problems"] == []

@@ -2,7 +2,8 @@
 
 One scan is made per module (24 views x 2 cameras at 480 x 344, calibrated from the
 simulator's true cameras, seed 23: not a seed the reconstruction was tuned on); each bad
-input case works on a copy of it, and the original folder must come out untouched.
+input case works on a copy of it, and the copy's own files must come out untouched. The
+stage's one full run is on a copy with a missing and a corrupt view.
 Accuracy is measured for real by `station bench process` on full scans; here the bounds
 only catch a pipeline that has gone wrong (a wrong frame, a wrong scale, a lost stem).
 """
@@ -47,10 +48,16 @@ def scan(tmp_path_factory):
 
 
 @pytest.fixture(scope="module")
-def processed(scan):
-    before = _hashes(scan)
-    rec = run_stage(ScanFolder.open(scan), STAGE)
-    return scan, rec, before
+def processed(scan, tmp_path_factory):
+    """The stage run once, on a copy of the scan with one view missing and one corrupt: the
+    outputs and the record of a real run, and how bad views are left out (one
+    reconstruction serves both: it is the slow part of this module)."""
+    bad = _copy(scan, tmp_path_factory.mktemp("processed"))
+    (bad / "images/front/view_003.png").unlink()
+    (bad / "images/oblique/view_010.png").write_bytes(b"\x89PNG\r\n\x1a\n not an image")
+    before = _hashes(bad)
+    rec = run_stage(ScanFolder.open(bad), STAGE)
+    return bad, rec, before
 
 
 def _copy(scan: Path, tmp_path: Path) -> Path:
@@ -71,7 +78,7 @@ def test_stage_writes_the_cloud_its_pictures_and_record(processed):
         assert key in on_disk
     assert on_disk["scale"] == 1.0 and on_disk["scale_source"] == "calibration"
     assert on_disk["poses"]["source"] == "calibrated"
-    assert on_disk["qc"]["mask_iou_min"] > 0.75 and on_disk["qc"]["views_checked"] == 48
+    assert on_disk["qc"]["mask_iou_min"] > 0.75 and on_disk["qc"]["views_checked"] == 46  # 48 less the 2 bad
     cloud = o3d.io.read_point_cloud(str(out / "cloud.ply"))
     raw = o3d.io.read_point_cloud(str(out / "cloud_raw.ply"))
     assert cloud.has_colors() and cloud.has_normals() and len(cloud.points) == on_disk["points"]["clean"]
@@ -95,12 +102,8 @@ def test_stage_writes_the_cloud_its_pictures_and_record(processed):
     assert acc["stem_completeness_1mm"] > 0.3 and acc["median_dist_mm"] < 3.0
 
 
-def test_a_missing_and_a_corrupt_view_are_left_out_and_reported(scan, tmp_path):
-    bad = _copy(scan, tmp_path)
-    (bad / "images/front/view_003.png").unlink()
-    (bad / "images/oblique/view_010.png").write_bytes(b"\x89PNG\r\n\x1a\n not an image")
-    before = _hashes(bad)
-    rec = run_stage(ScanFolder.open(bad), STAGE)
+def test_a_missing_and_a_corrupt_view_are_left_out_and_reported(processed):
+    bad, rec, before = processed
     left = {(p["camera"], p["view"]): p["reason"] for p in rec["dense"]["views_left_out"]}
     assert set(left) == {("front", 3), ("oblique", 10)}
     assert "view_003.png" in left[("front", 3)] and "view_010.png" in left[("oblique", 10)]
