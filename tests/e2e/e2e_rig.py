@@ -1,7 +1,9 @@
 """A simulated station with the daemon running in a thread; the operator uses the panel.
 
-Small and fast: cameras at 320 x 229, few views, a VirtualClock (the simulators answer
-from their own threads; the daemon's idle loop yields a little real time to them).
+Small and fast: cameras binned to 160 x 115 (the settle frames' size: the panel flows under
+test do not need more pixels, and rendering is most of a view's cost), few views, a
+VirtualClock (the simulators answer from their own threads; the daemon's idle loop yields a
+little real time to them).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from station.daemon import Daemon
 REPO = Path(__file__).resolve().parents[2]
 STATION = REPO / "profiles" / "station-sim.yaml"
 PROFILE = REPO / "profiles" / "massoniana-1y.yaml"
-SIZE = (320, 229)
+SIZE = (160, 115)
 
 
 def patient(station):
@@ -42,9 +44,10 @@ def wait_for(cond, timeout_s: float = 60.0, what: str = "condition"):
 
 
 class Rig:
-    def __init__(self, data_dir: Path, views: int = 6, seed: int = 3, profile=None, resume_policy="ask"):
+    def __init__(self, data_dir: Path, views: int = 6, seed: int = 3, profile=None, resume_policy="ask",
+                 size: tuple[int, int] = SIZE):
         self.clock = VirtualClock(real_pause_s=0.002)  # the idle loop polls: let the simulators run
-        self.sim = SimulatedStation(patient(load_station(STATION)), self.clock, seed=seed, camera_size=SIZE,
+        self.sim = SimulatedStation(patient(load_station(STATION)), self.clock, seed=seed, camera_size=size,
                                     data_dir=data_dir)
         self.station = self.sim.start()
         self.devices = self.sim.devices()

@@ -10,7 +10,7 @@ from station.queue import JobQueue
 from station.scan.folder import ScanFolder
 from station.scan.manifest import sha256_file
 
-from e2e_rig import slow_profile, wait_for
+from e2e_rig import SIZE, slow_profile, wait_for
 
 
 def _scan_dirs(data_dir):
@@ -44,7 +44,7 @@ def test_full_scan_with_plant_id(rig_factory):
         assert abs(rec["encoder_deg"] - rec["angle_deg"]) < 0.06, rec
         assert rec["angle_deg"] == rec["view"] * 5.0
         assert rec["settle_time_s"] > 0 and rec["residual_motion_px"] < 0.3 or rec["settle_warning"]
-        assert rec["width"] == 320 and rec["height"] == 229
+        assert (rec["width"], rec["height"]) == SIZE
     # handed over: registered and queued, never reconstructed here
     assert [s["status"] for s in Registry(rig.data_dir).scans()] == ["complete"]
     jobs = JobQueue(rig.data_dir).jobs()

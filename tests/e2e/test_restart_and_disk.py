@@ -17,15 +17,26 @@ from station.control import query_status
 from station.scan.folder import ScanFolder, find_interrupted
 from station.scan.manifest import sha256_file
 
-from e2e_rig import REPO, STATION, wait_for
+from e2e_rig import PROFILE, REPO, STATION, wait_for
+from station.bench.process import station_file_for
 
 
 def _small_station(tmp_path: Path) -> Path:
-    doc = yaml.safe_load(STATION.read_text())
-    for cam in doc["station"]["cameras"]:
-        cam["width"], cam["height"] = 320, 229
+    """The station binned to 160 x 115 (these tests are about crashes, not images)."""
+    out = station_file_for(STATION, (160, 115), tmp_path / "station-small.yaml")
+    doc = yaml.safe_load(out.read_text())
     doc["station"]["turntable"]["timeout_s"] = 1.0  # a loaded CI machine (e2e_rig.patient)
-    out = tmp_path / "station-small.yaml"
+    out.write_text(yaml.safe_dump(doc))
+    return out
+
+
+def _fixed_settle_profile(tmp_path: Path) -> Path:
+    """The profile with a fixed settle delay: one frame per camera and view instead of the
+    adaptive settle's ten or so (settling is tested in tests/test_settle.py and the rig's
+    full scan)."""
+    doc = yaml.safe_load(PROFILE.read_text())
+    doc["profile"].setdefault("settle", {}).update(mode="fixed", fixed_delay_s=0.5)
+    out = tmp_path / "profile-fixed-settle.yaml"
     out.write_text(yaml.safe_dump(doc))
     return out
 
@@ -53,10 +64,10 @@ def _listed(folder: ScanFolder) -> dict[str, str]:
 
 
 def test_daemon_killed_mid_scan_is_found_and_resumed(tmp_path):
-    station = _small_station(tmp_path)
+    station, profile = _small_station(tmp_path), _fixed_settle_profile(tmp_path)
     data = tmp_path / "data"
-    p = _station("scan", "--sim", "--station", str(station), "--out", str(data), "--views", "6",
-                 "--plant-id", "P77", "--seed", "2", "--settle-width", "160")
+    p = _station("scan", "--sim", "--station", str(station), "--profile", str(profile), "--out", str(data),
+                 "--views", "6", "--plant-id", "P77", "--seed", "2", "--settle-width", "160")
     try:
         def some_views():
             scans = data / "scans"
@@ -78,8 +89,7 @@ def test_daemon_killed_mid_scan_is_found_and_resumed(tmp_path):
     assert [f.path for f in find_interrupted(data)] == [scan]
 
     sock = tmp_path / "station.sock"
-    d = _station("run", "--sim", "--station", str(station), "--profile",
-                 str(REPO / "profiles" / "massoniana-1y.yaml"), "--data-dir", str(data),
+    d = _station("run", "--sim", "--station", str(station), "--profile", str(profile), "--data-dir", str(data),
                  "--resume-policy", "resume", "--socket", str(sock), "--views", "6", "--seed", "2", "--settle-width", "160")
     try:
         wait_for(lambda: ScanFolder(scan).status()["status"] == "complete", 300, "the resumed scan to complete")
@@ -108,10 +118,10 @@ def _status_or_none(sock: Path):
 
 
 def test_sigterm_mid_scan_checkpoints_and_exits_cleanly(tmp_path):
-    station = _small_station(tmp_path)
+    station, profile = _small_station(tmp_path), _fixed_settle_profile(tmp_path)
     data = tmp_path / "data"
-    p = _station("scan", "--sim", "--station", str(station), "--out", str(data), "--views", "6",
-                 "--settle-width", "160")
+    p = _station("scan", "--sim", "--station", str(station), "--profile", str(profile), "--out", str(data),
+                 "--views", "6", "--settle-width", "160")
     try:
         wait_for(lambda: (data / "scans").is_dir() and any(
             len(ScanFolder(d).manifest()) >= 4 for d in (data / "scans").iterdir() if not d.name.startswith(".")),
@@ -143,7 +153,7 @@ def tiny_disk(tmp_path):
 
 
 def test_disk_filling_up_stops_the_scan_clearly(rig_factory, tiny_disk):
-    rig = rig_factory(views=72, data_dir=tiny_disk / "data")
+    rig = rig_factory(views=72, data_dir=tiny_disk / "data", size=(320, 229))  # the tmpfs fills at this size
     rig.panel.type_digits("31")
     rig.panel.press("start")
     lcd = rig.wait_lcd("FAULT", timeout_s=120)
