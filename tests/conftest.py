@@ -1,6 +1,9 @@
-"""Shared fixtures: a virtual clock and the simulated turntable on each transport."""
+"""Shared fixtures: a virtual clock, the simulated turntable on each transport, and the
+shipped station and profile made small for the fake-device tests."""
 
 from __future__ import annotations
+
+import dataclasses
 
 import pytest
 
@@ -21,3 +24,20 @@ def sim_turntable(request, vclock):
     sim.serve(request.param)
     yield sim
     sim.close()
+
+
+@pytest.fixture
+def small_station_profile():
+    """make(width, height, fixed_delay_s) -> (station, profile): the shipped sim station
+    with every camera at width x height and the massoniana profile with a fixed settle
+    delay (tests/test_capture.py, tests/test_scan_run.py: the logic, not the images)."""
+    from station.config import DEFAULT_PROFILE, DEFAULT_STATION, load_profile, load_station
+
+    def make(width: int, height: int, fixed_delay_s: float):
+        st = load_station(DEFAULT_STATION)
+        st = dataclasses.replace(st, cameras=tuple(dataclasses.replace(c, width=width, height=height)
+                                                   for c in st.cameras))
+        base = load_profile(DEFAULT_PROFILE)
+        return st, dataclasses.replace(base, settle=dataclasses.replace(base.settle, mode="fixed",
+                                                                          fixed_delay_s=fixed_delay_s))
+    return make

@@ -3,21 +3,15 @@ cameras that record what they were asked (the Capturer's logic, real scan folder
 
 from __future__ import annotations
 
-import dataclasses
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from station.capture import Capturer
 from station.clock import VirtualClock
-from station.config import load_profile, load_station
 from station.hardware.protocols import CameraSettings, ConfigureReport, Frame
 from station.scan.folder import ScanFolder
-
-ROOT = Path(__file__).resolve().parents[1]
-
 
 class RecordingCamera:
     """Still frames of the configured size; keeps every configure; no exposure node."""
@@ -52,12 +46,8 @@ class RecordingCamera:
 
 
 @pytest.fixture
-def parts(tmp_path):
-    station = load_station(ROOT / "profiles" / "station-sim.yaml")
-    station = dataclasses.replace(station, cameras=tuple(dataclasses.replace(c, width=128, height=92)
-                                                         for c in station.cameras))
-    base = load_profile(ROOT / "profiles" / "massoniana-1y.yaml")
-    profile = dataclasses.replace(base, settle=dataclasses.replace(base.settle, mode="fixed", fixed_delay_s=0.3))
+def parts(tmp_path, small_station_profile):
+    station, profile = small_station_profile(128, 92, fixed_delay_s=0.3)
     clock = VirtualClock()
     cams = {c.name: RecordingCamera(c.name, clock) for c in station.cameras}
     folder = ScanFolder.create(tmp_path, "P-1", profile, station, {"cameras": {}, "warnings": []},

@@ -10,14 +10,12 @@ scan folder are the real ones.
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from station.capture import Capturer
 from station.clock import VirtualClock
-from station.config import load_profile, load_station
 from station.hardware.devices import Devices, TurntableController
 from station.hardware.protocols import (Camera, CameraSettings, ConfigureReport, Frame, TurntableFault,
                                         TurntableStatus)
@@ -25,9 +23,6 @@ from station.machine import StationMachine
 from station.panel_ui import Command, PanelUI
 from station.scan.folder import ScanFolder
 from station.scan_run import ScanHost, ScanRun
-
-ROOT = Path(__file__).resolve().parents[1]
-
 
 class FakeTurntable:
     """Moves take `polls` status polls; `fault_at_move` makes that move stall."""
@@ -176,14 +171,8 @@ class FakeHost:
 
 
 @pytest.fixture
-def run_factory(tmp_path):
-    station = load_station(ROOT / "profiles" / "station-sim.yaml")
-    import dataclasses
-
-    station = dataclasses.replace(station, cameras=tuple(dataclasses.replace(c, width=64, height=46)
-                                                         for c in station.cameras))
-    base = load_profile(ROOT / "profiles" / "massoniana-1y.yaml")
-    profile = dataclasses.replace(base, settle=dataclasses.replace(base.settle, mode="fixed", fixed_delay_s=0.1))
+def run_factory(tmp_path, small_station_profile):
+    station, profile = small_station_profile(64, 46, fixed_delay_s=0.1)
 
     def make(views: int = 4):
         clock = VirtualClock()
