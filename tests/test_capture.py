@@ -13,6 +13,7 @@ from station.clock import VirtualClock
 from station.hardware.protocols import CameraSettings, ConfigureReport, Frame
 from station.scan.folder import ScanFolder
 
+
 class RecordingCamera:
     """Still frames of the configured size; keeps every configure; no exposure node."""
 
