@@ -24,6 +24,7 @@ from station.panel_ui import Command, PanelUI
 from station.scan.folder import ScanFolder
 from station.scan_run import ScanHost, ScanRun
 
+
 class FakeTurntable:
     """Moves take `polls` status polls; `fault_at_move` makes that move stall."""
 
