@@ -10,7 +10,7 @@ from station.queue import JobQueue
 from station.scan.folder import ScanFolder
 from station.scan.manifest import sha256_file
 
-from e2e_rig import slow_profile, wait_for
+from e2e_rig import SIZE, slow_profile, wait_for
 
 
 def _scan_dirs(data_dir):
@@ -44,7 +44,7 @@ def test_full_scan_with_plant_id(rig_factory):
         assert abs(rec["encoder_deg"] - rec["angle_deg"]) < 0.06, rec
         assert rec["angle_deg"] == rec["view"] * 5.0
         assert rec["settle_time_s"] > 0 and rec["residual_motion_px"] < 0.3 or rec["settle_warning"]
-        assert rec["width"] == 320 and rec["height"] == 229
+        assert (rec["width"], rec["height"]) == SIZE
     # handed over: registered and queued, never reconstructed here
     assert [s["status"] for s in Registry(rig.data_dir).scans()] == ["complete"]
     jobs = JobQueue(rig.data_dir).jobs()
@@ -155,7 +155,7 @@ def test_worker_killed_mid_job_is_retried(rig_factory):
     # the rig has no calibration: without SfM the reconstruction refuses the scan at once, for good
     prof = load_profile(PROFILE)
     prof = dataclasses.replace(prof, reconstruct=dataclasses.replace(prof.reconstruct, sfm="never"))
-    rig = rig_factory(views=12, profile=prof)
+    rig = rig_factory(views=4, profile=prof)  # the stages' work is not the point: few views
     rig.panel.type_digits("8")
     rig.panel.press("start")
     rig.wait_lcd("Scan complete")
@@ -187,4 +187,4 @@ def test_worker_killed_mid_job_is_retried(rig_factory):
     scan = ScanFolder.open(_scan_dirs(data)[0]).path
     verify = json.loads((scan / "stages" / "verify.json").read_text())
     assert (scan / "stages" / "contact_sheet.png").is_file()
-    assert verify["counts"]["ok"] == verify["counts"]["expected"] == 24 and verify["problems"] == []
+    assert verify["counts"]["ok"] == verify["counts"]["expected"] == 8 and verify["problems"] == []
