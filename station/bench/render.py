@@ -115,7 +115,7 @@ def scan_wall_s(views: int = 72, seed: int = 0) -> float:
     station's two cameras at 1280 x 916, adaptive settle, 320 px settle frames)."""
     from firmware_sim.station import SimulatedStation
     from station.clock import VirtualClock
-    from station.commands.scan_cmd import DEFAULT_PROFILE, DEFAULT_STATION
+    from station.config import DEFAULT_PROFILE, DEFAULT_STATION
     from station.config import load_profile, load_station
     from station.daemon import Daemon
 

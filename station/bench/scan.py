@@ -49,7 +49,7 @@ MODES = ("fixed", "adaptive", "predictive", "shaped")
 
 
 def register(sub) -> None:
-    from station.commands.scan_cmd import DEFAULT_PROFILE, DEFAULT_STATION
+    from station.config import DEFAULT_PROFILE, DEFAULT_STATION
 
     p = sub.add_parser("scan", help="adaptive settle vs the batch's fixed delay (simulated seedlings)")
     p.add_argument("--sim", action="store_true", required=True, help="simulated station (the only mode)")
