@@ -32,6 +32,7 @@ def cabin(tmp_path_factory):
     st["name"] = "phenoarch-cabin"
     st["turntable"].update(direction="cw", axis_tolerance_mm=100.0)
     st.pop("panel", None)
+    st.pop("sim", None)  # the simulator's true lenses are for its front and oblique cameras
     st["cameras"] = [{"name": "side", "driver": "sim", "width": 2056, "height": 2454, "focal_mm": 16.0,
                       "pixel_um": 3.45, "position_mm": [0.0, 600.0, -5446.0], "look_at_mm": [0.0, 600.0, 0.0]}]
     st["calibration"].update(board_squares=[9, 7], board_square_mm=47.0, min_images=15)
