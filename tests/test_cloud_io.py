@@ -42,6 +42,10 @@ def test_big_endian_with_a_header_element_before_and_faces_after(tmp_path):
      "vertex 1: expected 2 values"),
     (b"ply\nformat binary_middle_endian 1.0\nelement vertex 0\nend_header\n", "binary_middle_endian"),
     (b"ply\nformat ascii 1.0\nelement face 0\nend_header\n", "no vertex element"),
+    (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\n"
+     b"end_header\n1 2 banana\n", "vertex 0: bad value 'banana'"),
+    (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty quux x\nend_header\n", "header line 4"),
+    (b"\x00\x01garbage", "not a PLY"),
 ])
 def test_bad_files_name_the_file_and_the_fault(tmp_path, data, what):
     p = tmp_path / "bad.ply"

@@ -159,12 +159,7 @@ def test_npz_round_trip(tmp_path):
 
 
 @pytest.mark.parametrize("data, what", [
-    (b"\x00\x01garbage", "not a PLY"),
-    (b"ply\nformat binary_little_endian 1.0\nelement vertex 10\nproperty float x\nproperty float y\n"
-     b"property float z\nend_header\n" + b"\x00" * 20, "truncated"),
-    (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nproperty float y\nproperty float z\n"
-     b"end_header\n1 2 banana\n", "vertex 0"),
-    (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty quux x\nend_header\n", "header line 4"),
+    (b"\x00\x01garbage", "not a PLY"),  # the PLY reader's own errors (tests/test_cloud_io.py), typed here
     (b"ply\nformat ascii 1.0\nelement vertex 1\nproperty float x\nend_header\n1\n", "x, y, z"),
 ])
 def test_bad_ply_is_a_typed_error_naming_the_file(tmp_path, data, what):
