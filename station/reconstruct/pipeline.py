@@ -52,6 +52,9 @@ class Reconstruction:
     record: dict
     sfm_dir: Path | None = None
     messages: list[str] = field(default_factory=list)
+    # 1 where a point of `points` is bark seen through the needle crown (bark.py), not a
+    # silhouette surface: written to cloud.ply as `hidden_stem`, read by the segmentation
+    hidden_stem: np.ndarray | None = None
 
 
 class _Timer:
@@ -228,10 +231,12 @@ def reconstruct(folder, out_dir: Path, *, progress: Progress | None = None) -> R
         colours = colours[keep] if colours is not None else None
         normals = normals[keep] if normals is not None else None
 
+    hidden = None
     if getattr(rc, "hidden_stem", True) and dense.hull_cells is not None and len(P):
         with timer("hidden_stem"):
             add_w, add_c, add_n = _hidden_stem(dense, T, frame, world, record)
         if len(add_w):
+            hidden = np.concatenate([np.zeros(len(P), np.uint8), np.ones(len(add_w), np.uint8)])
             P = np.concatenate([P, align_mod.apply_transform(T, add_w)])
             world = np.concatenate([world, add_w])
             colours = np.concatenate([colours, add_c]) if colours is not None else None
@@ -259,7 +264,10 @@ def reconstruct(folder, out_dir: Path, *, progress: Progress | None = None) -> R
         record["accuracy"] = acc
 
     record["total_s"] = round(sum(v for k, v in timer.s.items() if "." not in k), 3)
-    return Reconstruction(dense.points, dense.colors, dense.normals, P, colours, normals, record, sfm_dir, messages)
+    if hidden is None:
+        hidden = np.zeros(len(P), np.uint8)
+    return Reconstruction(dense.points, dense.colors, dense.normals, P, colours, normals, record, sfm_dir, messages,
+                          hidden_stem=hidden)
 
 
 def _lid_keep(P, T, views, frame, record) -> np.ndarray:

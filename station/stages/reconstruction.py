@@ -21,14 +21,18 @@ log = logging.getLogger(__name__)
 
 
 def _write_outputs(out, rec) -> list[str]:
+    import numpy as np
+
     from station.atomic import write_bytes_atomic
     from station.cloud_io import write_ply
     from station.reconstruct.render_png import render_png
 
     write_ply(out / "cloud_raw.ply", rec.raw_points, rec.raw_colors, rec.raw_normals,
               comments=["station reconstruction: dense cloud, plant frame at encoder 0, mm"])
-    write_ply(out / "cloud.ply", rec.points, rec.colors, rec.normals,
-              comments=["station reconstruction: cleaned, pot frame (rim centre origin, +y up), mm"])
+    hidden = rec.hidden_stem if rec.hidden_stem is not None else np.zeros(len(rec.points), np.uint8)
+    write_ply(out / "cloud.ply", rec.points, rec.colors, rec.normals, fields={"hidden_stem": hidden},
+              comments=["station reconstruction: cleaned, pot frame (rim centre origin, +y up), mm",
+                        "hidden_stem 1: bark seen through the needle crown (not a silhouette surface)"])
     files = ["cloud_raw.ply", "cloud.ply"]
     for view in ("front", "side"):
         write_bytes_atomic(out / f"cloud_{view}.png", render_png(rec.points, rec.colors, view))

@@ -36,8 +36,15 @@ def segment_folder(out, model: str = MODEL) -> dict:
         res = segment_cloud(pts, rgb, model=model)
     except SegmentationInputError as e:
         raise StageFailed(f"{src.name}: {e}", {"qc": {"passed": False, "reasons": [str(e)]}}) from None
-    colours = CLASS_COLOURS[res.labels]
-    write_ply(out / "segments.ply", pts.astype(np.float32), colours, fields={"label": res.labels},
+    labels = res.labels.copy()
+    # Bark the reconstruction saw through the needle crown (cloud.ply's `hidden_stem`, from
+    # the views' colours, docs/reconstruction.md) is stem by how it was found; the model,
+    # trained on clouds that had no such points, calls most of them leaf.
+    hidden = np.asarray(v["hidden_stem"]) == 1 if "hidden_stem" in v else np.zeros(len(pts), bool)
+    relabelled = int(np.count_nonzero(hidden & (labels != 1)))
+    labels[hidden] = 1
+    colours = CLASS_COLOURS[labels]
+    write_ply(out / "segments.ply", pts.astype(np.float32), colours, fields={"label": labels},
               comments=["station segmentation: label 0 pot, 1 stem, 2 leaf; pot frame, mm",
                         f"model {res.info['model']} {res.info['model_version']}"])
     files = ["segments.ply"]
@@ -45,9 +52,12 @@ def segment_folder(out, model: str = MODEL) -> dict:
         write_bytes_atomic(out / f"segments_{view}.png", render_png(pts, colours, view))
         files.append(f"segments_{view}.png")
     info = res.info
+    counts = {n: int(np.count_nonzero(labels == i)) for i, n in enumerate(CLASS_NAMES)}
     return {"model": {"name": info["model"], "version": info["model_version"], "file": info["model_file"]},
-            "counts": {**info["counts"], "points": info["points"]},
-            "fractions": {n: round(info["counts"][n] / max(info["points"], 1), 4) for n in CLASS_NAMES},
+            "counts": {**counts, "points": info["points"]},
+            "fractions": {n: round(counts[n] / max(info["points"], 1), 4) for n in CLASS_NAMES},
+            "hidden_stem": {"points": int(np.count_nonzero(hidden)), "relabelled_stem": relabelled,
+                            "model_counts": info["counts"]},
             "inference": {k: info[k] for k in ("passes", "points_per_pass", "points_voted", "normalisation")},
             "time_s": info["time_s"], "outputs": files}
 
