@@ -134,6 +134,20 @@ def _panel(args) -> int:
     return 0 if answer.get("ok") else 1
 
 
+def _stop_on_signals() -> threading.Event:
+    """An event that SIGINT (Ctrl-C) and SIGTERM (a service manager) set.
+
+    Why explicit handlers: a process started in the background by a shell without job
+    control inherits SIGINT as ignored, and Python then raises no KeyboardInterrupt, so
+    `station sim` would never stop on Ctrl-C from a test or a script."""
+    import signal
+
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    return stop
+
+
 def _run(args) -> int:
     clock = RealClock()
     served: list[Served] = []
@@ -155,7 +169,7 @@ def _run(args) -> int:
         for s in served:
             print(f"  {s.config}", flush=True)
         print("serving; Ctrl-C to stop", flush=True)
-        threading.Event().wait(args.duration)
+        _stop_on_signals().wait(args.duration)
     except KeyboardInterrupt:
         pass
     finally:

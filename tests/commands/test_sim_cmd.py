@@ -7,6 +7,8 @@ import subprocess
 import sys
 import time
 
+import pytest
+
 from station.clock import RealClock
 from station.hardware.panel import SerialFrontPanel
 
@@ -79,3 +81,24 @@ def test_keys_pressed_through_the_panel_control_port_reach_the_station_once():
         out, _ = proc.communicate(timeout=10)
         assert proc.returncode == 0
     assert ">>>>>" not in out and "send:" not in out
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_sim_stops_on_ctrl_c_and_sigterm_even_when_started_with_sigint_ignored(sig):
+    """A shell without job control starts background commands with SIGINT ignored (so do
+    some CI runners); `station sim` still stops cleanly on Ctrl-C, and on SIGTERM."""
+    proc = subprocess.Popen([sys.executable, "-m", "station.cli", "sim", "--socket", "0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    try:
+        lines = []
+        while not lines or lines[-1] != "serving; Ctrl-C to stop":
+            line = proc.stdout.readline()
+            assert line, f"station sim ended before serving: {lines}"
+            lines.append(line.strip())
+        proc.send_signal(sig)
+        assert proc.wait(timeout=30) == 0
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
