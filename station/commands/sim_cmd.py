@@ -151,6 +151,7 @@ def _stop_on_signals() -> threading.Event:
 def _run(args) -> int:
     clock = RealClock()
     served: list[Served] = []
+    stop = _stop_on_signals()  # before anything is served: a signal sent once it is must stop it
     try:
         for i, (name, start) in enumerate(DEVICES):
             port = args.socket + i if args.socket else 0
@@ -169,7 +170,7 @@ def _run(args) -> int:
         for s in served:
             print(f"  {s.config}", flush=True)
         print("serving; Ctrl-C to stop", flush=True)
-        _stop_on_signals().wait(args.duration)
+        stop.wait(args.duration)
     except KeyboardInterrupt:
         pass
     finally:
