@@ -53,7 +53,8 @@ class Reconstruction:
     sfm_dir: Path | None = None
     messages: list[str] = field(default_factory=list)
     # 1 where a point of `points` is bark seen through the needle crown (bark.py), not a
-    # silhouette surface: written to cloud.ply as `hidden_stem`, read by the segmentation
+    # silhouette surface: written to cloud.ply as `hidden_stem` (None: no such point),
+    # read by the segmentation
     hidden_stem: np.ndarray | None = None
 
 
@@ -264,8 +265,6 @@ def reconstruct(folder, out_dir: Path, *, progress: Progress | None = None) -> R
         record["accuracy"] = acc
 
     record["total_s"] = round(sum(v for k, v in timer.s.items() if "." not in k), 3)
-    if hidden is None:
-        hidden = np.zeros(len(P), np.uint8)
     return Reconstruction(dense.points, dense.colors, dense.normals, P, colours, normals, record, sfm_dir, messages,
                           hidden_stem=hidden)
 

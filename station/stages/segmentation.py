@@ -52,7 +52,7 @@ def segment_folder(out, model: str = MODEL) -> dict:
         write_bytes_atomic(out / f"segments_{view}.png", render_png(pts, colours, view))
         files.append(f"segments_{view}.png")
     info = res.info
-    counts = {n: int(np.count_nonzero(labels == i)) for i, n in enumerate(CLASS_NAMES)}
+    counts = dict(zip(CLASS_NAMES, map(int, np.bincount(labels, minlength=len(CLASS_NAMES)))))
     return {"model": {"name": info["model"], "version": info["model_version"], "file": info["model_file"]},
             "counts": {**counts, "points": info["points"]},
             "fractions": {n: round(counts[n] / max(info["points"], 1), 4) for n in CLASS_NAMES},
