@@ -35,7 +35,8 @@ def make_app(queue: QueueURL | str, roots: list[StorageURL] | None = None, regis
     q = parse_queue_url(queue) if isinstance(queue, str) else queue
     if q.backend != "celery":
         raise ValueError(f"{q.url}: not a Celery queue URL (celery+redis://HOST:PORT/DB)")
-    app = Celery("station-farm", broker=q.broker, backend=q.broker, set_as_current=False)
+    backend = q.broker if worker else f"{__name__}:PollingRedisBackend+{q.broker}"
+    app = Celery("station-farm", broker=q.broker, backend=backend, set_as_current=False)
     restore = q.options.get("restore_interval", min(10.0, q.visibility_timeout / 2))
     app.conf.update(
         task_acks_late=True,                 # acknowledged only once the task has run
@@ -54,6 +55,11 @@ def make_app(queue: QueueURL | str, roots: list[StorageURL] | None = None, regis
         redis_socket_timeout=5, redis_socket_connect_timeout=3,
         result_backend_transport_options={"retry_policy": {
             "max_retries": 60 if worker else 1, "interval_start": 0.2, "interval_step": 0.5, "interval_max": 2}},
+        # the retry policy above covers only the backend's SET; storing a result first reads
+        # the old state (GET), and without these a worker's result was lost to an outage
+        # (the task then ran again on redelivery). A worker waits; the station asks next round.
+        result_backend_always_retry=worker, result_backend_max_retries=float("inf") if worker else 0,
+        result_backend_base_sleep_between_retries_ms=200, result_backend_max_sleep_between_retries_ms=2000,
         task_publish_retry_policy={"max_retries": 2, "interval_start": 0, "interval_step": 0.2,
                                    "interval_max": 0.5},
         worker_hijack_root_logger=False,
@@ -74,6 +80,29 @@ def make_app(queue: QueueURL | str, roots: list[StorageURL] | None = None, regis
                         worker=f"{self.request.hostname}:{os.getpid()}")
 
     return app
+
+
+def _polling_backend_class():
+    from celery.backends.redis import RedisBackend
+
+    class PollingRedisBackend(RedisBackend):
+        """The station's result backend: the hand-over polls task states (one GET per
+        task and round) and never waits on a result, so sending a task subscribes to
+        nothing. Celery's default subscribes to a channel per sent task; after a broker
+        outage that subscriber gave up ("The Celery application must be restarted")
+        and logged so on every hand-over attempt."""
+
+        def on_task_call(self, producer, task_id):
+            pass
+
+    return PollingRedisBackend
+
+
+def __getattr__(name):  # the class is made on first use: importing this module needs no celery
+    if name == "PollingRedisBackend":
+        cls = globals()[name] = _polling_backend_class()
+        return cls
+    raise AttributeError(name)
 
 
 def _count_delivery(app, task_id: str) -> int:
@@ -144,6 +173,16 @@ def _message_task(raw) -> dict | None:
         return {"task": headers.get("id"), "kwargs": headers.get("kwargsrepr")}
     except (ValueError, TypeError, AttributeError, IndexError):
         return None
+
+
+def broker_task_ids(app) -> set[str]:
+    """The ids of every task the broker holds: waiting in the queue or delivered to a
+    worker and not yet acknowledged (acks_late: a running task's message stays there)."""
+    with app.connection_for_write() as conn:
+        client = conn.default_channel.client
+        raws = list(client.lrange(app.conf.station_queue.queue_name, 0, -1))
+        raws += list(client.hgetall("unacked").values())
+    return {t["task"] for t in map(_message_task, raws) if t and t["task"]}
 
 
 def farm_tasks(app, limit: int = 200) -> list[dict]:

@@ -41,12 +41,15 @@ class _InFlight:
     stages: list[str]
     folder: Path
     sent_at: float
+    unseen: int = 0          # consecutive broker checks that found no message for the task
+    checked_at: float = 0.0  # when the broker was last asked about it
 
 
 class Handover:
     def __init__(self, data_dir: Path, queue: QueueURL, storage: StorageURL, station: str,
                  lease_s: float = 60.0, max_in_flight: int = 64, app=None, retry_delay_s: float = 5.0,
-                 worker_id: str | None = None, default_stages: list[str] | None = None):
+                 worker_id: str | None = None, default_stages: list[str] | None = None,
+                 lost_check_s: float = 15.0):
         from station.processing.celery_backend import make_app
         from station.queue import JobQueue
         from station.registry import Registry
@@ -60,7 +63,11 @@ class Handover:
         self.default_stages = default_stages  # for jobs that name none (None: every stage, in order)
         self.in_flight: dict[int, _InFlight] = {}
         self.broker_down_since: float | None = None
-        self.stats = {"sent": 0, "done": 0, "failed": 0, "retry": 0, "send_errors": 0}
+        # a task without a result is asked for in the broker this often; missing there
+        # twice in a row (neither waiting nor delivered), it was lost and is sent again
+        self.lost_check_s = lost_check_s
+        self.stats = {"sent": 0, "done": 0, "failed": 0, "retry": 0, "send_errors": 0, "lost": 0,
+                      "broker_checks": 0}
 
     # ---- one round ----------------------------------------------------------------------
     def pump(self) -> None:
@@ -94,11 +101,15 @@ class Handover:
     def _collect(self) -> None:
         from station.processing.celery_backend import task_state
 
+        held = self._broker_tasks_if_due()  # read before the states: a task that ends in between is seen done
         for jid, f in list(self.in_flight.items()):
             try:
                 state, result = task_state(self.app, f.task_id)
             except Exception as e:  # result backend unreachable: ask again next round
                 log.debug("task %s: state unknown: %s", f.task_id, e)
+                continue
+            if held is not None and state not in ("SUCCESS", "FAILURE") and f.checked_at <= held[0]:
+                self._check_lost(jid, f, f.task_id in held[1], held[0])
                 continue
             if state == "SUCCESS":
                 self._finished(f, result if isinstance(result, dict) else {"status": "refused",
@@ -107,6 +118,39 @@ class Handover:
                 self.in_flight.pop(jid)
                 self.stats["retry"] += 1
                 self._call(self.queue.fail, jid, self.worker_id, f"farm task {f.task_id}: {result!r}", retry=True)
+
+    def _broker_tasks_if_due(self) -> tuple[float, set[str]] | None:
+        """(when, the task ids the broker holds) if some task is due a check, else None."""
+        from station.processing.celery_backend import broker_task_ids
+
+        now = time.time()
+        due = [f for f in self.in_flight.values()
+               if now - f.sent_at >= self.lost_check_s and now - f.checked_at >= self.lost_check_s]
+        if not due:
+            return None
+        try:
+            held = broker_task_ids(self.app)
+            self.stats["broker_checks"] += 1
+            return now, held
+        except Exception as e:  # broker unreachable: that is an outage, not a lost task
+            log.debug("cannot list the broker's tasks: %s", e)
+            return None
+
+    def _check_lost(self, jid: int, f: _InFlight, held: bool, at: float) -> None:
+        """A task the broker no longer holds and that has no result will never finish
+        (a Redis without its append-only file restarted, a worker killed between taking
+        the message and recording it): after two such checks, the job is failed with a
+        retry, and handed over again as a new attempt."""
+        f.checked_at = at
+        f.unseen = 0 if held else f.unseen + 1
+        if f.unseen < 2:
+            return
+        self.in_flight.pop(jid)
+        self.stats["lost"] += 1
+        log.warning("job %d: task %s has no result and the broker holds no message for it; sent again",
+                    jid, f.task_id)
+        self._call(self.queue.fail, jid, self.worker_id,
+                   f"farm lost task {f.task_id} (no result, not in the broker)", retry=True)
 
     def _finished(self, f: _InFlight, result: dict) -> None:
         from station.processing.storage import fetch_stages

@@ -25,15 +25,57 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def wait_for(cond, timeout_s: float, what: str, poll_s: float = 0.05):
+def wait_for(cond, timeout_s: float, what: str, poll_s: float = 0.05, explain=None):
+    """Poll `cond` until it is true; on timeout the error carries `explain()` (where
+    every part stood), so a failure on a busy CI machine says why and not just when."""
     end = time.monotonic() + timeout_s
     while True:
         v = cond()
         if v:
             return v
         if time.monotonic() > end:
-            raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+            detail = ""
+            if explain is not None:
+                try:
+                    detail = "\n" + explain()
+                except Exception as e:  # noqa: BLE001 - the picture must not hide the timeout
+                    detail = f"\n(cannot describe the state: {e!r})"
+            raise AssertionError(f"timed out after {timeout_s:.0f} s waiting for {what}{detail}")
         time.sleep(poll_s)
+
+
+def farm_picture(data_dirs, handover=None, app=None, workers=()) -> str:
+    """Where every job, task and worker stands: the station's queue, the hand-over's
+    tasks in flight with their result states, the broker's queue, each worker's log tail."""
+    import json
+
+    from station.queue import JobQueue
+
+    lines = []
+    for d in data_dirs:
+        for j in JobQueue(d).jobs():
+            lines.append(f"job {j['id']} {j['scan_id']}: {j['status']} attempts={j.get('attempts')} "
+                         f"finished={j.get('finished_stages')} error={j.get('last_error')!r}")
+    if handover is not None:
+        lines.append(f"hand-over stats {handover.stats}, broker down since {handover.broker_down_since}")
+        for jid, f in list(handover.in_flight.items()):
+            state = "?"
+            if app is not None:
+                try:
+                    state = app.AsyncResult(f.task_id).state
+                except Exception as e:  # noqa: BLE001
+                    state = f"unknown ({e})"
+            lines.append(f"  in flight: job {jid} task {f.task_id} state {state} sent {time.time() - f.sent_at:.1f} s ago")
+    if app is not None:
+        try:
+            from station.processing.celery_backend import farm_tasks
+
+            lines.append("broker: " + json.dumps(farm_tasks(app)))
+        except Exception as e:  # noqa: BLE001
+            lines.append(f"broker unreadable: {e!r}")
+    for w in workers:
+        lines.append(f"--- worker {w.name} (exit {w.proc.poll()}) log tail:\n{w.tail(2500)}")
+    return "\n".join(lines)
 
 
 class RedisServer:
@@ -49,6 +91,7 @@ class RedisServer:
         self.dir.mkdir(parents=True, exist_ok=True)
         self.port = free_port()
         self.proc: subprocess.Popen | None = None
+        self.started_once = False
 
     @property
     def url(self) -> str:
@@ -65,7 +108,10 @@ class RedisServer:
         except AssertionError:
             self.stop()
             log = (self.dir / "redis.log").read_text()[-1000:] if (self.dir / "redis.log").exists() else ""
+            if self.started_once:  # a restart inside a test that failed is the test's failure
+                raise AssertionError(f"redis-server did not come back on port {self.port}: {log}") from None
             pytest.skip(f"redis-server could not be started: {log}")
+        self.started_once = True
         return self
 
     def ping(self) -> bool:

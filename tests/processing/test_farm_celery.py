@@ -16,7 +16,7 @@ import pytest
 
 pytest.importorskip("celery", reason="celery is not installed (pip install -e '.[farm,dev]')")
 
-from farm_rig import ROOT, FarmWorker, wait_for  # noqa: E402
+from farm_rig import ROOT, FarmWorker, farm_picture, wait_for  # noqa: E402
 
 from station.processing.celery_backend import make_app, send, task_state  # noqa: E402
 from station.processing.handover import Handover  # noqa: E402
@@ -84,7 +84,8 @@ def test_two_stations_one_farm_path_and_s3_refusals_and_status(tmp_path, redis_s
     w.wait_ready(app)
     try:
         with handover(data_a, qurl, str(shared)) as ha, handover(data_b, qurl, s3, station="st-b") as hb:
-            wait_for(lambda: jobs_done(data_a, 2) and jobs_done(data_b, 1), 60, "every job done on the farm")
+            wait_for(lambda: jobs_done(data_a, 2) and jobs_done(data_b, 1), 60, "every job done on the farm",
+                     explain=lambda: farm_picture([data_a, data_b], None, app, [w]))
             bad = {"outside": str(data_a / "scans" / scans[0].path.name),
                    "dotdot": f"{shared}/st-a/../../station-a/scans/{scans[0].path.name}",
                    "s3-outside": "s3://farm-bucket/elsewhere/x"}
@@ -150,7 +151,8 @@ def test_worker_killed_mid_stage_is_retried_from_its_last_finished_stage(tmp_pat
             doomed.kill()
             rescuer = FarmWorker("rescuer@farm", qurl, [str(shared)], tmp_path, stages="farm_stages:HOLD",
                                  env={"FARM_HOLD_S": "0"}).wait_ready(app)
-            wait_for(lambda: jobs_done(data, 1), 60, "the job done by the rescuer")
+            wait_for(lambda: jobs_done(data, 1), 60, "the job done by the rescuer",
+                     explain=lambda: farm_picture([data], h, app, [doomed, rescuer]))
         assert h.stats == {**h.stats, "done": 1, "sent": 1, "failed": 0}  # handed over once, done once
     finally:
         doomed.stop()
@@ -164,6 +166,43 @@ def test_worker_killed_mid_stage_is_retried_from_its_last_finished_stage(tmp_pat
     assert hold["earlier"] == [] and sheet["earlier"] == []  # each stage's JSON written once
     job = JobQueue(data).job(1)
     assert job["attempts"] == 1 and job["finished_stages"] == ["verify", "hold", "contact_sheet"]
+
+
+def test_a_task_the_broker_lost_is_handed_over_again(tmp_path, redis_server, noise_scan):
+    """A message gone from Redis (a broker restarted without its append-only file, a
+    worker killed between taking a message and recording it) leaves a task that never
+    ends: the hand-over finds it in neither the queue nor the delivered set, fails the
+    job with a retry and sends it again; a worker started afterwards finishes it."""
+    import redis
+
+    shared = tmp_path / "shared"
+    data = shared / "st-a"
+    qurl = queue_url(redis_server)
+    app = make_app(qurl)
+    scan = noise_scan(data, "L1")
+    JobQueue(data).enqueue(scan.path, ["verify", "contact_sheet"])
+    worker = None
+    with handover(data, qurl, str(shared), lost_check_s=0.5, retry_delay_s=0.2) as h:
+        wait_for(lambda: h.stats["sent"] == 1, 30, "the first hand-over")
+        first = next(iter(h.in_flight.values())).task_id
+        assert app.AsyncResult(first).state == "PENDING"
+        # no worker: the message waits in the broker, and a message that waits is not lost
+        wait_for(lambda: h.stats["broker_checks"] >= 3, 30, "three looks into the broker")
+        assert h.stats["lost"] == 0 and h.stats["sent"] == 1
+        redis.Redis(port=redis_server.port).delete(app.conf.station_queue.queue_name)  # the broker loses it
+        wait_for(lambda: h.stats["lost"] == 1 and h.stats["sent"] == 2, 30, "the lost task sent again",
+                 explain=lambda: farm_picture([data], h, app))
+        job = JobQueue(data).jobs()[0]
+        assert job["attempts"] == 2 and "farm lost task" in job["last_error"] and first in job["last_error"]
+        worker = FarmWorker("w1@farm", qurl, [str(shared)], tmp_path, stages="farm_stages:QUICK").wait_ready(app)
+        try:
+            wait_for(lambda: jobs_done(data, 1), 60, "the job done on its second attempt",
+                     explain=lambda: farm_picture([data], h, app, [worker]))
+        finally:
+            worker.stop()
+    rec = stage_record(scan.path, "verify")
+    assert rec["status"] == "ok" and rec["attempt"]["task"] != first and "attempt2" in rec["attempt"]["task"]
+    assert h.stats["lost"] == 1 and h.stats["done"] == 1
 
 
 def _load_e2e_rig():
@@ -204,7 +243,8 @@ def test_broker_killed_for_10_s_loses_no_job_and_the_daemon_keeps_scanning(tmp_p
             assert new_job["id"] == 5 and new_job["status"] in ("queued", "running") and 5 not in h.in_flight
             wait_for(lambda: time.monotonic() - down_at >= 10, 11, "10 s of broker outage", poll_s=0.2)
             redis_server.start()
-            wait_for(lambda: jobs_done(data, 5), 90, "every job, the new scan's too, done after the outage")
+            wait_for(lambda: jobs_done(data, 5), 90, "every job, the new scan's too, done after the outage",
+                     explain=lambda: farm_picture([data], h, app, workers))
     finally:
         if rig:
             rig.stop()
