@@ -103,7 +103,7 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="benchmark seed S: seedlings 5000 + 100 S + i (default 0)")
     p.add_argument("--species", choices=("both", "massoniana", "millet"), default="both",
                    help="species drawn (default both, alternating)")
-    p.add_argument("--jobs", type=int, default=1, help="seedlings processed at once (default 1)")
+    p.add_argument("--jobs", type=int, default=1, help="seedlings scanned and processed at once, each scan by its own simulated station (default 1; the scans are the same as one at a time)")
     p.add_argument("--work", type=Path, default=Path("bench-traits"),
                    help="where scans are kept and reused (default ./bench-traits)")
     p.add_argument("--views", type=int, default=72, help="views per scan (default 72)")
@@ -218,14 +218,20 @@ def measure(args) -> dict:
     t_start = time.perf_counter()
     plants = seedlings(args.n, args.seed, args.species)
     size = tuple(int(v) for v in args.size.lower().split("x"))
-    first_data: Path | None = None
-    scans: list[tuple[str, int, Path, float | None]] = []
-    for species, seed in plants:  # scans one at a time: the first calibrates, the rest copy it
+    def scan_one(plant, calibration_from):
+        species, seed = plant
         ns = argparse.Namespace(seed=seed, views=args.views, station=args.station,
                                 profile=_profile_for(args.profiles, species))
-        scan, made_s = make_scan(args.work / species, size, ns, first_data)
-        first_data = first_data or scan.parent.parent
-        scans.append((species, seed, scan, made_s))
+        scan, made_s = make_scan(args.work / species, size, ns, calibration_from)
+        return species, seed, scan, made_s
+
+    # the first seedling's station is calibrated by the simulated technician; the others copy
+    # that calibration and are scanned `--jobs` at a time, each by its own simulated station
+    # in its own process (a scan depends on its seed only: the same scans as one at a time)
+    first = scan_one(plants[0], None)
+    first_data = first[2].parent.parent
+    with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+        scans = [first] + list(pool.map(lambda p: scan_one(p, first_data), plants[1:]))
     print(f"bench traits: processing {len(scans)} scans ({args.jobs} at a time)", file=sys.stderr, flush=True)
     with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
         results = list(pool.map(lambda s: _process(s[2], args.segmentation), scans))
