@@ -338,6 +338,9 @@ class ReconstructConfig:
     snap_tolerance_px: float = field(default=0.0, metadata={"min": -2.0, "max": 5.0})
     # the stem inside the needle crown from bark-coloured votes in the hull (reconstruct/bark.py)
     hidden_stem: bool = True
+    # the stem between the soil and the rim, seen against the soil by the views that look
+    # into the pot (reconstruct/below_rim.py; needs clean.drop_lid)
+    stem_below_rim: bool = True
     # SfM: "auto" only when a camera has no turntable calibration, "check" also cross-checks
     # calibrated encoder poses (costs about a minute per 72 views), "never" refuses uncalibrated scans
     sfm: Literal["auto", "check", "never"] = "auto"

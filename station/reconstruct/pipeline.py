@@ -245,6 +245,20 @@ def reconstruct(folder, out_dir: Path, *, progress: Progress | None = None) -> R
         record["points"]["hidden_stem"] = int(len(add_w))
         record["points"]["clean"] = int(len(P))
 
+    if getattr(rc, "stem_below_rim", True) and rc.clean.drop_lid and len(P):
+        with timer("stem_below_rim"):
+            add_p, add_c, add_n = _stem_below_rim(dense, T, frame, P, colours, record)
+        if len(add_p):
+            flags = hidden if hidden is not None else np.zeros(len(P), np.uint8)
+            hidden = np.concatenate([flags, np.full(len(add_p), 2, np.uint8)])
+            Ti = np.linalg.inv(np.asarray(T, np.float64))
+            P = np.concatenate([P, add_p])
+            world = np.concatenate([world, add_p @ Ti[:3, :3].T + Ti[:3, 3]])
+            colours = np.concatenate([colours, add_c]) if colours is not None else None
+            normals = np.concatenate([normals, add_n]) if normals is not None else None
+        record["points"]["stem_below_rim"] = int(len(add_p))
+        record["points"]["clean"] = int(len(P))
+
     # --- quality check -----------------------------------------------------------------
     with timer("qc"):
         qc_views = ((model, sil.full_mask()) for model, sil in dense.silhouettes) if dense.silhouettes else None
@@ -315,6 +329,38 @@ def _hidden_stem(dense, T, frame, surface_world, record):
 
     pts, col, nrm, info = hidden_stem_points(views(), cells[sel], vox, surface_world)
     record["hidden_stem"] = {**info, "floor_mm": floor, "radius_mm": 1.2 * R}
+    return pts, col, nrm
+
+
+def _stem_below_rim(dense, T, frame, P, colours, record):
+    """The stem between the soil and the lid's top (station.reconstruct.below_rim), from the
+    views that look into the pot; (pot-frame points, colours, normals), empty when the lid
+    step found no stem column above the lid or the views do not show the stem."""
+    from station.reconstruct.below_rim import BelowRimParams, stem_below_rim
+    from station.reconstruct.views import load_view
+
+    p = BelowRimParams()
+    lid = next((s for s in record.get("clean", {}).get("steps", []) if s.get("step") == "lid_over_soil"), {})
+    empty = (np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros((0, 3), np.float32))
+    if "stem_axis_xz_mm" not in lid or colours is None:
+        record["stem_below_rim"] = {"points": 0, "reason": "no stem column found just above the lid"}
+        return empty
+    ax, rho, top = lid["stem_axis_xz_mm"], float(lid["stem_column_radius_mm"]), float(lid["cap_top_mm"])
+    r = np.hypot(P[:, 0] - ax[0], P[:, 2] - ax[1])
+    band = (P[:, 1] >= top) & (P[:, 1] < top + p.band_mm) & (r <= rho)
+    R = float(frame["alignment"]["rim"]["radius"]) * float(frame.get("scale", 1.0))
+
+    def views():
+        for model, image, _sil, src in dense.colour_views:
+            if image is None:  # not kept in memory (large images): read it again
+                try:
+                    image = load_view(src).image
+                except (ValueError, OSError):
+                    continue
+            yield model, image
+
+    pts, col, nrm, info = stem_below_rim(views(), T, R, ax, rho, top, colours[band], p)
+    record["stem_below_rim"] = info
     return pts, col, nrm
 
 

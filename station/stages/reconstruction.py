@@ -32,7 +32,8 @@ def _write_outputs(out, rec) -> list[str]:
     hidden = rec.hidden_stem if rec.hidden_stem is not None else np.zeros(len(rec.points), np.uint8)
     write_ply(out / "cloud.ply", rec.points, rec.colors, rec.normals, fields={"hidden_stem": hidden},
               comments=["station reconstruction: cleaned, pot frame (rim centre origin, +y up), mm",
-                        "hidden_stem 1: bark seen through the needle crown (not a silhouette surface)"])
+                        "hidden_stem 1: bark seen through the needle crown (not a silhouette surface)",
+                        "hidden_stem 2: stem below the rim, seen against the soil (not a silhouette surface)"])
     files = ["cloud_raw.ply", "cloud.ply"]
     for view in ("front", "side"):
         write_bytes_atomic(out / f"cloud_{view}.png", render_png(rec.points, rec.colors, view))

@@ -39,8 +39,9 @@ def segment_folder(out, model: str = MODEL) -> dict:
     labels = res.labels.copy()
     # Bark the reconstruction saw through the needle crown (cloud.ply's `hidden_stem`, from
     # the views' colours, docs/reconstruction.md) is stem by how it was found; the model,
-    # trained on clouds that had no such points, calls most of them leaf.
-    hidden = np.asarray(v["hidden_stem"]) == 1 if "hidden_stem" in v else np.zeros(len(pts), bool)
+    # trained on clouds that had no such points, calls most of them leaf. So is the stem
+    # below the rim that the views saw against the soil (`hidden_stem` 2).
+    hidden = np.asarray(v["hidden_stem"]) > 0 if "hidden_stem" in v else np.zeros(len(pts), bool)
     relabelled = int(np.count_nonzero(hidden & (labels != 1)))
     labels[hidden] = 1
     colours = CLASS_COLOURS[labels]

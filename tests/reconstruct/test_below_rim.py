@@ -1,0 +1,141 @@
+"""The stem between the soil and the rim, seen against the soil (station.reconstruct.below_rim).
+
+The scene is analytic, so the test knows where the soil and the stem are: a pot (rim at
+y = 0, radius 15 mm, blue walls) filled with mottled brown soil to 6 mm below the rim, a
+yellow-brown vertical cylinder (r = 1.5 mm) standing on it, ray-cast into an oblique ring
+of 24 views that look over the rim (slope 0.75, the station's oblique camera) and a low
+ring of 24 that cannot see into the pot (the front camera's).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from station.camera_model import CameraModel, Intrinsics, Pose
+from station.reconstruct.below_rim import BelowRimParams, stem_below_rim
+
+RIM_R, WALL, SOIL_Y, POT_H = 15.0, 1.5, -6.0, 30.0
+STEM_R, STEM_XZ, STEM_TOP = 1.5, (0.6, -0.4), 15.0
+STEM = np.array([104.0, 80.0, 30.0])  # bark near the base in the simulator's renders
+SOIL = np.array([56.0, 38.0, 27.0])
+POT = np.array([40.0, 60.0, 140.0])
+
+
+def _hash(k: np.ndarray) -> np.ndarray:
+    return (((k[..., 0] * 73856093) ^ (k[..., 1] * 19349663)) % 1000) / 1000.0
+
+
+def _noise(xz: np.ndarray, cell: float) -> np.ndarray:
+    """Smooth value noise in [0, 1) on a `cell` mm grid (the soil's grain), fixed by position."""
+    g = xz / cell
+    k = np.floor(g).astype(np.int64)
+    f = g - k
+    f = f * f * (3 - 2 * f)
+    v00, v10 = _hash(k), _hash(k + [1, 0])
+    v01, v11 = _hash(k + [0, 1]), _hash(k + [1, 1])
+    a = v00 + (v10 - v00) * f[:, 0]
+    b = v01 + (v11 - v01) * f[:, 0]
+    return a + (b - a) * f[:, 1]
+
+
+def _cyl_roots(o, d, c, r):
+    ox, oz = o[0] - c[0], o[2] - c[1]
+    a = d[:, 0] ** 2 + d[:, 2] ** 2
+    b = 2 * (ox * d[:, 0] + oz * d[:, 2])
+    q = ox * ox + oz * oz - r * r
+    disc = b * b - 4 * a * q
+    ok = disc >= 0
+    s = np.sqrt(np.where(ok, disc, 0))
+    return ok, np.where(ok, (-b - s) / (2 * a), np.inf), np.where(ok, (-b + s) / (2 * a), np.inf)
+
+
+def _render(model: CameraModel, stem_colour) -> np.ndarray:
+    i = model.intrinsics
+    u, v = np.meshgrid(np.arange(i.width), np.arange(i.height))
+    d = np.stack([(u - i.cx) / i.fx, (v - i.cy) / i.fy, np.ones_like(u, float)], -1).reshape(-1, 3) @ model.pose.R
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    o = model.pose.center
+    best = np.full(len(d), np.inf)
+    col = np.zeros((len(d), 3))
+
+    def take(t, ok, colour):
+        hit = ok & (t > 0) & (t < best)
+        best[hit] = t[hit]
+        col[hit] = colour[hit] if np.ndim(colour) == 2 else colour
+
+    ok, t0, _ = _cyl_roots(o, d, STEM_XZ, STEM_R)
+    y = o[1] + t0 * d[:, 1]
+    take(t0, ok & (y >= SOIL_Y) & (y <= STEM_TOP), np.asarray(stem_colour, float))
+    ok, t0, _ = _cyl_roots(o, d, (0.0, 0.0), RIM_R)  # the pot's outside
+    y = o[1] + t0 * d[:, 1]
+    take(t0, ok & (y >= -POT_H) & (y <= 0), POT)
+    ok, _, t1 = _cyl_roots(o, d, (0.0, 0.0), RIM_R - WALL)  # its inside, seen over the rim
+    y = o[1] + t1 * d[:, 1]
+    take(t1, ok & (y >= SOIL_Y) & (y <= 0), POT)
+    ts = (SOIL_Y - o[1]) / d[:, 1]
+    p = o + ts[:, None] * d
+    inside = np.hypot(p[:, 0], p[:, 2]) < RIM_R - WALL
+    grain = 0.55 + 0.9 * _noise(p[:, [0, 2]], 1.2)
+    take(ts, inside, SOIL[None] * grain[:, None])
+    return np.clip(col, 0, 255).reshape(i.height, i.width, 3).astype(np.uint8)
+
+
+def _views(stem_colour):
+    intr = Intrinsics(160, 160, 400.0, 400.0, 79.5, 79.5)
+    out = []
+    for cam, look in (((0.0, 60.0, -80.0), (0.0, -3.0, 0.0)), ((0.0, 3.0, -100.0), (0.0, 0.0, 0.0))):
+        base = Pose.look_at(cam, look)
+        for k in range(24):
+            m = CameraModel(intr, base.compose_turntable(15.0 * k))
+            out.append((m, _render(m, stem_colour)))
+    return out
+
+
+def _bark_samples(colour, n=300):
+    rng = np.random.default_rng(3)
+    return np.clip(np.asarray(colour) * rng.uniform(0.85, 1.1, (n, 1)) + rng.normal(0, 3, (n, 3)), 0, 255)
+
+
+@pytest.fixture(scope="module")
+def found():
+    views = _views(STEM)
+    # what the lid step gives: the stem's column just above the lid, and the lid's top
+    return stem_below_rim(views, np.eye(4), RIM_R, STEM_XZ, STEM_R + 0.5, 3.0, _bark_samples(STEM),
+                          BelowRimParams())
+
+
+def test_soil_level_and_the_views_that_see_it(found):
+    _, _, _, info = found
+    assert info["views_into_pot"] == 24  # the low ring never sees the soil past the rim
+    assert abs(info["soil_y_mm"] - SOIL_Y) <= 0.4
+
+
+def test_stem_below_the_rim_is_found_on_its_surface(found):
+    pts, col, nrm, info = found
+    assert len(pts) > 100, info
+    r = np.hypot(pts[:, 0] - STEM_XZ[0], pts[:, 2] - STEM_XZ[1])
+    err = np.abs(r - STEM_R)
+    assert np.median(err) < 0.2 and np.percentile(err, 95) < 0.45
+    assert pts[:, 1].min() >= SOIL_Y - 0.4  # nothing under the soil
+    # the cylinder's surface between the soil and the lid's top is covered
+    a = np.linspace(0, 2 * np.pi, 90, endpoint=False)
+    ys = np.arange(SOIL_Y + 0.5, 2.5, 0.5)
+    A, Y = np.meshgrid(a, ys)
+    S = np.stack([STEM_XZ[0] + STEM_R * np.cos(A.ravel()), Y.ravel(), STEM_XZ[1] + STEM_R * np.sin(A.ravel())], 1)
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(pts).query(S)
+    assert (d < 0.5).mean() > 0.95
+    # outward normals, colours from the views
+    out = np.stack([pts[:, 0] - STEM_XZ[0], pts[:, 2] - STEM_XZ[1]], 1) / np.maximum(r, 1e-9)[:, None]
+    assert np.median(np.einsum("ij,ij->i", out, nrm[:, [0, 2]])) > 0.7
+    assert np.abs(np.median(col.astype(float), axis=0) - STEM).max() < 15
+
+
+def test_a_stem_of_the_soils_colour_is_not_made_up():
+    views = _views(SOIL * 1.0)
+    pts, _, _, info = stem_below_rim(views, np.eye(4), RIM_R, STEM_XZ, STEM_R + 0.5, 3.0, _bark_samples(SOIL),
+                                     BelowRimParams())
+    assert len(pts) == 0
+    assert "alike" in info["reason"]
