@@ -65,6 +65,7 @@ def row(seed: int, rec: dict) -> dict:
     acc = rec.get("accuracy") or {}
     r = {"seed": seed, "points": (rec.get("points") or {}).get("clean"),
          "hidden_stem": (rec.get("points") or {}).get("hidden_stem"),
+         "stem_below_rim": (rec.get("points") or {}).get("stem_below_rim"),
          "qc_passed": (rec.get("qc") or {}).get("passed")}
     for key, _, _ in COLUMNS:
         r[key] = acc.get(key)
@@ -78,8 +79,12 @@ def format_rows(rows: list[dict]) -> str:
         cells = [str(r["seed"])]
         for key, _, f in COLUMNS:
             v = r.get(key)
-            cells.append("-" if v is None else (f"{v * f:.2f}" if f == 1.0 else f"{v * f:+.2f}"
-                                                 if key != "stem_completeness_1mm" else f"{v * f:.1f}"))
+            if v is None:
+                cells.append("-")
+            elif key == "stem_completeness_1mm":
+                cells.append(f"{v * f:.1f}")
+            else:
+                cells.append(f"{v * f:.2f}" if f == 1.0 else f"{v * f:+.2f}")
         cells.append({True: "passed", False: "failed"}.get(r.get("qc_passed"), "-"))
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)

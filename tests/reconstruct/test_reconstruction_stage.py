@@ -84,12 +84,15 @@ def test_stage_writes_the_cloud_its_pictures_and_record(processed):
     assert cloud.has_colors() and cloud.has_normals() and len(cloud.points) == on_disk["points"]["clean"]
     # the cleaned cloud: the raw one less what cleaning removed, plus the stem hidden in the crown
     assert len(raw.points) == on_disk["points"]["raw"]
-    assert on_disk["points"]["raw"] + on_disk["points"].get("hidden_stem", 0) >= len(cloud.points) > 10_000
+    added = on_disk["points"].get("hidden_stem", 0) + on_disk["points"].get("stem_below_rim", 0)
+    assert on_disk["points"]["raw"] + added >= len(cloud.points) > 10_000
     from station.cloud_io import read_ply
 
-    flag = read_ply(out / "cloud.ply")["hidden_stem"]  # 1: bark voted through the crown (the stem stage's hint)
-    assert flag.dtype == np.uint8 and int(flag.sum()) == on_disk["points"].get("hidden_stem", 0)
-    assert set(np.unique(flag)) <= {0, 1}
+    # 1: bark voted through the crown, 2: the stem below the rim seen against the soil
+    flag = read_ply(out / "cloud.ply")["hidden_stem"]
+    assert flag.dtype == np.uint8 and set(np.unique(flag)) <= {0, 1, 2}
+    assert int((flag == 1).sum()) == on_disk["points"].get("hidden_stem", 0)
+    assert int((flag == 2).sum()) == on_disk["points"].get("stem_below_rim", 0)
     P = np.asarray(cloud.points)
     # the pot frame: the rim at y = 0 (most points there at the rim's radius: the lid inside it
     # is removed, and the needles that now hang over the rim are few), the plant above it,
