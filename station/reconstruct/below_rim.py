@@ -87,7 +87,7 @@ def _features(rgb: np.ndarray) -> np.ndarray:
 
 
 def _sweep_cost(views: list[_View], xz: np.ndarray, y: float, opening: float, centre_xz, min_views: int) -> float:
-    """Median over the ring's points at height y of their colour spread across the views
+    """Mean over the ring's points at height y of their colour spread across the views
     that see them (per point the median absolute deviation, summed over RGB, 0-255: robust
     to the few views where the stem or a needle stands in front of the point)."""
     n = len(xz)
@@ -102,7 +102,9 @@ def _sweep_cost(views: list[_View], xz: np.ndarray, y: float, opening: float, ce
         return float("inf")
     c = cols[use]
     mad = np.nanmedian(np.abs(c - np.nanmedian(c, axis=1, keepdims=True)), axis=1).sum(axis=1)
-    return float(np.median(mad))
+    # the mean of the lower 90 %: pixel values are integers, so their medians tie (a plain
+    # median of the MADs gave the same cost 0.25 mm apart)
+    return float(np.mean(np.sort(mad)[: max(1, int(0.9 * len(mad)))]))
 
 
 def soil_level(views: list[_View], centre_xz, r_in: float, r_out: float, opening: float,
