@@ -50,16 +50,18 @@ class BelowRimParams:
 
 
 class _View:
-    def __init__(self, P: np.ndarray, centre: np.ndarray, image: np.ndarray):
-        self.P, self.C, self.image = P, centre, image
+    """One view's pinhole and the crop of its image (rows from r0, columns from c0)."""
+
+    def __init__(self, P: np.ndarray, centre: np.ndarray, image: np.ndarray, r0: int = 0, c0: int = 0):
+        self.P, self.C, self.image, self.r0, self.c0 = P, centre, image, r0, c0
 
     def sample(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(colours (N,3) float, in-frame mask) at the pixels under the world points X."""
+        """(colours (N,3) float, in-crop mask) at the pixels under the world points X."""
         h = X @ self.P[:, :3].T + self.P[:, 3]
         H, W = self.image.shape[:2]
         with np.errstate(divide="ignore", invalid="ignore"):
-            u = np.floor(h[:, 0] / h[:, 2] + 0.5)
-            v = np.floor(h[:, 1] / h[:, 2] + 0.5)
+            u = np.floor(h[:, 0] / h[:, 2] + 0.5) - self.c0
+            v = np.floor(h[:, 1] / h[:, 2] + 0.5) - self.r0
         ok = (h[:, 2] > 1e-6) & (u >= 0) & (v >= 0) & (u < W) & (v < H)
         out = np.zeros((len(X), 3), np.float32)
         out[ok] = self.image[v[ok].astype(np.intp), u[ok].astype(np.intp)]
@@ -156,8 +158,8 @@ def stem_below_rim(views, T: np.ndarray, rim_radius: float, axis_xz, column_radi
                    bark_colours: np.ndarray, p: BelowRimParams = BelowRimParams()):
     """Stem surface points between the soil and `top_y` (pot frame): (points (M,3) pot frame,
     colours uint8, normals, figures). `views`: (pinhole model world -> camera, undistorted
-    RGB image) pairs; `T`: pot frame = T @ world; `bark_colours`: the cloud's colours on the
-    stem just above the lid."""
+    RGB image or a callable that reads it) pairs; `T`: pot frame = T @ world; `bark_colours`: the cloud's colours on the
+    stem just above the lid. Only the crop of each image around the pot's opening is kept."""
     t0 = time.perf_counter()
     empty = (np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros((0, 3), np.float32))
     info: dict = {"axis_xz_mm": [float(a) for a in axis_xz], "column_radius_mm": float(column_radius)}
@@ -165,17 +167,33 @@ def stem_below_rim(views, T: np.ndarray, rim_radius: float, axis_xz, column_radi
     Ti = np.linalg.inv(T)
     opening = float(rim_radius) - p.wall_mm
     vs: list[_View] = []
+    # the opening at the lid's top and at the deepest soil looked for: every pixel the step reads
+    a = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+    ring = np.stack([axis_xz[0] + opening * np.cos(a), np.zeros_like(a), axis_xz[1] + opening * np.sin(a)], 1)
+    hull = np.concatenate([ring + [0.0, max(float(top_y), 0.0), 0.0], ring + [0.0, -p.depth_mm, 0.0]])
+    hull_w = hull @ Ti[:3, :3].T + Ti[:3, 3]
+    probe = np.array([[axis_xz[0], -5.0, axis_xz[1]]])
     for model, image in views:
+        C_pot = (T @ np.append(model.pose.center, 1.0))[:3]
+        # only views that look into the pot at all: the ray to the axis 5 mm below the rim
+        # passes over the rim (each cell's own test below decides the rest); the image is
+        # read (`image` may be a callable) and kept only for those, cropped to the opening
+        if not _through_opening(C_pot, probe, (0.0, -5.0), opening, axis_xz)[0]:
+            continue
+        image = image() if callable(image) else image
+        if image is None:
+            continue
         i = model.intrinsics
         P = i.K @ np.hstack([model.pose.R, model.pose.t[:, None]])
-        v = _View(P, model.pose.center, image)
-        v.C_pot = (T @ np.append(model.pose.center, 1.0))[:3]
+        h = hull_w @ P[:, :3].T + P[:, 3]
+        uv = h[:, :2] / np.maximum(h[:, 2:], 1e-9)
+        c0, r0 = (max(0, int(np.floor(x)) - 2) for x in uv.min(axis=0))
+        c1, r1 = (int(np.ceil(x)) + 3 for x in uv.max(axis=0))
+        crop = np.ascontiguousarray(np.asarray(image)[r0:max(r0, r1), c0:max(c0, c1)])
+        v = _View(P, model.pose.center, crop, r0, c0)
+        v.C_pot = C_pot
         v.to_world = lambda X, Ti=Ti: X @ Ti[:3, :3].T + Ti[:3, 3]
-        # only views that look into the pot at all: the ray to the axis 5 mm below the rim
-        # passes over the rim (each cell's own test below decides the rest)
-        probe = np.array([[axis_xz[0], -5.0, axis_xz[1]]])
-        if _through_opening(v.C_pot, probe, (0.0, -5.0), opening, axis_xz)[0]:
-            vs.append(v)
+        vs.append(v)
     info["views_into_pot"] = len(vs)
     if len(vs) < p.min_views:
         return (*empty, {**info, "points": 0, "reason": f"only {len(vs)} views look into the pot"})

@@ -350,16 +350,17 @@ def _stem_below_rim(dense, T, frame, P, colours, record):
     band = (P[:, 1] >= top) & (P[:, 1] < top + p.band_mm) & (r <= rho)
     R = float(frame["alignment"]["rim"]["radius"]) * float(frame.get("scale", 1.0))
 
-    def views():
-        for model, image, _sil, src in dense.colour_views:
-            if image is None:  # not kept in memory (large images): read it again
-                try:
-                    image = load_view(src).image
-                except (ValueError, OSError):
-                    continue
-            yield model, image
+    def reader(src):
+        def read():
+            try:
+                return load_view(src).image
+            except (ValueError, OSError):
+                return None
+        return read
 
-    pts, col, nrm, info = stem_below_rim(views(), T, R, ax, rho, top, colours[band], p)
+    # an image not kept in memory (large images) is read again, only for the views into the pot
+    views = ((model, image if image is not None else reader(src)) for model, image, _sil, src in dense.colour_views)
+    pts, col, nrm, info = stem_below_rim(views, T, R, ax, rho, top, colours[band], p)
     record["stem_below_rim"] = info
     return pts, col, nrm
 
