@@ -154,6 +154,21 @@ class _Lda:
         return f @ self.w > self.cut
 
 
+def _connected_to_top(cells: np.ndarray, keep: np.ndarray, x0: int, gy: np.ndarray, z0: int) -> np.ndarray:
+    """The kept cells joined (6-connected) to the column's top layer, where the stem goes on
+    above the lid: a patch of soil whose grain happens to look like bark, photo-consistent
+    as any soil is, stands apart from the stem and is dropped."""
+    from scipy import ndimage
+
+    idx = cells - np.array([int(x0), int(gy[0]), int(z0)], np.int64)
+    grid = np.zeros(idx.max(axis=0) + 1, bool)
+    grid[tuple(idx[keep].T)] = True
+    lab, _ = ndimage.label(grid)
+    top = np.unique(lab[:, -1, :])
+    top = top[top > 0]
+    return np.isin(lab[tuple(idx.T)], top) & keep
+
+
 def stem_below_rim(views, T: np.ndarray, rim_radius: float, axis_xz, column_radius: float, top_y: float,
                    bark_colours: np.ndarray, p: BelowRimParams = BelowRimParams()):
     """Stem surface points between the soil and `top_y` (pot frame): (points (M,3) pot frame,
@@ -250,6 +265,8 @@ def stem_below_rim(views, T: np.ndarray, rim_radius: float, axis_xz, column_radi
         csum[idx[is_bark]] += col[is_bark]
     keep = (seen >= p.min_views) & (miss <= p.max_miss_share * seen)
     info["cells"] = int(len(cells))
+    info["cells_bark"] = int(keep.sum())
+    keep &= _connected_to_top(cells, keep, gx[0], gy, gz[0])
     info["cells_stem"] = int(keep.sum())
     if not keep.any():
         return (*empty, {**info, "points": 0, "reason": "no cell shows bark in the views that see it"})
