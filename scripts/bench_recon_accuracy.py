@@ -127,7 +127,7 @@ def main(argv=None) -> int:
         print(format_rows(rows))
         if a.json:
             write_json_atomic(a.json, {"size": a.size, "views": a.views, "cameras": 2,
-                                       "profile": str(a.profile), "rows": rows})
+                                       "profile": a.profile.name, "rows": rows})
     return 0
 
 
