@@ -23,7 +23,9 @@ def _comparable(r: dict) -> dict:
 
 
 def test_parallel_scans_equal_serial_scans(tmp_path: Path):
-    st, prof = load_station(DEFAULT_STATION), load_profile(DEFAULT_PROFILE)
+    # binned as `_run` bins it: `size` only scales the image-gain figures, the cameras render
+    # at the station's own size (unbinned, every capture here was a 1280 x 916 frame)
+    st, prof = bench_scan.binned(load_station(DEFAULT_STATION), 96, 69), load_profile(DEFAULT_PROFILE)
     calls = lambda tag: [(st, prof, seed, 1, (96, 69), 96, "adaptive", None, tmp_path / f"{tag}{seed}")  # noqa: E731
                          for seed in (3, 8)]
     serial = bench_scan._scan_many(1, calls("s"))

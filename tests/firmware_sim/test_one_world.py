@@ -36,7 +36,11 @@ def scan_sim(station, data_dir: Path, views: int, size=SCAN_SIZE, step_deg: floa
     """A scan through the daemon on the simulated station, started as the service starts one;
     returns (outcome, what the folder and the queue held when the table first moved)."""
     prof = load_profile(ROOT / "profiles" / "massoniana-1y.yaml")
-    prof = dataclasses.replace(prof, scan=dataclasses.replace(prof.scan, step_deg=step_deg))
+    # fixed settle as long as the adaptive one's longest wait: this test is about the cameras,
+    # and the adaptive settle's frames cost more than the two views
+    prof = dataclasses.replace(prof, scan=dataclasses.replace(prof.scan, step_deg=step_deg),
+                               settle=dataclasses.replace(prof.settle, mode="fixed",
+                                                          fixed_delay_s=prof.settle.max_wait_s))
     clock = VirtualClock()
     sim = SimulatedStation(station, clock, seed=seed, camera_size=size, with_panel=False, data_dir=data_dir)
     st = sim.start()

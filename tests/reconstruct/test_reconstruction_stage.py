@@ -1,7 +1,7 @@
 """The reconstruction stage on a real (small) simulated scan: outputs, record, bad input.
 
-One scan is made per module (24 views x 2 cameras at 480 x 344, calibrated from the
-simulator's true cameras, seed 23: not a seed the reconstruction was tuned on); each bad
+One scan is made per module (24 views x 2 cameras at 480 x 344, fixed settle, calibrated
+from the simulator's true cameras, seed 23: not a seed the reconstruction was tuned on); each bad
 input case works on a copy of it, and the copy's own files must come out untouched. The
 stage's one full run is on a copy with a missing and a corrupt view.
 Accuracy is measured for real by `station bench process` on full scans; here the bounds
@@ -42,6 +42,11 @@ def scan(tmp_path_factory):
     # quality check's block tolerance is set for that, as a station with such cameras would
     prof = yaml.safe_load((ROOT / "profiles/massoniana-1y.yaml").read_text())
     prof["profile"]["reconstruct"] = {"qc": {"block_tolerance_rel": 0.06}}
+    # a fixed settle delay as long as the adaptive settle's longest wait (the sway is then down
+    # to about its 0.3 px threshold): the adaptive settle's frames cost twice this scan's views,
+    # and the subject here is what comes after the capture (settle: tests/test_settle.py)
+    settle = prof["profile"]["settle"]
+    settle.update(mode="fixed", fixed_delay_s=settle["max_wait_s"])
     (tmp / "profile.yaml").write_text(yaml.safe_dump(prof, sort_keys=False))
     folder = sim_scan(tmp / "data", seed=23, views=24, size=(480, 344), profile_file=tmp / "profile.yaml")
     return folder.path
