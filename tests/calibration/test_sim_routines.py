@@ -192,8 +192,10 @@ def test_turntable_camera_knocked_mid_run_is_refused(station_file, tmp_path):
         place_board_upright(rig, stand_mm=60.0)
         p = cam.pose
         knocked = _KnockedAt(cam, rig.world, 15.0, Pose(rot([0, 1, 0], 0.25) @ p.R, p.t + np.array([1.5, 0.0, 0.0])))
+        # five angles with the knock in their middle: the closing check at 0 deg is what refuses
+        # the run, the other angles only add frames to render
         with pytest.raises(CameraMoved, match="moved"):
             routines.calibrate_turntable(rig.turntable, {"front": knocked}, st, data,
                                          board=routines.BoardGeometry.from_config(st.calibration, stand_mm=60.0),
-                                         angles=list(range(-60, 61, 15)), clock=rig.clock)
+                                         angles=list(range(-30, 31, 15)), clock=rig.clock)
     assert latest_calibration(data, "front").id == before
