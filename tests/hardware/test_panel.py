@@ -139,8 +139,9 @@ def test_rebooted_panel_gets_its_display_back(link):
     leds_before = sum(isinstance(f, Led) for f in sim.received)
     sim.reboot()  # blank LCD, LED off; the driver must send everything again
     wait_until(lambda: sum(isinstance(f, Led) for f in sim.received) > leds_before)
-    wait_until(lambda: sim.lcd_lines()[0].startswith("Scanning") and sim.led == "green")
-    assert sim.lcd_lines()[1].startswith("view 5/72")
+    # each line is its own frame: wait for both (under load line 2 came after line 1 and the LED)
+    wait_until(lambda: sim.lcd_lines()[0].startswith("Scanning") and sim.led == "green"
+               and sim.lcd_lines()[1].startswith("view 5/72"))
     sim.press("ok")  # seq 0 again after the reboot: not mistaken for a repeat
     assert collect_keys(panel, 1) == ["ok"]
 
