@@ -43,6 +43,7 @@ from typing import Sequence
 import numpy as np
 import open3d as o3d
 
+from firmware_sim import render_kernel as _kernel
 from firmware_sim.world.mesh import LABEL_BACKGROUND, MeshPart
 from station.camera_model import CameraModel, Intrinsics
 
@@ -191,13 +192,6 @@ def _topology(idx: tuple, parts: list):
         while len(_TOPOLOGY) > 8:
             _TOPOLOGY.popitem(last=False)
     return top
-
-
-def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise dot product of (n,3) arrays, the same floats as (a * b).sum(axis=1) (that
-    sums a row's three products in order) at a fifth of its time (numpy's reductions over
-    a short axis are slow)."""
-    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -922,25 +916,11 @@ class _Shader:
         g = self.geom
         if len(t) == 0:
             return np.zeros((0, 3), np.float32), np.zeros(0, np.int16)
-        pos = d * t[:, None]
-        pos += origin[None, :]
-        w0 = (1.0 - uv[:, 0] - uv[:, 1])[:, None]
-        w1, w2 = uv[:, 0:1], uv[:, 1:2]
-        vt = g.tri_vn[prim]
-        nrm = vt[:, 0] * w0
-        nrm += vt[:, 1] * w1
-        nrm += vt[:, 2] * w2
-        nrm *= (np.float32(1.0) / np.sqrt(np.maximum(_dot3(nrm, nrm), np.float32(1e-20))))[:, None]
-        fn = g.face_normals[prim]
-        crease = _dot3(nrm, fn) < 0.7  # sharp edge: keep the facet normal
-        nrm[crease] = fn[crease]
-        tpart = g.tri_part[prim]
-        flip = (_dot3(nrm, d) > 0) & g.two_sided[tpart]  # back face of a two-sided part
-        nrm[flip] *= np.float32(-1.0)
-        rt = g.tri_rest[prim]
-        rest = rt[:, 0] * w0
-        rest += rt[:, 1] * w1
-        rest += rt[:, 2] * w2
+        prim = np.ascontiguousarray(prim, dtype=np.int64)
+        rest, irr, tpart = _kernel.shade_geometry(
+            origin.astype(np.float32), np.ascontiguousarray(d, np.float32), np.ascontiguousarray(t, np.float32),
+            prim, np.ascontiguousarray(uv, np.float32), g.tri_vn, g.face_normals, g.tri_part, g.two_sided,
+            g.tri_rest, self.light_pts, self.light_w, self.ambient)
         albedo = np.empty((len(t), 3), np.float32)
         for pi in g.part_ids:
             sel = np.flatnonzero(tpart == pi) if len(g.part_ids) > 1 else np.arange(len(t))
@@ -952,30 +932,8 @@ class _Shader:
                 raise RenderError(f"part {g.parts[pi].name!r}: albedo returned shape {a.shape}, "
                                   f"expected ({len(sel)}, 3)")
             albedo[sel] = a
-        np.clip(albedo, 0.0, 1.0, out=albedo)
-        albedo *= self._irradiance(pos, nrm)[:, None]
+        _kernel.apply_irradiance(albedo, irr)
         return albedo, tpart.astype(np.int16)
-
-    def _irradiance(self, pos: np.ndarray, nrm: np.ndarray) -> np.ndarray:
-        """Ambient + sum over light samples of w * max(0, n.L) / |L|^3 (L unnormalised),
-        in column form (several times faster in numpy than row-wise einsums)."""
-        px, py, pz = (np.ascontiguousarray(pos[:, k]) for k in range(3))
-        nx, ny, nz = (np.ascontiguousarray(nrm[:, k]) for k in range(3))
-        irr = np.full(len(pos), self.ambient, np.float32)
-        for (lx, ly, lz), w in zip(self.light_pts, self.light_w):
-            dx, dy, dz = lx - px, ly - py, lz - pz
-            r2 = dx * dx
-            r2 += dy * dy
-            r2 += dz * dz
-            c = dx * nx
-            c += dy * ny
-            c += dz * nz
-            np.maximum(c, 0.0, out=c)
-            r2 *= np.sqrt(r2)
-            c /= r2
-            c *= w
-            irr += c
-        return irr
 
 
 def _edge_mask(part: np.ndarray, depth: np.ndarray, radiance: np.ndarray,

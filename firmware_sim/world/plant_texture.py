@@ -13,6 +13,8 @@ import math
 
 import numpy as np
 
+from firmware_sim import render_kernel as _kernel
+
 def _hash_seed(shape, seed: int) -> np.ndarray:
     return np.full(shape, (seed * 0x9E3779B1 + 0x85EBCA6B) & 0xFFFFFFFF, dtype=np.uint32)
 
@@ -28,6 +30,14 @@ def _hash_mix(h: np.ndarray, a, k: int) -> np.ndarray:
 
 
 def hash_unit(*ints: np.ndarray, seed: int = 0) -> np.ndarray:
+    """Deterministic hash of integer lattice coordinates to floats in [0, 1) (the compiled
+    loop of `firmware_sim.render_kernel`; `hash_unit_numpy` is its definition)."""
+    shape = np.broadcast(*ints).shape
+    cols = np.stack([np.broadcast_to(np.asarray(a).astype(np.int64), shape).ravel() for a in ints], axis=1)
+    return _kernel.hash_unit(cols, int(seed)).reshape(shape)
+
+
+def hash_unit_numpy(*ints: np.ndarray, seed: int = 0) -> np.ndarray:
     """Deterministic hash of integer lattice coordinates to floats in [0, 1).
 
     In uint32 arithmetic (wrapping = the low 32 bits of the uint64 products it was first
@@ -40,6 +50,15 @@ def hash_unit(*ints: np.ndarray, seed: int = 0) -> np.ndarray:
 
 
 def value_noise(p: np.ndarray, scale: float, seed: int = 0) -> np.ndarray:
+    """Smooth noise in [0, 1) over 2-D or 3-D points, features about `scale` apart (the
+    compiled loop of `firmware_sim.render_kernel`; `value_noise_numpy` is its definition)."""
+    q = np.ascontiguousarray(p, dtype=np.float64)
+    if q.ndim != 2 or not 1 <= q.shape[1] <= 3:
+        raise ValueError(f"value_noise: points must be (n, 1..3), got {q.shape}")
+    return _kernel.value_noise(q, float(scale), int(seed))
+
+
+def value_noise_numpy(p: np.ndarray, scale: float, seed: int = 0) -> np.ndarray:
     """Smooth noise in [0, 1) over 2-D or 3-D points, features about `scale` apart.
 
     The lattice hashes of the 2^dim corners share their leading rounds (corners that

@@ -1,0 +1,150 @@
+"""Compiled per-hit loops of the renderer (numba): shading geometry and lattice noise.
+
+Why: a fresh 1280 x 916 view shades ~340 k hits (primary rays and anti-aliasing
+samples); in numpy each hit cost ~1.3 us, nearly all of it in (n, 3) temporaries and
+gathers. These loops do the same arithmetic per hit, in the same order and the same
+float widths as the numpy code they replace (float32 where it was float32, every
+constant of the width numpy gave it), so the images stay the same bit for bit; the
+tests in tests/firmware_sim/test_render_kernel.py hold each loop against its numpy
+form. Compiled once per checkout (`cache=True` keeps the machine code in __pycache__;
+where that is not writable numba compiles in each process, ~2 s) and run without the
+GIL (`nogil=True`): the renderer's thread pool shades its tiles side by side.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+_M32 = np.uint64(0xFFFFFFFF)
+
+
+@njit(cache=True, nogil=True)
+def shade_geometry(origin, d, t, prim, uv, tri_vn, face_normals, tri_part, two_sided, tri_rest,
+                   light_pts, light_w, ambient):
+    """Per hit: the rest-frame point (n,3) float64, the irradiance (n,) float32 and the part
+    (n,) int32 -- `render._Shader.hits` without the albedo, with its floats."""
+    n = len(t)
+    rest = np.empty((n, 3), np.float64)
+    irr = np.empty(n, np.float32)
+    tpart = np.empty(n, np.int32)
+    one = np.float32(1.0)
+    tiny = np.float32(1e-20)
+    crease_cos = np.float32(0.7)
+    zero = np.float32(0.0)
+    nl = len(light_w)
+    for i in range(n):
+        ti = t[i]
+        dx, dy, dz = d[i, 0], d[i, 1], d[i, 2]
+        px = dx * ti + origin[0]
+        py = dy * ti + origin[1]
+        pz = dz * ti + origin[2]
+        u, v = uv[i, 0], uv[i, 1]
+        w0 = one - u - v
+        p = prim[i]
+        nx = tri_vn[p, 0, 0] * w0 + tri_vn[p, 1, 0] * u + tri_vn[p, 2, 0] * v
+        ny = tri_vn[p, 0, 1] * w0 + tri_vn[p, 1, 1] * u + tri_vn[p, 2, 1] * v
+        nz = tri_vn[p, 0, 2] * w0 + tri_vn[p, 1, 2] * u + tri_vn[p, 2, 2] * v
+        nn = nx * nx + ny * ny + nz * nz
+        if not nn >= tiny:  # np.maximum(nn, tiny) (a NaN stays NaN)
+            if nn < tiny:
+                nn = tiny
+        s = one / np.float32(np.sqrt(nn))
+        nx, ny, nz = nx * s, ny * s, nz * s
+        fx, fy, fz = face_normals[p, 0], face_normals[p, 1], face_normals[p, 2]
+        if nx * fx + ny * fy + nz * fz < crease_cos:
+            nx, ny, nz = fx, fy, fz
+        tp = tri_part[p]
+        tpart[i] = tp
+        if two_sided[tp] and nx * dx + ny * dy + nz * dz > zero:
+            nx, ny, nz = -nx, -ny, -nz
+        w0d, ud, vd = np.float64(w0), np.float64(u), np.float64(v)
+        for c in range(3):
+            rest[i, c] = tri_rest[p, 0, c] * w0d + tri_rest[p, 1, c] * ud + tri_rest[p, 2, c] * vd
+        e = ambient
+        for k in range(nl):
+            lx = light_pts[k, 0] - px
+            ly = light_pts[k, 1] - py
+            lz = light_pts[k, 2] - pz
+            r2 = lx * lx + ly * ly + lz * lz
+            c = lx * nx + ly * ny + lz * nz
+            if c < zero:
+                c = zero
+            r2 = r2 * np.float32(np.sqrt(r2))
+            c = c / r2
+            c = c * light_w[k]
+            e = e + c
+        irr[i] = e
+    return rest, irr, tpart
+
+
+@njit(cache=True, nogil=True)
+def apply_irradiance(albedo, irr):
+    """albedo = clip(albedo, 0, 1) * irr per row, in place (float32)."""
+    zero, one = np.float32(0.0), np.float32(1.0)
+    for i in range(albedo.shape[0]):
+        e = irr[i]
+        for c in range(3):
+            a = albedo[i, c]
+            if a < zero:
+                a = zero
+            elif a > one:
+                a = one
+            albedo[i, c] = a * e
+    return albedo
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _mix(h, a, k):
+    """One round of plant_texture._hash_mix on a uint64 holding a uint32 state."""
+    m = np.uint64(0xFFFFFFFF)
+    x = np.uint64(a & 0xFFFFFFFF)
+    kk = np.uint64((0x27D4EB2F + 0x1000193 * k) & 0xFFFFFFFF)
+    h = h ^ ((x * kk) & m)
+    h = (h * np.uint64(0x85EBCA6B)) & m
+    h = h ^ (h >> np.uint64(13))
+    h = (h * np.uint64(0xC2B2AE35)) & m
+    h = h ^ (h >> np.uint64(16))
+    return h
+
+
+@njit(cache=True, nogil=True)
+def value_noise(p, scale, seed):
+    """plant_texture.value_noise for (n, dim) float64 points (dim 1..3), the same values."""
+    n, dim = p.shape
+    out = np.empty(n, np.float64)
+    h0 = np.uint64((seed * 0x9E3779B1 + 0x85EBCA6B) & 0xFFFFFFFF)
+    i0 = np.empty(3, np.int64)
+    f = np.empty(3, np.float64)
+    for i in range(n):
+        for k in range(dim):
+            q = p[i, k] / scale
+            fl = np.floor(q)
+            fr = q - fl
+            f[k] = fr * fr * (3 - 2 * fr)
+            i0[k] = np.int64(fl)
+        acc = 0.0
+        for corner in range(1 << dim):
+            h = h0
+            w = 1.0
+            for k in range(dim):
+                o = (corner >> k) & 1
+                h = _mix(h, i0[k] + o, k)
+                w = w * (f[k] if o else 1 - f[k])
+            acc = acc + w * (np.float64(h) / 4294967296.0)
+        out[i] = acc
+    return out
+
+
+@njit(cache=True, nogil=True)
+def hash_unit(ints, seed):
+    """plant_texture.hash_unit over the columns of an (n, k) int64 array, the same values."""
+    n, m = ints.shape
+    out = np.empty(n, np.float64)
+    h0 = np.uint64((seed * 0x9E3779B1 + 0x85EBCA6B) & 0xFFFFFFFF)
+    for i in range(n):
+        h = h0
+        for k in range(m):
+            h = _mix(h, ints[i, k], k)
+        out[i] = np.float64(h) / 4294967296.0
+    return out
