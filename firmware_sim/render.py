@@ -111,19 +111,12 @@ class _FrameGeometry:
     """Posed parts (all, or those in `indices`) in one Embree scene, plus what shading needs
     per triangle; `tri_part` holds indices into the whole posed list."""
 
-    def __init__(self, posed: Sequence[Posed], indices: Sequence[int] | None = None) -> None:
+    def __init__(self, posed: Sequence[Posed], indices: Sequence[int] | None = None,
+                 vertices: list[np.ndarray] | None = None) -> None:
         self.parts = [p.part for p in posed]
         idx = tuple(range(len(posed)) if indices is None else indices)
-        verts = []
-        for i in idx:
-            p = posed[i]
-            vw = np.asarray(p.vertices_world, dtype=np.float64)
-            if vw.shape != p.part.vertices.shape:
-                raise RenderError(f"part {p.part.name!r}: posed vertices {vw.shape} do not match the "
-                                  f"rest vertices {p.part.vertices.shape}")
-            if not np.all(np.isfinite(vw)):
-                raise RenderError(f"part {p.part.name!r}: posed vertices contain NaN/inf")
-            verts.append(vw)
+        # `vertices`: those of `idx`, already checked by `_checked_vertices`
+        verts = vertices if vertices is not None else _checked_vertices([posed[i] for i in idx])
         self.scene = o3d.t.geometry.RaycastingScene()
         top = _topology(idx, [self.parts[i] for i in idx])
         if top is None:
@@ -135,16 +128,9 @@ class _FrameGeometry:
         self.scene.add_triangles(self.vertices.astype(np.float32), tri_u32)
         self.two_sided = np.array([p.two_sided for p in self.parts], bool)
         self.labels = np.array([p.label for p in self.parts], np.int8)
-        v = self.vertices[self.triangles]
-        fn = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])  # area-weighted face normals
-        vn = np.zeros_like(self.vertices)
-        for k in range(3):
-            for c in range(3):
-                vn[:, c] += np.bincount(self.triangles[:, k], weights=fn[:, c], minlength=len(vn))
-        self.face_normals = _unit(fn).astype(np.float32)
-        self.vertex_normals = _unit(vn).astype(np.float32)
-        # per-triangle corner table: one gather per hit instead of four
-        self.tri_vn = self.vertex_normals[self.triangles]
+        # unit face normals, unit area-weighted vertex normals and the per-triangle corner
+        # table of those (one gather per hit instead of four), float32
+        self.face_normals, self.vertex_normals, self.tri_vn = _kernel.normals(self.vertices, self.triangles)
 
     def cast(self, origin: np.ndarray, dirs: np.ndarray) -> dict[str, np.ndarray]:
         n = len(dirs)
@@ -158,6 +144,22 @@ class _FrameGeometry:
         idx = np.flatnonzero(np.isfinite(t))
         return {"idx": idx, "t": t[idx], "prim": r["primitive_ids"].numpy()[idx].astype(np.int64),
                 "uv": r["primitive_uvs"].numpy()[idx]}
+
+
+def _checked_vertices(posed: Sequence[Posed]) -> list[np.ndarray]:
+    """The posed vertices as float64 arrays, each of its part's rest shape and all finite
+    (one finiteness pass over all of them; the part at fault is named)."""
+    verts = []
+    for p in posed:
+        vw = np.asarray(p.vertices_world, dtype=np.float64)
+        if vw.shape != p.part.vertices.shape:
+            raise RenderError(f"part {p.part.name!r}: posed vertices {vw.shape} do not match the "
+                              f"rest vertices {p.part.vertices.shape}")
+        verts.append(vw)
+    if verts and not np.isfinite(np.concatenate(verts)).all():
+        bad = next(p for p, v in zip(posed, verts) if not np.isfinite(v).all())
+        raise RenderError(f"part {bad.part.name!r}: posed vertices contain NaN/inf")
+    return verts
 
 
 _TOPOLOGY: OrderedDict = OrderedDict()
@@ -453,7 +455,7 @@ class _Group:
         self.wide_box = box  # set by each render: the box widened by 2 px more
         self.ready = threading.Event()  # set when the primary cast has ended
         self.broken = False  # the primary cast failed: not to be used
-        self.geom = _FrameGeometry(posed, indices)
+        self.geom = _FrameGeometry(posed, indices, vertices)
         self.shade = _Shader(self.geom, lights, st, total_power)
         self.store = store
         self.lock = threading.Lock()
@@ -542,13 +544,15 @@ class _Group:
         """Colours of the hit samples (store row, sample index) = (rows, s), distinct pairs,
         shading those not shaded yet."""
         with self.lock:
-            todo = np.flatnonzero(~self._sdone[rows, s])
+            S2 = self._st.shape[1]
+            f = rows.astype(np.int64) * S2 + s  # flat (row, sample): one index pass, not two
+            done, sc = self._sdone.reshape(-1), self._sc.reshape(-1, 3)
+            todo = f[~done[f]]
             if len(todo):
-                r, k = rows[todo], s[todo]
-                self._sc[r, k] = self._shade(origin, self._sdir[r, k], self._st[r, k], self._sprim[r, k],
-                                             self._suv[r, k], tile, threads)
-                self._sdone[r, k] = True
-            return self._sc[rows, s]
+                sc[todo] = self._shade(origin, self._sdir.reshape(-1, 3)[todo], self._st.reshape(-1)[todo],
+                                       self._sprim.reshape(-1)[todo], self._suv.reshape(-1, 2)[todo], tile, threads)
+                done[todo] = True
+            return sc[f]
 
     def _grow(self, need: int, S2: int) -> None:
         if need <= self._cap:
@@ -735,15 +739,7 @@ class Renderer:
             raise RenderError(f"supersample must be >= 1, got {st.supersample}")
         t_start = time.perf_counter()
         threads = _threads(st.threads)
-        verts = []
-        for p in posed:
-            vw = np.asarray(p.vertices_world, dtype=np.float64)
-            if vw.shape != p.part.vertices.shape:
-                raise RenderError(f"part {p.part.name!r}: posed vertices {vw.shape} do not match the "
-                                  f"rest vertices {p.part.vertices.shape}")
-            if not np.all(np.isfinite(vw)):
-                raise RenderError(f"part {p.part.name!r}: posed vertices contain NaN/inf")
-            verts.append(vw)
+        verts = _checked_vertices(posed)
         on = light_on or {}
         active = [lt for lt in lights if on.get(lt.channel, True)]
         total_power = sum(lt.power for lt in lights)
@@ -857,7 +853,8 @@ class Renderer:
             for gi, g, cand, rows in found:  # shade the winning samples only
                 k, s = np.nonzero(best_g[cand] == gi)
                 if len(k):
-                    best_c[cand[k], s] = g.sample_colours(rows[k], s, origin, st.tile_rays, threads)
+                    best_c.reshape(-1, 3)[cand[k] * S2 + s] = g.sample_colours(rows[k], s, origin, st.tile_rays,
+                                                                                threads)
             radiance[vs, us] = best_c.mean(axis=1)
         t_aa = time.perf_counter()
 

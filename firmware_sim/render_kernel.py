@@ -66,10 +66,10 @@ def shade_geometry(origin, d, t, prim, uv, tri_vn, face_normals, tri_part, two_s
             lx = light_pts[k, 0] - px
             ly = light_pts[k, 1] - py
             lz = light_pts[k, 2] - pz
-            r2 = lx * lx + ly * ly + lz * lz
             c = lx * nx + ly * ny + lz * nz
-            if c < zero:
-                c = zero
+            if c <= zero:  # faces away: numpy adds max(c, 0) / r2^1.5 * w = +0, which leaves e as it is
+                continue
+            r2 = lx * lx + ly * ly + lz * lz
             r2 = r2 * np.float32(np.sqrt(r2))
             c = c / r2
             c = c * light_w[k]
@@ -148,3 +148,58 @@ def hash_unit(ints, seed):
             h = _mix(h, ints[i, k], k)
         out[i] = np.float64(h) / 4294967296.0
     return out
+
+
+@njit(cache=True, nogil=True)
+def _unit_rows(v, out):
+    """render._unit (v / |v|, rows of zero length kept) into float32 `out`, numpy's floats:
+    |v| = sqrt((x*x + y*y) + z*z), the order np.linalg.norm's reduction adds a row of three."""
+    for i in range(v.shape[0]):
+        x, y, z = v[i, 0], v[i, 1], v[i, 2]
+        n = np.sqrt((x * x + y * y) + z * z)
+        if not n > 0:
+            n = 1.0
+        out[i, 0] = np.float32(x / n)
+        out[i, 1] = np.float32(y / n)
+        out[i, 2] = np.float32(z / n)
+
+
+@njit(cache=True, nogil=True)
+def normals(vertices, triangles):
+    """(unit face normals (M,3), unit area-weighted vertex normals (N,3), corner table
+    (M,3,3)), float32: `_FrameGeometry`'s np.cross / np.bincount / _unit, the same floats
+    (each corner's bincount sums in triangle order, then the three are added)."""
+    m, nv = triangles.shape[0], vertices.shape[0]
+    fn = np.empty((m, 3), np.float64)
+    for j in range(m):
+        a, b, c = triangles[j, 0], triangles[j, 1], triangles[j, 2]
+        e1x = vertices[b, 0] - vertices[a, 0]
+        e1y = vertices[b, 1] - vertices[a, 1]
+        e1z = vertices[b, 2] - vertices[a, 2]
+        e2x = vertices[c, 0] - vertices[a, 0]
+        e2y = vertices[c, 1] - vertices[a, 1]
+        e2z = vertices[c, 2] - vertices[a, 2]
+        fn[j, 0] = e1y * e2z - e1z * e2y
+        fn[j, 1] = e1z * e2x - e1x * e2z
+        fn[j, 2] = e1x * e2y - e1y * e2x
+    vn = np.zeros((nv, 3), np.float64)
+    acc = np.empty((nv, 3), np.float64)
+    for k in range(3):
+        acc[:] = 0.0
+        for j in range(m):
+            t = triangles[j, k]
+            for c in range(3):
+                acc[t, c] += fn[j, c]
+        for i in range(nv):
+            for c in range(3):
+                vn[i, c] += acc[i, c]
+    face = np.empty((m, 3), np.float32)
+    vert = np.empty((nv, 3), np.float32)
+    _unit_rows(fn, face)
+    _unit_rows(vn, vert)
+    corner = np.empty((m, 3, 3), np.float32)
+    for j in range(m):
+        for k in range(3):
+            for c in range(3):
+                corner[j, k, c] = vert[triangles[j, k], c]
+    return face, vert, corner
