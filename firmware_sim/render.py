@@ -855,7 +855,7 @@ class Renderer:
                 if len(k):
                     best_c.reshape(-1, 3)[cand[k] * S2 + s] = g.sample_colours(rows[k], s, origin, st.tile_rays,
                                                                                 threads)
-            radiance[vs, us] = best_c.mean(axis=1)
+            _kernel.box_filter(best_c, radiance, vs, us)  # = best_c.mean(axis=1), the same floats
         t_aa = time.perf_counter()
 
         labels = np.full((H, W), LABEL_BACKGROUND, np.int8)

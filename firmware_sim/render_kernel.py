@@ -203,3 +203,17 @@ def normals(vertices, triangles):
             for c in range(3):
                 corner[j, k, c] = vert[triangles[j, k], c]
     return face, vert, corner
+
+
+@njit(cache=True, nogil=True)
+def box_filter(samples, radiance, vs, us):
+    """radiance[vs[i], us[i]] = samples[i].mean(axis=0) for (n, S2, 3) float32 samples:
+    numpy's mean over that axis adds the samples in order, then divides by S2 in float32."""
+    n, s2 = samples.shape[0], samples.shape[1]
+    div = np.float32(s2)
+    for i in range(n):
+        for c in range(3):
+            acc = samples[i, 0, c]
+            for k in range(1, s2):
+                acc = acc + samples[i, k, c]
+            radiance[vs[i], us[i], c] = acc / div
