@@ -982,12 +982,12 @@ def sensor_image(radiance: np.ndarray, gain: float = 1.0, noise_sigma_dn: float 
     flat = radiance.reshape(-1)
     out = np.empty(flat.size, np.uint8)
     sigma = np.float32(noise_sigma_dn)
-    for j, k in enumerate(range(0, flat.size, _NOISE_STEP)):  # slices: no full-frame float temporaries
-        dn = flat[k:k + _NOISE_STEP] * scale
+    none = np.zeros(0, np.float32)
+    for j, k in enumerate(range(0, flat.size, _NOISE_STEP)):  # the noise comes in slices
+        part = flat[k:k + _NOISE_STEP]
+        z = none
         if noise_sigma_dn > 0:
-            z = noise[j] if noise is not None else rng.standard_normal(dn.size, dtype=np.float32)
-            dn += z * sigma
-        np.rint(dn, out=dn)
-        np.clip(dn, 0, 255, out=dn)
-        out[k:k + _NOISE_STEP] = dn
+            z = noise[j] if noise is not None else rng.standard_normal(part.size, dtype=np.float32)
+        # compiled: the numpy form dn = part * scale; dn += z * sigma; rint; clip; to uint8
+        _kernel.sensor_dn(part, scale, z, sigma, noise_sigma_dn > 0, out[k:k + _NOISE_STEP])
     return out.reshape(radiance.shape)

@@ -217,3 +217,20 @@ def box_filter(samples, radiance, vs, us):
             for k in range(1, s2):
                 acc = acc + samples[i, k, c]
             radiance[vs[i], us[i], c] = acc / div
+
+
+@njit(cache=True, nogil=True)
+def sensor_dn(radiance, scale, noise, sigma, use_noise, out):
+    """out = clip(rint(radiance * scale [+ noise * sigma]), 0, 255) as uint8: sensor_image's
+    numpy arithmetic per value (the product in the radiance's width, noise * sigma in float32)."""
+    lo, hi = radiance.dtype.type(0), radiance.dtype.type(255)
+    for i in range(radiance.shape[0]):
+        dn = radiance[i] * scale
+        if use_noise:
+            dn = dn + noise[i] * sigma
+        dn = np.rint(dn)
+        if dn < lo:
+            dn = lo
+        elif dn > hi:
+            dn = hi
+        out[i] = np.uint8(dn)
