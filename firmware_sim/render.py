@@ -11,7 +11,8 @@ One frame:
    tiles on a small thread pool; a group unchanged since an earlier frame (the rigid
    parts while the table stands still) keeps its hits and anti-aliasing samples;
    shading is deferred: both groups are cast, and only the winning hit of a pixel or
-   sample is shaded (shading is ~2/3 of a frame's CPU, see docs/simulated-camera.md);
+   sample is shaded (per hit in the compiled loops of `render_kernel`, which do numpy's
+   arithmetic: the same images; where the time goes: docs/simulated-camera.md);
 2. Lambert shading of every hit from the strip lights (each a few point samples,
    inverse-square falloff) plus a small ambient term, albedo from the part's procedural
    texture at the REST-frame hit point (barycentric interpolation with primitive_uvs),
