@@ -11,7 +11,8 @@ One frame:
    tiles on a small thread pool; a group unchanged since an earlier frame (the rigid
    parts while the table stands still) keeps its hits and anti-aliasing samples;
    shading is deferred: both groups are cast, and only the winning hit of a pixel or
-   sample is shaded (shading is ~2/3 of a frame's CPU, see docs/simulated-camera.md);
+   sample is shaded (per hit in the compiled loops of `render_kernel`, which do numpy's
+   arithmetic: the same images; where the time goes: docs/simulated-camera.md);
 2. Lambert shading of every hit from the strip lights (each a few point samples,
    inverse-square falloff) plus a small ambient term, albedo from the part's procedural
    texture at the REST-frame hit point (barycentric interpolation with primitive_uvs),
@@ -43,6 +44,7 @@ from typing import Sequence
 import numpy as np
 import open3d as o3d
 
+from firmware_sim import render_kernel as _kernel
 from firmware_sim.world.mesh import LABEL_BACKGROUND, MeshPart
 from station.camera_model import CameraModel, Intrinsics
 
@@ -110,19 +112,12 @@ class _FrameGeometry:
     """Posed parts (all, or those in `indices`) in one Embree scene, plus what shading needs
     per triangle; `tri_part` holds indices into the whole posed list."""
 
-    def __init__(self, posed: Sequence[Posed], indices: Sequence[int] | None = None) -> None:
+    def __init__(self, posed: Sequence[Posed], indices: Sequence[int] | None = None,
+                 vertices: list[np.ndarray] | None = None) -> None:
         self.parts = [p.part for p in posed]
         idx = tuple(range(len(posed)) if indices is None else indices)
-        verts = []
-        for i in idx:
-            p = posed[i]
-            vw = np.asarray(p.vertices_world, dtype=np.float64)
-            if vw.shape != p.part.vertices.shape:
-                raise RenderError(f"part {p.part.name!r}: posed vertices {vw.shape} do not match the "
-                                  f"rest vertices {p.part.vertices.shape}")
-            if not np.all(np.isfinite(vw)):
-                raise RenderError(f"part {p.part.name!r}: posed vertices contain NaN/inf")
-            verts.append(vw)
+        # `vertices`: those of `idx`, already checked by `_checked_vertices`
+        verts = vertices if vertices is not None else _checked_vertices([posed[i] for i in idx])
         self.scene = o3d.t.geometry.RaycastingScene()
         top = _topology(idx, [self.parts[i] for i in idx])
         if top is None:
@@ -134,16 +129,9 @@ class _FrameGeometry:
         self.scene.add_triangles(self.vertices.astype(np.float32), tri_u32)
         self.two_sided = np.array([p.two_sided for p in self.parts], bool)
         self.labels = np.array([p.label for p in self.parts], np.int8)
-        v = self.vertices[self.triangles]
-        fn = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])  # area-weighted face normals
-        vn = np.zeros_like(self.vertices)
-        for k in range(3):
-            for c in range(3):
-                vn[:, c] += np.bincount(self.triangles[:, k], weights=fn[:, c], minlength=len(vn))
-        self.face_normals = _unit(fn).astype(np.float32)
-        self.vertex_normals = _unit(vn).astype(np.float32)
-        # per-triangle corner table: one gather per hit instead of four
-        self.tri_vn = self.vertex_normals[self.triangles]
+        # unit face normals, unit area-weighted vertex normals and the per-triangle corner
+        # table of those (one gather per hit instead of four), float32
+        self.face_normals, self.vertex_normals, self.tri_vn = _kernel.normals(self.vertices, self.triangles)
 
     def cast(self, origin: np.ndarray, dirs: np.ndarray) -> dict[str, np.ndarray]:
         n = len(dirs)
@@ -157,6 +145,22 @@ class _FrameGeometry:
         idx = np.flatnonzero(np.isfinite(t))
         return {"idx": idx, "t": t[idx], "prim": r["primitive_ids"].numpy()[idx].astype(np.int64),
                 "uv": r["primitive_uvs"].numpy()[idx]}
+
+
+def _checked_vertices(posed: Sequence[Posed]) -> list[np.ndarray]:
+    """The posed vertices as float64 arrays, each of its part's rest shape and all finite
+    (one finiteness pass over all of them; the part at fault is named)."""
+    verts = []
+    for p in posed:
+        vw = np.asarray(p.vertices_world, dtype=np.float64)
+        if vw.shape != p.part.vertices.shape:
+            raise RenderError(f"part {p.part.name!r}: posed vertices {vw.shape} do not match the "
+                              f"rest vertices {p.part.vertices.shape}")
+        verts.append(vw)
+    if verts and not np.isfinite(np.concatenate(verts)).all():
+        bad = next(p for p, v in zip(posed, verts) if not np.isfinite(v).all())
+        raise RenderError(f"part {bad.part.name!r}: posed vertices contain NaN/inf")
+    return verts
 
 
 _TOPOLOGY: OrderedDict = OrderedDict()
@@ -191,13 +195,6 @@ def _topology(idx: tuple, parts: list):
         while len(_TOPOLOGY) > 8:
             _TOPOLOGY.popitem(last=False)
     return top
-
-
-def _dot3(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Row-wise dot product of (n,3) arrays, the same floats as (a * b).sum(axis=1) (that
-    sums a row's three products in order) at a fifth of its time (numpy's reductions over
-    a short axis are slow)."""
-    return a[:, 0] * b[:, 0] + a[:, 1] * b[:, 1] + a[:, 2] * b[:, 2]
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
@@ -459,7 +456,7 @@ class _Group:
         self.wide_box = box  # set by each render: the box widened by 2 px more
         self.ready = threading.Event()  # set when the primary cast has ended
         self.broken = False  # the primary cast failed: not to be used
-        self.geom = _FrameGeometry(posed, indices)
+        self.geom = _FrameGeometry(posed, indices, vertices)
         self.shade = _Shader(self.geom, lights, st, total_power)
         self.store = store
         self.lock = threading.Lock()
@@ -548,13 +545,15 @@ class _Group:
         """Colours of the hit samples (store row, sample index) = (rows, s), distinct pairs,
         shading those not shaded yet."""
         with self.lock:
-            todo = np.flatnonzero(~self._sdone[rows, s])
+            S2 = self._st.shape[1]
+            f = rows.astype(np.int64) * S2 + s  # flat (row, sample): one index pass, not two
+            done, sc = self._sdone.reshape(-1), self._sc.reshape(-1, 3)
+            todo = f[~done[f]]
             if len(todo):
-                r, k = rows[todo], s[todo]
-                self._sc[r, k] = self._shade(origin, self._sdir[r, k], self._st[r, k], self._sprim[r, k],
-                                             self._suv[r, k], tile, threads)
-                self._sdone[r, k] = True
-            return self._sc[rows, s]
+                sc[todo] = self._shade(origin, self._sdir.reshape(-1, 3)[todo], self._st.reshape(-1)[todo],
+                                       self._sprim.reshape(-1)[todo], self._suv.reshape(-1, 2)[todo], tile, threads)
+                done[todo] = True
+            return sc[f]
 
     def _grow(self, need: int, S2: int) -> None:
         if need <= self._cap:
@@ -741,15 +740,7 @@ class Renderer:
             raise RenderError(f"supersample must be >= 1, got {st.supersample}")
         t_start = time.perf_counter()
         threads = _threads(st.threads)
-        verts = []
-        for p in posed:
-            vw = np.asarray(p.vertices_world, dtype=np.float64)
-            if vw.shape != p.part.vertices.shape:
-                raise RenderError(f"part {p.part.name!r}: posed vertices {vw.shape} do not match the "
-                                  f"rest vertices {p.part.vertices.shape}")
-            if not np.all(np.isfinite(vw)):
-                raise RenderError(f"part {p.part.name!r}: posed vertices contain NaN/inf")
-            verts.append(vw)
+        verts = _checked_vertices(posed)
         on = light_on or {}
         active = [lt for lt in lights if on.get(lt.channel, True)]
         total_power = sum(lt.power for lt in lights)
@@ -863,8 +854,9 @@ class Renderer:
             for gi, g, cand, rows in found:  # shade the winning samples only
                 k, s = np.nonzero(best_g[cand] == gi)
                 if len(k):
-                    best_c[cand[k], s] = g.sample_colours(rows[k], s, origin, st.tile_rays, threads)
-            radiance[vs, us] = best_c.mean(axis=1)
+                    best_c.reshape(-1, 3)[cand[k] * S2 + s] = g.sample_colours(rows[k], s, origin, st.tile_rays,
+                                                                                threads)
+            _kernel.box_filter(best_c, radiance, vs, us)  # = best_c.mean(axis=1), the same floats
         t_aa = time.perf_counter()
 
         labels = np.full((H, W), LABEL_BACKGROUND, np.int8)
@@ -922,25 +914,11 @@ class _Shader:
         g = self.geom
         if len(t) == 0:
             return np.zeros((0, 3), np.float32), np.zeros(0, np.int16)
-        pos = d * t[:, None]
-        pos += origin[None, :]
-        w0 = (1.0 - uv[:, 0] - uv[:, 1])[:, None]
-        w1, w2 = uv[:, 0:1], uv[:, 1:2]
-        vt = g.tri_vn[prim]
-        nrm = vt[:, 0] * w0
-        nrm += vt[:, 1] * w1
-        nrm += vt[:, 2] * w2
-        nrm *= (np.float32(1.0) / np.sqrt(np.maximum(_dot3(nrm, nrm), np.float32(1e-20))))[:, None]
-        fn = g.face_normals[prim]
-        crease = _dot3(nrm, fn) < 0.7  # sharp edge: keep the facet normal
-        nrm[crease] = fn[crease]
-        tpart = g.tri_part[prim]
-        flip = (_dot3(nrm, d) > 0) & g.two_sided[tpart]  # back face of a two-sided part
-        nrm[flip] *= np.float32(-1.0)
-        rt = g.tri_rest[prim]
-        rest = rt[:, 0] * w0
-        rest += rt[:, 1] * w1
-        rest += rt[:, 2] * w2
+        prim = np.ascontiguousarray(prim, dtype=np.int64)
+        rest, irr, tpart = _kernel.shade_geometry(
+            origin.astype(np.float32), np.ascontiguousarray(d, np.float32), np.ascontiguousarray(t, np.float32),
+            prim, np.ascontiguousarray(uv, np.float32), g.tri_vn, g.face_normals, g.tri_part, g.two_sided,
+            g.tri_rest, self.light_pts, self.light_w, self.ambient)
         albedo = np.empty((len(t), 3), np.float32)
         for pi in g.part_ids:
             sel = np.flatnonzero(tpart == pi) if len(g.part_ids) > 1 else np.arange(len(t))
@@ -952,30 +930,8 @@ class _Shader:
                 raise RenderError(f"part {g.parts[pi].name!r}: albedo returned shape {a.shape}, "
                                   f"expected ({len(sel)}, 3)")
             albedo[sel] = a
-        np.clip(albedo, 0.0, 1.0, out=albedo)
-        albedo *= self._irradiance(pos, nrm)[:, None]
+        _kernel.apply_irradiance(albedo, irr)
         return albedo, tpart.astype(np.int16)
-
-    def _irradiance(self, pos: np.ndarray, nrm: np.ndarray) -> np.ndarray:
-        """Ambient + sum over light samples of w * max(0, n.L) / |L|^3 (L unnormalised),
-        in column form (several times faster in numpy than row-wise einsums)."""
-        px, py, pz = (np.ascontiguousarray(pos[:, k]) for k in range(3))
-        nx, ny, nz = (np.ascontiguousarray(nrm[:, k]) for k in range(3))
-        irr = np.full(len(pos), self.ambient, np.float32)
-        for (lx, ly, lz), w in zip(self.light_pts, self.light_w):
-            dx, dy, dz = lx - px, ly - py, lz - pz
-            r2 = dx * dx
-            r2 += dy * dy
-            r2 += dz * dz
-            c = dx * nx
-            c += dy * ny
-            c += dz * nz
-            np.maximum(c, 0.0, out=c)
-            r2 *= np.sqrt(r2)
-            c /= r2
-            c *= w
-            irr += c
-        return irr
 
 
 def _edge_mask(part: np.ndarray, depth: np.ndarray, radiance: np.ndarray,
@@ -1027,12 +983,12 @@ def sensor_image(radiance: np.ndarray, gain: float = 1.0, noise_sigma_dn: float 
     flat = radiance.reshape(-1)
     out = np.empty(flat.size, np.uint8)
     sigma = np.float32(noise_sigma_dn)
-    for j, k in enumerate(range(0, flat.size, _NOISE_STEP)):  # slices: no full-frame float temporaries
-        dn = flat[k:k + _NOISE_STEP] * scale
+    none = np.zeros(0, np.float32)
+    for j, k in enumerate(range(0, flat.size, _NOISE_STEP)):  # the noise comes in slices
+        part = flat[k:k + _NOISE_STEP]
+        z = none
         if noise_sigma_dn > 0:
-            z = noise[j] if noise is not None else rng.standard_normal(dn.size, dtype=np.float32)
-            dn += z * sigma
-        np.rint(dn, out=dn)
-        np.clip(dn, 0, 255, out=dn)
-        out[k:k + _NOISE_STEP] = dn
+            z = noise[j] if noise is not None else rng.standard_normal(part.size, dtype=np.float32)
+        # compiled: the numpy form dn = part * scale; dn += z * sigma; rint; clip; to uint8
+        _kernel.sensor_dn(part, scale, z, sigma, noise_sigma_dn > 0, out[k:k + _NOISE_STEP])
     return out.reshape(radiance.shape)

@@ -1,0 +1,236 @@
+"""Compiled per-hit loops of the renderer (numba): shading geometry and lattice noise.
+
+Why: a fresh 1280 x 916 view shades ~340 k hits (primary rays and anti-aliasing
+samples); in numpy each hit cost ~1.3 us, nearly all of it in (n, 3) temporaries and
+gathers. These loops do the same arithmetic per hit, in the same order and the same
+float widths as the numpy code they replace (float32 where it was float32, every
+constant of the width numpy gave it), so the images stay the same bit for bit; the
+tests in tests/firmware_sim/test_render_kernel.py hold each loop against its numpy
+form. Compiled once per checkout (`cache=True` keeps the machine code in __pycache__;
+where that is not writable numba compiles in each process, ~2 s) and run without the
+GIL (`nogil=True`): the renderer's thread pool shades its tiles side by side.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+_M32 = np.uint64(0xFFFFFFFF)
+
+
+@njit(cache=True, nogil=True)
+def shade_geometry(origin, d, t, prim, uv, tri_vn, face_normals, tri_part, two_sided, tri_rest,
+                   light_pts, light_w, ambient):
+    """Per hit: the rest-frame point (n,3) float64, the irradiance (n,) float32 and the part
+    (n,) int32 -- `render._Shader.hits` without the albedo, with its floats."""
+    n = len(t)
+    rest = np.empty((n, 3), np.float64)
+    irr = np.empty(n, np.float32)
+    tpart = np.empty(n, np.int32)
+    one = np.float32(1.0)
+    tiny = np.float32(1e-20)
+    crease_cos = np.float32(0.7)
+    zero = np.float32(0.0)
+    nl = len(light_w)
+    for i in range(n):
+        ti = t[i]
+        dx, dy, dz = d[i, 0], d[i, 1], d[i, 2]
+        px = dx * ti + origin[0]
+        py = dy * ti + origin[1]
+        pz = dz * ti + origin[2]
+        u, v = uv[i, 0], uv[i, 1]
+        w0 = one - u - v
+        p = prim[i]
+        nx = tri_vn[p, 0, 0] * w0 + tri_vn[p, 1, 0] * u + tri_vn[p, 2, 0] * v
+        ny = tri_vn[p, 0, 1] * w0 + tri_vn[p, 1, 1] * u + tri_vn[p, 2, 1] * v
+        nz = tri_vn[p, 0, 2] * w0 + tri_vn[p, 1, 2] * u + tri_vn[p, 2, 2] * v
+        nn = nx * nx + ny * ny + nz * nz
+        if not nn >= tiny:  # np.maximum(nn, tiny) (a NaN stays NaN)
+            if nn < tiny:
+                nn = tiny
+        s = one / np.float32(np.sqrt(nn))
+        nx, ny, nz = nx * s, ny * s, nz * s
+        fx, fy, fz = face_normals[p, 0], face_normals[p, 1], face_normals[p, 2]
+        if nx * fx + ny * fy + nz * fz < crease_cos:
+            nx, ny, nz = fx, fy, fz
+        tp = tri_part[p]
+        tpart[i] = tp
+        if two_sided[tp] and nx * dx + ny * dy + nz * dz > zero:
+            nx, ny, nz = -nx, -ny, -nz
+        w0d, ud, vd = np.float64(w0), np.float64(u), np.float64(v)
+        for c in range(3):
+            rest[i, c] = tri_rest[p, 0, c] * w0d + tri_rest[p, 1, c] * ud + tri_rest[p, 2, c] * vd
+        e = ambient
+        for k in range(nl):
+            lx = light_pts[k, 0] - px
+            ly = light_pts[k, 1] - py
+            lz = light_pts[k, 2] - pz
+            c = lx * nx + ly * ny + lz * nz
+            if c <= zero:  # faces away: numpy adds max(c, 0) / r2^1.5 * w = +0, which leaves e as it is
+                continue
+            r2 = lx * lx + ly * ly + lz * lz
+            r2 = r2 * np.float32(np.sqrt(r2))
+            c = c / r2
+            c = c * light_w[k]
+            e = e + c
+        irr[i] = e
+    return rest, irr, tpart
+
+
+@njit(cache=True, nogil=True)
+def apply_irradiance(albedo, irr):
+    """albedo = clip(albedo, 0, 1) * irr per row, in place (float32)."""
+    zero, one = np.float32(0.0), np.float32(1.0)
+    for i in range(albedo.shape[0]):
+        e = irr[i]
+        for c in range(3):
+            a = albedo[i, c]
+            if a < zero:
+                a = zero
+            elif a > one:
+                a = one
+            albedo[i, c] = a * e
+    return albedo
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _mix(h, a, k):
+    """One round of plant_texture._hash_mix on a uint64 holding a uint32 state."""
+    m = np.uint64(0xFFFFFFFF)
+    x = np.uint64(a & 0xFFFFFFFF)
+    kk = np.uint64((0x27D4EB2F + 0x1000193 * k) & 0xFFFFFFFF)
+    h = h ^ ((x * kk) & m)
+    h = (h * np.uint64(0x85EBCA6B)) & m
+    h = h ^ (h >> np.uint64(13))
+    h = (h * np.uint64(0xC2B2AE35)) & m
+    h = h ^ (h >> np.uint64(16))
+    return h
+
+
+@njit(cache=True, nogil=True)
+def value_noise(p, scale, seed):
+    """plant_texture.value_noise for (n, dim) float64 points (dim 1..3), the same values."""
+    n, dim = p.shape
+    out = np.empty(n, np.float64)
+    h0 = np.uint64((seed * 0x9E3779B1 + 0x85EBCA6B) & 0xFFFFFFFF)
+    i0 = np.empty(3, np.int64)
+    f = np.empty(3, np.float64)
+    for i in range(n):
+        for k in range(dim):
+            q = p[i, k] / scale
+            fl = np.floor(q)
+            fr = q - fl
+            f[k] = fr * fr * (3 - 2 * fr)
+            i0[k] = np.int64(fl)
+        acc = 0.0
+        for corner in range(1 << dim):
+            h = h0
+            w = 1.0
+            for k in range(dim):
+                o = (corner >> k) & 1
+                h = _mix(h, i0[k] + o, k)
+                w = w * (f[k] if o else 1 - f[k])
+            acc = acc + w * (np.float64(h) / 4294967296.0)
+        out[i] = acc
+    return out
+
+
+@njit(cache=True, nogil=True)
+def hash_unit(ints, seed):
+    """plant_texture.hash_unit over the columns of an (n, k) int64 array, the same values."""
+    n, m = ints.shape
+    out = np.empty(n, np.float64)
+    h0 = np.uint64((seed * 0x9E3779B1 + 0x85EBCA6B) & 0xFFFFFFFF)
+    for i in range(n):
+        h = h0
+        for k in range(m):
+            h = _mix(h, ints[i, k], k)
+        out[i] = np.float64(h) / 4294967296.0
+    return out
+
+
+@njit(cache=True, nogil=True)
+def _unit_rows(v, out):
+    """render._unit (v / |v|, rows of zero length kept) into float32 `out`, numpy's floats:
+    |v| = sqrt((x*x + y*y) + z*z), the order np.linalg.norm's reduction adds a row of three."""
+    for i in range(v.shape[0]):
+        x, y, z = v[i, 0], v[i, 1], v[i, 2]
+        n = np.sqrt((x * x + y * y) + z * z)
+        if not n > 0:
+            n = 1.0
+        out[i, 0] = np.float32(x / n)
+        out[i, 1] = np.float32(y / n)
+        out[i, 2] = np.float32(z / n)
+
+
+@njit(cache=True, nogil=True)
+def normals(vertices, triangles):
+    """(unit face normals (M,3), unit area-weighted vertex normals (N,3), corner table
+    (M,3,3)), float32: `_FrameGeometry`'s np.cross / np.bincount / _unit, the same floats
+    (each corner's bincount sums in triangle order, then the three are added)."""
+    m, nv = triangles.shape[0], vertices.shape[0]
+    fn = np.empty((m, 3), np.float64)
+    for j in range(m):
+        a, b, c = triangles[j, 0], triangles[j, 1], triangles[j, 2]
+        e1x = vertices[b, 0] - vertices[a, 0]
+        e1y = vertices[b, 1] - vertices[a, 1]
+        e1z = vertices[b, 2] - vertices[a, 2]
+        e2x = vertices[c, 0] - vertices[a, 0]
+        e2y = vertices[c, 1] - vertices[a, 1]
+        e2z = vertices[c, 2] - vertices[a, 2]
+        fn[j, 0] = e1y * e2z - e1z * e2y
+        fn[j, 1] = e1z * e2x - e1x * e2z
+        fn[j, 2] = e1x * e2y - e1y * e2x
+    vn = np.zeros((nv, 3), np.float64)
+    acc = np.empty((nv, 3), np.float64)
+    for k in range(3):
+        acc[:] = 0.0
+        for j in range(m):
+            t = triangles[j, k]
+            for c in range(3):
+                acc[t, c] += fn[j, c]
+        for i in range(nv):
+            for c in range(3):
+                vn[i, c] += acc[i, c]
+    face = np.empty((m, 3), np.float32)
+    vert = np.empty((nv, 3), np.float32)
+    _unit_rows(fn, face)
+    _unit_rows(vn, vert)
+    corner = np.empty((m, 3, 3), np.float32)
+    for j in range(m):
+        for k in range(3):
+            for c in range(3):
+                corner[j, k, c] = vert[triangles[j, k], c]
+    return face, vert, corner
+
+
+@njit(cache=True, nogil=True)
+def box_filter(samples, radiance, vs, us):
+    """radiance[vs[i], us[i]] = samples[i].mean(axis=0) for (n, S2, 3) float32 samples:
+    numpy's mean over that axis adds the samples in order, then divides by S2 in float32."""
+    n, s2 = samples.shape[0], samples.shape[1]
+    div = np.float32(s2)
+    for i in range(n):
+        for c in range(3):
+            acc = samples[i, 0, c]
+            for k in range(1, s2):
+                acc = acc + samples[i, k, c]
+            radiance[vs[i], us[i], c] = acc / div
+
+
+@njit(cache=True, nogil=True)
+def sensor_dn(radiance, scale, noise, sigma, use_noise, out):
+    """out = clip(rint(radiance * scale [+ noise * sigma]), 0, 255) as uint8: sensor_image's
+    numpy arithmetic per value (the product in the radiance's width, noise * sigma in float32)."""
+    lo, hi = radiance.dtype.type(0), radiance.dtype.type(255)
+    for i in range(radiance.shape[0]):
+        dn = radiance[i] * scale
+        if use_noise:
+            dn = dn + noise[i] * sigma
+        dn = np.rint(dn)
+        if dn < lo:
+            dn = lo
+        elif dn > hi:
+            dn = hi
+        out[i] = np.uint8(dn)
