@@ -16,6 +16,10 @@ profile:
     frame_interval_s: 0.05
     max_wait_s: 8.0
     fixed_delay_s: 3.0
+    # predictive settle: the species' sway damping ratio, mean and spread (the simulated
+    # population, seeds 200-399: 0.058 +- 0.007; docs/settle.md "Identification")
+    damping_prior: 0.058
+    damping_prior_sd: 0.007
   capture:
     exposure_us: 20000
     gain_db: 0.0

@@ -16,6 +16,10 @@ profile:
     frame_interval_s: 0.05
     max_wait_s: 10.0
     fixed_delay_s: 4.0
+    # predictive settle: the species' sway damping ratio, mean and spread (the simulated
+    # population, seeds 200-399: 0.057 +- 0.006; docs/settle.md "Identification")
+    damping_prior: 0.057
+    damping_prior_sd: 0.006
   capture:
     exposure_us: 20000
     gain_db: 0.0

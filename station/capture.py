@@ -133,7 +133,10 @@ class Capturer:
                 # and the plant turns between views)
                 res = wait_predictive(cams, self.clock, st.threshold_px, st.frame_interval_s, st.max_wait_s, widths,
                                       self.sway, None, self.grab_timeout_s, should_abort,
-                                      margin=st.fit_margin)
+                                      margin=st.fit_margin, max_freq_hz=st.max_sway_hz,
+                                      identify_periods=st.identify_periods,
+                                      damping_prior=(st.damping_prior, st.damping_prior_sd),
+                                      confidence=st.fit_confidence)
                 if res.fit is not None and res.settled:
                     self.watch = res.watch
                     if res.identified:  # a fit without prior (the first, or a re-identification)

@@ -221,6 +221,12 @@ class SettleConfig:
     sample_interval_s: float = field(default=0.01, metadata=_pos(0.001))
     exposure_us: float = field(default=5000.0, metadata=_pos(1.0))
     fit_margin: float = field(default=0.75, metadata={"min": 0.05, "max": 1.0})  # crown vs stem tip
+    # predictive: the fit's tuned constants (docs/settle.md "Identification")
+    fit_confidence: float = field(default=1.0, metadata={"min": 0.0, "max": 6.0})  # sd of the amplitude allowed for
+    identify_periods: float = field(default=2.5, metadata={"min": 1.0, "max": 20.0})  # watched on the first step
+    damping_prior: float = field(default=0.06, metadata={"min": 0.002, "max": 0.7})  # the species' damping ratio
+    damping_prior_sd: float = field(default=0.02, metadata={"min": 0.001, "max": 1.0})  # its spread
+    max_sway_hz: float = field(default=15.0, metadata=_pos(0.1))  # stiffest sway expected: aliasing warning
 
     def camera_frame_interval_s(self) -> float:
         """The frame period the cameras must deliver while settling (simulated cameras are

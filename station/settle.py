@@ -302,6 +302,16 @@ class SwayFit:
     rms_px: float
     t_ref: float  # time origin of the model
     samples: int = 0
+    amp_sd_unit: tuple = ()  # per camera: standard deviation of the amplitude per px of tracker noise
+
+    def amplitude_bound_px(self, noise_px: float, k: float) -> float:
+        """Upper confidence bound of the displacement envelope at t_ref (worst camera):
+        amplitude + k x its standard deviation for tracker noise `noise_px` (a burst of
+        frames over a small part of a period leaves the amplitude poorly determined)."""
+        amps = self.amplitudes_px()
+        sds = list(self.amp_sd_unit) + [0.0] * (len(amps) - len(self.amp_sd_unit))
+        # (a camera with under 3 frames has no amplitude of its own: offset only, skipped)
+        return max((a + k * noise_px * s for a, s in zip(amps, sds) if math.isfinite(s)), default=0.0)
 
     @property
     def sigma(self) -> float:
@@ -315,19 +325,22 @@ class SwayFit:
     def amplitude_px(self) -> float:
         return max(self.amplitudes_px(), default=0.0)
 
-    def envelope_px(self, t: float, interval_s: float) -> float:
+    def envelope_px(self, t: float, interval_s: float, noise_px: float = 0.0, k: float = 0.0) -> float:
         """Motion over `interval_s` at time t, the envelope of the worst camera: velocity
-        envelope x interval, the quantity the settle threshold is set on."""
+        envelope x interval, the quantity the settle threshold is set on (with `k` > 0:
+        its upper confidence bound, see amplitude_bound_px)."""
         w = 2 * math.pi * self.freq_hz
-        return self.amplitude_px * math.exp(-self.sigma * max(t - self.t_ref, 0.0)) * w * interval_s
+        amp = self.amplitude_bound_px(noise_px, k) if k > 0 else self.amplitude_px
+        return amp * math.exp(-self.sigma * max(t - self.t_ref, 0.0)) * w * interval_s
 
     def predict(self, cam: int, t) -> np.ndarray:
         tt = np.atleast_1d(np.asarray(t, float)) - self.t_ref
         return _basis(tt, self.freq_hz, self.damping_ratio) @ self.coefs[cam]
 
-    def time_below(self, threshold_px: float, interval_s: float) -> float:
-        """When the envelope falls below `threshold_px` (t_ref if it already is)."""
-        e0 = self.envelope_px(self.t_ref, interval_s)
+    def time_below(self, threshold_px: float, interval_s: float, noise_px: float = 0.0, k: float = 0.0) -> float:
+        """When the envelope (its upper bound with `k` > 0) falls below `threshold_px`
+        (t_ref if it already is)."""
+        e0 = self.envelope_px(self.t_ref, interval_s, noise_px, k)
         if e0 <= threshold_px:
             return self.t_ref
         if self.sigma <= 0:
@@ -345,22 +358,31 @@ def _basis(tt: np.ndarray, freq_hz: float, zeta: float) -> np.ndarray:
     return np.stack([np.ones_like(tt), e * np.cos(wd * tt), e * np.sin(wd * tt)], axis=1)
 
 
-def _linear_fit(groups, freq_hz: float, zeta: float) -> tuple[list, float, np.ndarray]:
-    """Offset, amplitude and phase per group for a given mode: (coefs, rss, residuals)."""
-    coefs, res = [], []
+def _linear_fit(groups, freq_hz: float, zeta: float, with_sd: bool = False):
+    """Offset, amplitude and phase per group for a given mode: (coefs, rss, residuals),
+    and with `with_sd` the amplitude's standard deviation per unit noise per group (the
+    largest of the (a, b) block of (AᵀA)⁻¹: the direction the frames pin down worst)."""
+    coefs, res, sds = [], [], []
     for tt, d in groups:
         a = _basis(tt, freq_hz, zeta)
+        sd = math.inf
         if len(tt) >= 3:
+            ata = a.T @ a + 1e-12 * np.eye(3)
             try:  # normal equations: a 3 x 3 solve (the grid search makes hundreds)
-                coef = np.linalg.solve(a.T @ a + 1e-12 * np.eye(3), a.T @ d)
+                coef = np.linalg.solve(ata, a.T @ d)
+                if with_sd:
+                    sd = math.sqrt(max(float(np.linalg.eigvalsh(np.linalg.inv(ata)[1:, 1:])[-1]), 0.0))
             except np.linalg.LinAlgError:
                 coef, *_ = np.linalg.lstsq(a, d, rcond=None)
         else:  # too few samples for this camera: offset only
             coef = np.zeros((3, d.shape[1]))
             coef[0] = d.mean(axis=0) if len(d) else 0.0
         coefs.append(coef)
+        sds.append(sd)
         res.append((d - a @ coef).ravel())
     r = np.concatenate(res) if res else np.zeros(0)
+    if with_sd:
+        return coefs, float((r**2).sum()), r, tuple(sds)
     return coefs, float((r**2).sum()), r
 
 
@@ -386,21 +408,26 @@ def _grid_rss(groups, fs: np.ndarray, zs: np.ndarray) -> np.ndarray:
     return total
 
 
+DAMPING_PRIOR = (0.06, 0.02)  # default of settle.damping_prior / _sd: the population's 0.05-0.07
 FREQ_RANGE_HZ = (0.5, 25.0)  # searched when the seedling's frequency is not known yet
 IDENTIFY_PERIODS = 2.5  # periods of the swing watched before its frequency and damping are trusted
 MAX_SWAY_HZ = 15.0  # stiffest seedling expected (the massoniana population tops out near 11 Hz)
+FIT_CONFIDENCE = 1.0  # standard deviations of the fitted amplitude the capture decision allows for
 
 
 def fit_sway(samples, prior: SwayEstimate | None = None, t_ref: float = 0.0,
-             freq_range_hz: tuple[float, float] = FREQ_RANGE_HZ) -> SwayFit | None:
+             freq_range_hz: tuple[float, float] = FREQ_RANGE_HZ,
+             damping_prior: tuple[float, float] | None = DAMPING_PRIOR) -> SwayFit | None:
     """Least-squares damped oscillation through each camera's (times, (dx, dy)) samples.
 
     `samples` is one (times, displacements) pair per camera (or a single pair). With a
     prior (the seedling's identified mode) only offset, amplitude and phase are fitted
     (linear: a few frames suffice); without, frequency and damping come from a grid
     search over (f, ζ) (log-spaced frequencies over `freq_range_hz`, then two finer grids
-    around the best), the linear part solved at every point (variable projection). Samples
-    need not be evenly spaced."""
+    around the best), the linear part solved at every point (variable projection), and
+    refined by least squares with `damping_prior` (mean, spread of ζ; see _refine).
+    Either way the fit carries its amplitude's standard deviation per unit noise
+    (`amp_sd_unit`). Samples need not be evenly spaced."""
     if len(samples) == 2 and not isinstance(samples[0], tuple):
         samples = [samples]
     groups = []
@@ -414,8 +441,8 @@ def fit_sway(samples, prior: SwayEstimate | None = None, t_ref: float = 0.0,
         return None
     size = sum(g[1].size for g in groups)
     if prior is not None:
-        coefs, rss, _ = _linear_fit(groups, prior.freq_hz, prior.damping_ratio)
-        return SwayFit(prior.freq_hz, prior.damping_ratio, coefs, math.sqrt(rss / size), t_ref, n)
+        coefs, rss, _, sds = _linear_fit(groups, prior.freq_hz, prior.damping_ratio, with_sd=True)
+        return SwayFit(prior.freq_hz, prior.damping_ratio, coefs, math.sqrt(rss / size), t_ref, n, sds)
     if n < 8:
         return None
     lo, hi = freq_range_hz
@@ -427,12 +454,9 @@ def fit_sway(samples, prior: SwayEstimate | None = None, t_ref: float = 0.0,
         fstep = float(fs[1] / fs[0]) if len(fs) > 1 else 1.01
         fs = f * np.geomspace(1 / fstep, fstep, 15)
         zs = np.clip(z * np.geomspace(0.5, 2.0, 15), 0.003, 0.6)
-    f, z = _refine(groups, f, z, (lo, hi))
-    coefs, rss, _ = _linear_fit(groups, f, z)
-    return SwayFit(f, z, coefs, math.sqrt(rss / size), t_ref, n)
-
-
-DAMPING_PRIOR = (0.06, 0.02)  # seedlings' damping ratio: mean, spread (the population's 0.05-0.07)
+    f, z = _refine(groups, f, z, (lo, hi), damping_prior)
+    coefs, rss, _, sds = _linear_fit(groups, f, z, with_sd=True)
+    return SwayFit(f, z, coefs, math.sqrt(rss / size), t_ref, n, sds)
 
 
 def _refine(groups, f: float, z: float, freq_range_hz: tuple[float, float],
@@ -449,13 +473,18 @@ def _refine(groups, f: float, z: float, freq_range_hz: tuple[float, float],
     from scipy.optimize import least_squares
 
     lo, hi = freq_range_hz
-    noise = math.sqrt(max(_linear_fit(groups, f, z)[1], 1e-12) / max(sum(g[1].size for g in groups), 1))
+    _, rss, r0 = _linear_fit(groups, f, z)
+    noise = math.sqrt(max(rss, 1e-12) / max(sum(g[1].size for g in groups), 1))
+    # the tracker's errors are correlated from frame to frame (the same texture, the same
+    # sub-pixel bias): the frames carry fewer independent samples than they number, and
+    # the prior's weight is raised to match (AR(1) effective sample size)
+    weight = math.sqrt(_correlation_inflation(groups, r0))
 
     def resid(p):
         r = _linear_fit(groups, math.exp(p[0]), p[1])[2]
         if damping_prior is None:
             return r
-        return np.append(r, noise * (p[1] - damping_prior[0]) / damping_prior[1])
+        return np.append(r, weight * noise * (p[1] - damping_prior[0]) / damping_prior[1])
 
     x0 = [math.log(f), z]
     try:
@@ -468,12 +497,30 @@ def _refine(groups, f: float, z: float, freq_range_hz: tuple[float, float],
     return float(math.exp(sol.x[0])), float(sol.x[1])
 
 
+def _correlation_inflation(groups, residuals: np.ndarray, most: float = 100.0) -> float:
+    """n / n_eff of a fit's residuals: (1 + ρ) / (1 - ρ) with ρ their lag-one
+    autocorrelation within each camera's series and axis (1 for white noise)."""
+    num = den = 0.0
+    i = 0
+    for _, d in groups:
+        r = residuals[i:i + d.size].reshape(d.shape)
+        i += d.size
+        if len(r) >= 3:
+            num += float((r[1:] * r[:-1]).sum())
+            den += float((r**2).sum())
+    rho = min(max(num / den, 0.0), 0.999) if den > 0 else 0.0
+    return min((1 + rho) / (1 - rho), most)
+
+
 def wait_predictive(camera: Camera | Sequence[Camera], clock: Clock, threshold_px: float, frame_interval_s: float,
                     max_wait_s: float, full_width: int | Sequence[int] | None = None,
                     prior: SwayEstimate | None = None, watch: int | None = None, grab_timeout_s: float = 2.0,
                     should_abort: Callable[[], bool] | None = None, identify_span_s: float = 0.3,
                     burst_frames: int = 4, min_rms_px: float = 0.02,
-                    max_freq_hz: float = MAX_SWAY_HZ, margin: float = 1.0) -> SettleResult:
+                    max_freq_hz: float = MAX_SWAY_HZ, margin: float = 1.0,
+                    identify_periods: float = IDENTIFY_PERIODS,
+                    damping_prior: tuple[float, float] | None = DAMPING_PRIOR,
+                    confidence: float = FIT_CONFIDENCE) -> SettleResult:
     """Fit the swing and capture as soon as its fitted envelope is below the threshold.
 
     The crown's signed displacement (CrownTracker, px at `full_width`) is sampled at the
@@ -484,13 +531,18 @@ def wait_predictive(camera: Camera | Sequence[Camera], clock: Clock, threshold_p
     compared as velocity envelope x `frame_interval_s`.
 
     - Without a `prior` (the seedling's first step) the frames come back to back, from
-      every camera in turn, until they span `identify_span_s` and IDENTIFY_PERIODS periods
-      of the fitted frequency: that fit identifies frequency and damping (`fit`).
+      every camera in turn, until they span `identify_span_s` and `identify_periods`
+      periods of the fitted frequency: that fit identifies frequency and damping (`fit`;
+      `damping_prior`: mean and spread of ζ, see _refine).
     - With one, `burst_frames` frames of the `watch` camera fit offset, amplitude and
-      phase; then no frame is grabbed until the predicted crossing.
-    Either way the capture needs one more frame at or after the predicted instant that
-    agrees with the fit (within 3 x its rms, at least `min_rms_px`) and, refitted, is
-    still below the threshold: the next frame confirms. `max_wait_s` ends in a warning.
+      phase; then frames come every quarter period (of each camera) until the
+      predicted crossing, each refitting.
+    The crossing is that of the envelope's upper confidence bound: the amplitude plus
+    `confidence` standard deviations (for the tracker's noise, the identification's rms
+    and at least `min_rms_px`; a short burst pins the amplitude down badly). The capture
+    needs one more frame at or after the predicted instant that agrees with the fit
+    (within 3 x that noise) and, refitted, is still below the threshold: the next frame
+    confirms. `max_wait_s` ends in a warning.
     `margin` (<= 1) lowers the threshold the fit must reach: the crown moves less than
     the stem tip, whose motion blurs the image most.
     Aliasing: settle frames whose Nyquist limit (per camera) is below `max_freq_hz`, the
@@ -508,6 +560,7 @@ def wait_predictive(camera: Camera | Sequence[Camera], clock: Clock, threshold_p
     pending = False  # the next frame is the one that confirms (or not) the predicted crossing
     pinned = False  # (no prior) the frequency is pinned down: the frames may thin out
     fit = prev = None
+    prev_noise = min_rms_px
     warning = None
     while True:
         wait = next_t - clock.now()
@@ -540,7 +593,7 @@ def wait_predictive(camera: Camera | Sequence[Camera], clock: Clock, threshold_p
             if fit is not None and span < 0.3 * period:
                 # a slow swing seen over a small part of its period: offset and amplitude are
                 # not told apart yet; keep sampling (a tenth of a period apart) before deciding
-                fit, next_t = None, min(t0 + ts + 0.1 * period, t0 + max_wait_s)
+                fit, next_t = None, min(t0 + ts + 0.1 * period / len(order), t0 + max_wait_s)
         elif prior is None and span >= identify_span_s - 1e-9 and (frames % 4 == 0 or pending or pinned):
             # (a full fit every fourth frame: the frames come 10 ms apart, the fit is the cost)
             nyq = _nyquist_hz(times, order)
@@ -548,8 +601,9 @@ def wait_predictive(camera: Camera | Sequence[Camera], clock: Clock, threshold_p
                 warning = (f"settle frames at {2 * nyq:.0f} Hz per camera cannot follow a sway above {nyq:.0f} Hz "
                            f"(stiffest expected {max_freq_hz:g} Hz): it would alias; sample faster")
             fit = fit_sway([(times[i], disps[i]) for i in order], None,
-                           freq_range_hz=(FREQ_RANGE_HZ[0], min(FREQ_RANGE_HZ[1], 0.9 * nyq)))
-            if fit is not None and span < IDENTIFY_PERIODS / fit.freq_hz:
+                           freq_range_hz=(FREQ_RANGE_HZ[0], min(FREQ_RANGE_HZ[1], 0.9 * nyq)),
+                           damping_prior=damping_prior)
+            if fit is not None and span < identify_periods / fit.freq_hz:
                 fit = None  # too few periods yet: frequency and damping not pinned down
             elif (fit is not None and warning is None and fit.freq_hz > 0.8 * nyq
                   and fit.amplitude_px > 3 * max(fit.rms_px, min_rms_px)):
@@ -561,20 +615,30 @@ def wait_predictive(camera: Camera | Sequence[Camera], clock: Clock, threshold_p
         if fit is not None and not math.isfinite(fit.amplitude_px):
             fit = None
         if fit is not None:
-            t_below = fit.time_below(margin * threshold_px, frame_interval_s)
+            noise = _noise_px(fit, prior, min_rms_px, len(order))
+            t_below = fit.time_below(margin * threshold_px, frame_interval_s, noise, confidence)
+            if log.isEnabledFor(logging.DEBUG):
+                log.debug("settle fit t=%.3f n=%d f=%.3f z=%.4f amp=%s sd=%s noise=%.4f env=%.3f bound=%.3f t_below=%.3f",
+                          ts, fit.samples, fit.freq_hz, fit.damping_ratio, np.round(fit.amplitudes_px(), 3),
+                          np.round(fit.amp_sd_unit, 2), noise, fit.envelope_px(ts, frame_interval_s),
+                          fit.envelope_px(ts, frame_interval_s, noise, confidence), t_below)
             consistent = True
             if pending and prev is not None and c < len(prev.coefs):
                 err = float(np.linalg.norm(prev.predict(order.index(c) if c in order else 0, ts)[0] - d))
-                consistent = err <= 3 * max(prev.rms_px, min_rms_px)
+                consistent = err <= 3 * max(prev_noise, min_rms_px)
+            prev_noise = noise
             if t_below <= ts + 1e-9 and pending and consistent:
                 residual = fit.envelope_px(ts, frame_interval_s)
                 return SettleResult("predictive", True, elapsed, residual, frames, warning,
                                     [fit.envelope_px(t, frame_interval_s) for t in times[c]], fit,
                                     _dominant(fit, order), identified=prior is None)
             # the confirming frame at the predicted crossing, refitting on the way every
-            # quarter period (the estimate of a slow swing improves as it is watched)
-            pending = t_below <= ts + 0.25 * period
-            next_t = t0 + min(max(t_below, ts), ts + 0.25 * period)
+            # quarter period of each camera (the estimate of a slow swing improves as it is
+            # watched; cameras taking turns every quarter period would each see the swing
+            # every half period, at the same phase, which leaves its amplitude undetermined)
+            step = 0.25 * period / len(order)
+            pending = t_below <= ts + step
+            next_t = t0 + min(max(t_below, ts), ts + step)
             next_t = max(next_t, clock.now())
         elif next_t < clock.now():
             pending = False
@@ -594,6 +658,17 @@ def wait_predictive(camera: Camera | Sequence[Camera], clock: Clock, threshold_p
                 f"{residual:.2f} px > threshold {threshold_px:g} px; captured anyway")
             log.warning("settle: %s", warning)
             return SettleResult("predictive", False, elapsed, residual, frames, warning, [], fit)
+
+
+def _noise_px(fit: SwayFit, prior: SwayEstimate | None, min_rms_px: float, cams: int) -> float:
+    """The tracker's noise a fit's uncertainty is taken for: the identification's rms
+    (many frames) and this fit's own (corrected for the parameters it fitted: a burst of
+    four frames fits itself almost exactly), at least `min_rms_px`."""
+    size = 2 * fit.samples
+    params = 6 * cams + 1
+    own = fit.rms_px * math.sqrt(size / (size - params)) if size > params else 0.0
+    ident = prior.rms_px if prior is not None and math.isfinite(prior.rms_px) else 0.0
+    return max(own, ident, min_rms_px)
 
 
 def _dominant(fit: SwayFit, order: list[int]) -> int | None:

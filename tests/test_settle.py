@@ -233,3 +233,71 @@ def test_predictive_settle_warns_when_its_frames_are_too_slow_for_a_stiff_seedli
     _step(clock, motion)
     res = wait_predictive(cams[:1], clock, 0.3, 0.05, 0.6, FULL[0])
     assert res.warning is not None and "alias" in res.warning and "20 Hz" in res.warning
+
+
+def _ar1(rng, n, rho, sd):
+    e = np.zeros(n)
+    for i in range(1, n):
+        e[i] = rho * e[i - 1] + rng.normal(0, sd)
+    return e
+
+
+def test_frame_to_frame_correlated_tracker_errors_weigh_the_damping_prior_more():
+    """The tracker's errors follow the texture from frame to frame: its frames carry fewer
+    independent samples than they number. The damping these frames identify (2.5 periods
+    of a faint swing) stays near the species' prior; counted as white noise they would
+    pull it away (identified 0.037-0.095 for true 0.054-0.069 on the bench's seedlings)."""
+    from station.settle import _correlation_inflation, _linear_fit
+
+    rng = np.random.default_rng(5)
+    groups = [(np.arange(200.0), np.stack([rng.normal(0, 1, 200), rng.normal(0, 1, 200)], axis=1))]
+    assert _correlation_inflation(groups, _linear_fit(groups, 0.01, 0.0)[2]) < 1.3  # white: ~1
+    corr = [(np.arange(200.0), np.stack([_ar1(rng, 200, 0.8, 1.0), _ar1(rng, 200, 0.8, 1.0)], axis=1))]
+    assert 5 < _correlation_inflation(corr, _linear_fit(corr, 0.001, 0.0)[2]) < 14  # (1 + 0.8) / (1 - 0.8) = 9
+
+    prior = (0.058, 0.007)
+    f, z, span, n = 3.5, 0.07, 2.5 / 3.5, 72
+    w = 2 * math.pi * f
+    errs = []
+    for s in range(6):
+        r = np.random.default_rng(10 + s)
+        t = np.linspace(0, span, n)
+        x = 0.2 * np.exp(-z * w * t) * np.cos(w * math.sqrt(1 - z * z) * t + 0.4)
+        d = np.stack([x + _ar1(r, n, 0.85, 0.03), 0.3 * x + _ar1(r, n, 0.85, 0.03)], axis=1)
+        errs.append(abs(fit_sway((t, d), damping_prior=prior).damping_ratio - z))
+    assert max(errs) < 0.025, errs  # the data's own pull is not overcounted
+
+
+def test_a_short_burst_leaves_the_amplitude_uncertain_and_the_capture_waits_for_it():
+    """The capture decision takes the envelope's upper confidence bound: four frames over a
+    tenth of a period pin the amplitude down far worse than frames over a whole period."""
+    f, z = 3.0, 0.06
+    w = 2 * math.pi * f
+    known = SwayEstimate(f, z, rms_px=0.05)
+
+    def swing(t):
+        x = np.exp(-z * w * t) * 0.5 * np.cos(w * math.sqrt(1 - z * z) * t + 0.3)
+        return np.stack([x, 0.1 * x], axis=1)
+
+    burst = np.arange(4) * 0.01
+    spread = np.arange(8) * (1 / f / 8)
+    fb, fs = fit_sway((burst, swing(burst)), known), fit_sway((spread, swing(spread)), known)
+    assert fb.amp_sd_unit[0] > 3 * fs.amp_sd_unit[0]
+    assert fs.amplitude_bound_px(0.05, 1.0) == pytest.approx(fs.amplitude_px + 0.05 * fs.amp_sd_unit[0])
+    assert fb.amplitude_bound_px(0.0, 1.0) == pytest.approx(fb.amplitude_px)
+    thr = 0.2
+    assert fb.time_below(thr, 0.05, 0.05, 1.0) > fb.time_below(thr, 0.05) + 0.05  # waits for a surer fit
+
+
+def test_the_fit_constants_are_profile_keys_and_bad_values_name_the_field(tmp_path):
+    from station.config import ConfigError, load_profile
+
+    shipped = load_profile(Path(__file__).resolve().parents[1] / "profiles" / "massoniana-1y.yaml").settle
+    assert (shipped.damping_prior, shipped.damping_prior_sd) == (0.058, 0.007)  # the species' own
+    assert shipped.fit_confidence == 1.0 and shipped.identify_periods == 2.5 and shipped.max_sway_hz == 15.0
+    for key, value, msg in (("damping_prior", 0.9, "at most 0.7"), ("damping_prior_sd", 0, "at least 0.001"),
+                            ("fit_confidence", -1, "at least 0.0"), ("identify_periods", 0.5, "at least 1.0")):
+        p = tmp_path / f"{key}.yaml"
+        p.write_text(f"profile:\n  name: a\n  species: massoniana\n  settle:\n    {key}: {value}\n")
+        with pytest.raises(ConfigError, match=rf"profile\.settle\.{key}: expected {msg}"):
+            load_profile(p)

@@ -58,6 +58,9 @@ def register(sub) -> None:
     p.add_argument("--views", type=int, default=12, help="views per scan (default 12, at most 60)")
     p.add_argument("--size", default="320x229", help="camera resolution WxH (default 320x229)")
     p.add_argument("--population", type=int, default=40, help="population drawn to pick from (default 40)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="first seed of the population (default 0: seeds 0..population-1); another "
+                        "--seed draws another batch, to check a change not tuned on the default one")
     p.add_argument("--settle-width", type=int, default=160,
                    help="settle frames at most this wide (default 160: half the bench cameras)")
     p.add_argument("--jobs", type=int, default=1,
@@ -72,14 +75,14 @@ def register(sub) -> None:
     p.set_defaults(func=_run)
 
 
-def pick_batch(n: int, population: int, species: str, thr_mm_s: float) -> list[int]:
-    """Seeds spread over the population's true settle times (stiff ... floppy)."""
+def pick_batch(n: int, population: int, species: str, thr_mm_s: float, first_seed: int = 0) -> list[int]:
+    """Seeds (from `first_seed` on) spread over the population's true settle times (stiff ... floppy)."""
     from firmware_sim.motion import MotionPlan
     from firmware_sim.world.population import draw_spec
     from firmware_sim.world.seedling import build_seedling
 
     rows = []
-    for seed in range(population):
+    for seed in range(first_seed, first_seed + population):
         sm = build_seedling(draw_spec(seed, species)).sway_model
         mp = MotionPlan()
         m = mp.plan(0.0, 5.0, 45.0, 180.0)
@@ -284,7 +287,9 @@ def _run(args) -> int:
     px_per_mm = front.nominal_intrinsics().scaled(w, h).fx / math.hypot(front.position_mm[0], front.position_mm[2])
     thr_mm_s = prof.settle.threshold_px / (px_per_mm * prof.settle.frame_interval_s)
     prof = dataclasses.replace(prof, scan=dataclasses.replace(prof.scan, views=views))
-    seeds = pick_batch(args.seedlings, max(args.population, args.seedlings), prof.species, thr_mm_s)
+    if args.seed < 0:
+        raise SystemExit(f"--seed must be >= 0, got {args.seed}")
+    seeds = pick_batch(args.seedlings, max(args.population, args.seedlings), prof.species, thr_mm_s, args.seed)
     modes = [m.strip() for m in args.modes.split(",") if m.strip()]
     bad = [m for m in modes if m not in MODES]
     if bad or not modes:
@@ -352,7 +357,7 @@ def _run(args) -> int:
         summaries["shaped"]["shaped_step_swing_rel_max"] = round(max(steps), 4) if steps else None
         summaries["shaped"]["shaped_step_swing_rel_mean"] = round(float(np.mean(steps)), 4) if steps else None
     figures = {"seedlings": len(seeds), "views": views, "clock": "simulated seconds (write: real seconds)",
-               "camera_size": f"{w}x{h}"}
+               "camera_size": f"{w}x{h}", "first_seed": args.seed, "seeds": list(seeds)}
     if "adaptive" in runs:
         adaptive_s = summaries["adaptive"]["total_s"]
         figures["adaptive_s"] = adaptive_s
@@ -373,4 +378,22 @@ def _run(args) -> int:
     figures["bench_wall_s"] = round(time.perf_counter() - t_wall, 1)
     figures["jobs"] = args.jobs
     emit(f"station bench scan --sim: {len(seeds)} seedlings x {views} views (simulated clock)", figures, args.json)
+    print()
+    print(modes_table(summaries, prof.settle.threshold_px))
     return 0
+
+
+def modes_table(summaries: dict, threshold_px: float) -> str:
+    """The per-mode figures the issue asks for, one row per mode (the same numbers as the JSON)."""
+    head = f"| mode | total s | limit s | over limit | worst residual px | views over {threshold_px:g} px |"
+    lines = [head, "|---|---|---|---|---|---|"]
+    for m in MODES:
+        if m not in summaries:
+            continue
+        s = summaries[m]
+        lines.append(f"| {m} | {s['total_s']:.1f} | {s['limit_s']:.1f} | {s['over_limit']:.2f} | "
+                     f"{s['worst_residual_px']:.3f} | {s['views_over_threshold']} |")
+    if "shaped" in summaries and summaries["shaped"].get("identified_freq_rel_err_max") is not None:
+        lines.append(f"shaped: identified frequency within {100 * summaries['shaped']['identified_freq_rel_err_max']:.1f} % "
+                     f"of the truth for every seedling")
+    return "\n".join(lines)
