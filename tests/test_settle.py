@@ -205,7 +205,9 @@ def test_predictive_settle_identifies_the_sway_then_predicts_the_capture():
     prior = None
     for step in range(2):
         t_end = _step(clock, motion)
-        res = wait_predictive(cams, clock, thr, interval, 8.0, [FULL[0]] * 2, prior=prior, margin=0.65)
+        # (a species whose damping is about this seedling's 0.1: the prior is the profile's)
+        res = wait_predictive(cams, clock, thr, interval, 8.0, [FULL[0]] * 2, prior=prior, margin=0.65,
+                              damping_prior=(0.1, 0.02))
         assert res.settled and res.mode == "predictive" and res.warning is None
         assert res.fit.freq_hz == pytest.approx(4.0, rel=0.05)  # the truth of the sway model
         t_cap = t_end + res.settle_time_s
@@ -214,9 +216,9 @@ def test_predictive_settle_identifies_the_sway_then_predicts_the_capture():
         assert res.residual_motion_px <= 0.65 * thr + 1e-9  # the fitted envelope of the crown (the profile's margin)
         assert true_motion_px(t_cap) < 1.25 * thr  # the stem tip, which moves more than the crown
         if prior is not None:  # predicting: not much later than the physics allows
-            # (the damping these 96 px frames identify over 2.5 periods comes out 0.063 for a true
-            # 0.1: the envelope is predicted to decay slower, and the capture is 0.66 s late,
-            # on the safe side; the bench measures it over a batch, at its frames)
+            # (the damping these 96 px frames identify over 2.5 periods comes out below the true
+            # 0.1: the envelope is predicted to decay slower, and the capture is late, on the
+            # safe side; the bench measures it over a batch, at its frames)
             assert t_cap < t_true + 0.8
         else:  # identifying watches at least IDENTIFY_PERIODS periods first
             assert t_end + IDENTIFY_PERIODS / 4.0 <= t_cap < t_end + 2.0
