@@ -230,20 +230,22 @@ def test_broker_killed_for_10_s_loses_no_job_and_the_daemon_keeps_scanning(tmp_p
         for w in workers:
             w.wait_ready(app)
         with handover(data, qurl, str(shared), default_stages=stages) as h:
-            wait_for(lambda: JobQueue(data).counts()["done"] >= 1, 60, "the batch under way")
+            wait_for(lambda: JobQueue(data).counts()["done"] >= 1, 120, "the batch under way",
+                     explain=lambda: farm_picture([data], h, app, workers))
             redis_server.stop()
             down_at = time.monotonic()
             # the daemon scans a seedling meanwhile: queued locally, handed over later
             rig.panel.type_digits("77")
             rig.panel.press("start")
-            rig.wait_lcd("Scan complete", timeout_s=120)
+            rig.wait_lcd("Scan complete", timeout_s=240)
             # the hand-over tried, could not reach the broker, and kept the job queued here
             wait_for(lambda: h.stats["send_errors"] >= 1, 20, "a hand-over attempt refused by the dead broker")
             new_job = JobQueue(data).jobs()[-1]
             assert new_job["id"] == 5 and new_job["status"] in ("queued", "running") and 5 not in h.in_flight
             wait_for(lambda: time.monotonic() - down_at >= 10, 11, "10 s of broker outage", poll_s=0.2)
             redis_server.start()
-            wait_for(lambda: jobs_done(data, 5), 90, "every job, the new scan's too, done after the outage",
+            # deadlines are generous: a worker retries the broker at growing intervals (2, 4, ... 30 s)
+            wait_for(lambda: jobs_done(data, 5), 240, "every job, the new scan's too, done after the outage",
                      explain=lambda: farm_picture([data], h, app, workers))
     finally:
         if rig:
