@@ -45,7 +45,10 @@ def segment_folder(out, model: str = MODEL) -> dict:
     relabelled = int(np.count_nonzero(hidden & (labels != 1)))
     labels[hidden] = 1
     colours = CLASS_COLOURS[labels]
-    write_ply(out / "segments.ply", pts.astype(np.float32), colours, fields={"label": labels},
+    fields = {"label": labels}
+    if "hidden_stem" in v:  # carried on: the traits measure the stem's width on surfaces the cameras saw
+        fields["hidden_stem"] = np.asarray(v["hidden_stem"]).astype(np.uint8)
+    write_ply(out / "segments.ply", pts.astype(np.float32), colours, fields=fields,
               comments=["station segmentation: label 0 pot, 1 stem, 2 leaf; pot frame, mm",
                         f"model {res.info['model']} {res.info['model_version']}"])
     files = ["segments.ply"]

@@ -12,6 +12,8 @@ could be measured still is (docs/traits.md).
 
 from __future__ import annotations
 
+import numpy as np
+
 from station.stages import Stage, StageFailed
 
 SEGMENTS = "segments.ply"
@@ -41,8 +43,9 @@ def run(ctx) -> dict:
         raise StageFailed(f"stages/{SEGMENTS} has no 'label' property", {"messages": ["segments without labels"]})
     doc = ctx.folder.status()
     profile = ctx.profile()
+    inferred = np.asarray(cloud.fields["hidden_stem"]) > 0 if "hidden_stem" in cloud.fields else None
     rec, _ = analyse(cloud.points, cloud.fields["label"], out, profile.traits,
-                     title=f"{doc.get('plant_id')}  {doc.get('scan_id')}  ({profile.name})")
+                     title=f"{doc.get('plant_id')}  {doc.get('scan_id')}  ({profile.name})", inferred=inferred)
     data_dir = data_dir_of(ctx.folder)
     if data_dir is not None:
         meta = {"scan_id": doc.get("scan_id"), "plant_id": doc.get("plant_id"), "species": profile.species,

@@ -107,12 +107,21 @@ def _basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return e1, np.cross(n, e1)
 
 
-def measure(points: np.ndarray, labels: np.ndarray, params: TraitParams = TraitParams()) -> Measured:
+def measure(points: np.ndarray, labels: np.ndarray, params: TraitParams = TraitParams(),
+            inferred: np.ndarray | None = None) -> Measured:
+    """`inferred` (N,) bool marks points whose surface was inferred, not seen as a
+    silhouette (the reconstruction's stem inside the crown and below the rim): they count
+    for the skeleton, the height and the length, but the ground diameter is measured on
+    the lowest stem the cameras saw, since the inferred surface is a staircase of cells."""
     P = np.asarray(points, dtype=np.float64)
     lab = np.asarray(labels).astype(np.int64)
     if P.ndim != 2 or P.shape[1] != 3 or len(lab) != len(P):
         raise ValueError(f"points (N,3) and labels (N,) expected, got {P.shape} and {lab.shape}")
+    seen = np.ones(len(P), bool) if inferred is None else ~np.asarray(inferred, bool).reshape(-1)
+    if len(seen) != len(P):
+        raise ValueError(f"inferred (N,) expected for {len(P)} points, got {len(seen)}")
     stem = P[lab == 1]
+    stem_seen = seen[lab == 1]
     leaf_mask = lab >= 2
     leaf = P[leaf_mask]
     values: dict = {}
@@ -159,24 +168,29 @@ def measure(points: np.ndarray, labels: np.ndarray, params: TraitParams = TraitP
         q = stem - T[0]
         t = q @ n0
         radial = np.linalg.norm(q - np.outer(t, n0), axis=1)
-        m = (t >= 0) & (t < params.ground_slice_mm) & (radial <= sk.radius_limit_mm)
+        near = radial <= sk.radius_limit_mm
+        # the slice starts at the base, or at the lowest stem the cameras saw when the base was inferred
+        t0 = max(0.0, float(t[near & stem_seen].min())) if np.any(near & stem_seen) else 0.0
+        m = (t >= t0) & (t < t0 + params.ground_slice_mm) & near & stem_seen
         dslice = stem[m]
-        geometry["slice"] = {"base": T[0].tolist(), "normal": n0.tolist(), "thickness_mm": params.ground_slice_mm}
+        base = T[0] + t0 * n0
+        geometry["slice"] = {"base": base.tolist(), "normal": n0.tolist(), "thickness_mm": params.ground_slice_mm}
         if len(dslice) >= 8:
             w_seed = float(((dslice[:, 0].max() - dslice[:, 0].min()) + (dslice[:, 2].max() - dslice[:, 2].min())) / 2)
             values["ground_diameter_seed_mm"] = w_seed
             methods["ground_diameter_seed_mm"] = {
-                "method": f"((x max - x min) + (z max - z min)) / 2 of the stem slice between the base and "
-                          f"{params.ground_slice_mm:g} mm up the refined skeleton (seed eq. 9)", "uncertainty_mm": None}
+                "method": f"((x max - x min) + (z max - z min)) / 2 of the stem slice from the base (or the "
+                          f"lowest stem the cameras saw, where the base was inferred) {params.ground_slice_mm:g} mm "
+                          f"up the refined skeleton (seed eq. 9)", "uncertainty_mm": None}
             e1, e2 = _basis(n0)
-            xy = np.stack([(dslice - T[0]) @ e1, (dslice - T[0]) @ e2], 1)
+            xy = np.stack([(dslice - base) @ e1, (dslice - base) @ e2], 1)
             r, se, _ = circle_fit(xy)
             if 0.5 * w_seed <= 2 * r <= 1.5 * w_seed:
                 values["ground_diameter_mm"] = 2 * r
                 methods["ground_diameter_mm"] = {
                     "method": "robust circle fit (soft-L1) of the same slice in the plane perpendicular to the skeleton",
                     "uncertainty_mm": None if math.isnan(se) else round(2 * se, 4),
-                    "slice_points": int(len(dslice))}
+                    "slice_points": int(len(dslice)), "slice_start_mm": round(t0, 3)}
             else:  # a slice that is not a ring (a flat base, a fragment): the fit means nothing
                 values["ground_diameter_mm"] = w_seed
                 methods["ground_diameter_mm"] = {"method": "seed eq. 9 (the circle fit disagreed with the slice's "

@@ -53,6 +53,25 @@ def test_seed_formula_on_a_tilted_stem_overestimates_and_the_circle_fit_does_not
     assert m.values["ground_diameter_seed_mm"] > 4.2  # x and z extents of a slanted slice
 
 
+def test_ground_diameter_is_measured_on_the_stem_the_cameras_saw():
+    """The reconstruction infers the stem below the rim as a staircase of cells (flagged
+    hidden_stem): height and length count it, the ground diameter does not."""
+    rng = np.random.default_rng(5)
+    seen = cylinder(60.0, RADIUS, 2000, rng) + [0.0, 6.0, 0.0]
+    base = cylinder(6.0, 0.8 * RADIUS, 300, rng)  # the inferred part, 20 % too thin
+    pts = np.vstack([base, seen])
+    inferred = np.r_[np.ones(len(base), bool), np.zeros(len(seen), bool)]
+    labels = np.ones(len(pts), np.uint8)
+    plain = measure(pts, labels, TraitParams())
+    m = measure(pts, labels, TraitParams(), inferred=inferred)
+    assert plain.values["ground_diameter_mm"] < 0.9 * 2 * RADIUS  # the thin base pulls it when not told
+    assert m.values["ground_diameter_mm"] == pytest.approx(2 * RADIUS, rel=0.04)
+    assert m.methods["ground_diameter_mm"]["slice_start_mm"] == pytest.approx(6.0, abs=1.0)
+    assert m.values["stem_length_mm"] == pytest.approx(66.0, rel=0.03)  # from the inferred base
+    with pytest.raises(ValueError, match="inferred"):
+        measure(pts, labels, TraitParams(), inferred=inferred[:-1])
+
+
 def test_a_branch_does_not_pull_the_main_stem():
     rng = np.random.default_rng(5)
     main = cylinder(100.0, RADIUS, 3000, rng)
