@@ -101,15 +101,16 @@ class Handover:
     def _collect(self) -> None:
         from station.processing.celery_backend import task_state
 
-        held = self._broker_tasks_if_due()  # read before the states: a task that ends in between is seen done
+        now = time.time()
+        held = self._broker_tasks_if_due(now)  # read before the states: a task that ends in between is seen done
         for jid, f in list(self.in_flight.items()):
             try:
                 state, result = task_state(self.app, f.task_id)
             except Exception as e:  # result backend unreachable: ask again next round
                 log.debug("task %s: state unknown: %s", f.task_id, e)
                 continue
-            if held is not None and state not in ("SUCCESS", "FAILURE") and f.checked_at <= held[0]:
-                self._check_lost(jid, f, f.task_id in held[1], held[0])
+            if held is not None and state not in ("SUCCESS", "FAILURE") and self._due(f, now):
+                self._check_lost(jid, f, f.task_id in held, now)
                 continue
             if state == "SUCCESS":
                 self._finished(f, result if isinstance(result, dict) else {"status": "refused",
@@ -119,19 +120,20 @@ class Handover:
                 self.stats["retry"] += 1
                 self._call(self.queue.fail, jid, self.worker_id, f"farm task {f.task_id}: {result!r}", retry=True)
 
-    def _broker_tasks_if_due(self) -> tuple[float, set[str]] | None:
-        """(when, the task ids the broker holds) if some task is due a check, else None."""
+    def _due(self, f: _InFlight, now: float) -> bool:
+        """Whether a task in flight is due a look into the broker (two looks are lost_check_s apart)."""
+        return now - f.sent_at >= self.lost_check_s and now - f.checked_at >= self.lost_check_s
+
+    def _broker_tasks_if_due(self, now: float) -> set[str] | None:
+        """The task ids the broker holds if some task is due a look, else None."""
         from station.processing.celery_backend import broker_task_ids
 
-        now = time.time()
-        due = [f for f in self.in_flight.values()
-               if now - f.sent_at >= self.lost_check_s and now - f.checked_at >= self.lost_check_s]
-        if not due:
+        if not any(self._due(f, now) for f in self.in_flight.values()):
             return None
         try:
             held = broker_task_ids(self.app)
             self.stats["broker_checks"] += 1
-            return now, held
+            return held
         except Exception as e:  # broker unreachable: that is an outage, not a lost task
             log.debug("cannot list the broker's tasks: %s", e)
             return None

@@ -52,9 +52,9 @@ class Reconstruction:
     record: dict
     sfm_dir: Path | None = None
     messages: list[str] = field(default_factory=list)
-    # 1 where a point of `points` is bark seen through the needle crown (bark.py), not a
-    # silhouette surface: written to cloud.ply as `hidden_stem` (None: no such point),
-    # read by the segmentation
+    # per point of `points`: 0 a silhouette surface, 1 bark seen through the needle crown
+    # (bark.py), 2 the stem below the rim seen against the soil (below_rim.py); written to
+    # cloud.ply as `hidden_stem` (None: no such point), read by the segmentation
     hidden_stem: np.ndarray | None = None
 
 
@@ -251,9 +251,8 @@ def reconstruct(folder, out_dir: Path, *, progress: Progress | None = None) -> R
         if len(add_p):
             flags = hidden if hidden is not None else np.zeros(len(P), np.uint8)
             hidden = np.concatenate([flags, np.full(len(add_p), 2, np.uint8)])
-            Ti = np.linalg.inv(np.asarray(T, np.float64))
             P = np.concatenate([P, add_p])
-            world = np.concatenate([world, add_p @ Ti[:3, :3].T + Ti[:3, 3]])
+            world = np.concatenate([world, align_mod.apply_transform(np.linalg.inv(np.asarray(T, np.float64)), add_p)])
             colours = np.concatenate([colours, add_c]) if colours is not None else None
             normals = np.concatenate([normals, add_n]) if normals is not None else None
         record["points"]["stem_below_rim"] = int(len(add_p))

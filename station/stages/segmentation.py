@@ -41,13 +41,14 @@ def segment_folder(out, model: str = MODEL) -> dict:
     # the views' colours, docs/reconstruction.md) is stem by how it was found; the model,
     # trained on clouds that had no such points, calls most of them leaf. So is the stem
     # below the rim that the views saw against the soil (`hidden_stem` 2).
-    hidden = np.asarray(v["hidden_stem"]) > 0 if "hidden_stem" in v else np.zeros(len(pts), bool)
+    flags = np.asarray(v["hidden_stem"]).astype(np.uint8) if "hidden_stem" in v else None
+    hidden = flags > 0 if flags is not None else np.zeros(len(pts), bool)
     relabelled = int(np.count_nonzero(hidden & (labels != 1)))
     labels[hidden] = 1
     colours = CLASS_COLOURS[labels]
     fields = {"label": labels}
-    if "hidden_stem" in v:  # carried on: the traits measure the stem's width on surfaces the cameras saw
-        fields["hidden_stem"] = np.asarray(v["hidden_stem"]).astype(np.uint8)
+    if flags is not None:  # carried on: the traits measure the stem's width on surfaces the cameras saw
+        fields["hidden_stem"] = flags
     write_ply(out / "segments.ply", pts.astype(np.float32), colours, fields=fields,
               comments=["station segmentation: label 0 pot, 1 stem, 2 leaf; pot frame, mm",
                         f"model {res.info['model']} {res.info['model_version']}"])
