@@ -25,6 +25,11 @@ EXTRA_KEYS = ("ground_diameter_seed_mm", "stem_length_raw_mm", "crown_width_mm",
 @dataclass(frozen=True)
 class TraitParams:
     ground_slice_mm: float = 5.0  # thickness of the stem slice for the ground diameter
+    # where the base was inferred, the seen stem's taper over this span above the slice
+    # start (in slices this thick) carries the diameter down to the base
+    taper_span_mm: float = 20.0
+    taper_slice_mm: float = 2.5
+    taper_max_mm: float = 25.0  # no extrapolation over a longer unseen stretch
     skeleton_step_mm: float = 3.0  # spacing of the refined skeleton's slices
     raw_spacing_mm: float = 6.0  # pooling of the contracted points into raw skeleton points
     refine_iterations: int = 3
@@ -98,6 +103,42 @@ def circle_fit(xy: np.ndarray) -> tuple[float, float, np.ndarray]:
     except np.linalg.LinAlgError:
         se = float("nan")
     return r, se, fit.x[:2]
+
+
+def _taper_to_base(stem: np.ndarray, t: np.ndarray, use: np.ndarray, base: np.ndarray, n0: np.ndarray,
+                   t0: float, p: TraitParams) -> dict | None:
+    """The seen stem's diameter carried down its taper to the base (t = 0) when the lowest
+    `t0` mm of the stem were not seen: circle fits of `taper_slice_mm` slices over
+    `taper_span_mm` from t0, a Theil-Sen line through them, its value at t = 0.
+
+    Why: the seed's W is the diameter at the soil; the cameras see the stem only from the
+    pot's lid up (t0 is 5-10 mm on the simulated pots), and a stem tapers (on the tuning
+    seedlings the seen slice read 2-7 % under the diameter at the soil, varying with the
+    pot). A slope that widens upwards (a bulge, a fragment) is not carried (slope 0)."""
+    from scipy.stats import theilslopes
+
+    if t0 <= 0.5 or t0 > p.taper_max_mm:
+        return None
+    e1, e2 = _basis(n0)
+    ts, ds = [], []
+    for a in np.arange(t0, t0 + p.taper_span_mm - 1e-9, p.taper_slice_mm):
+        q = stem[use & (t >= a) & (t < a + p.taper_slice_mm)]
+        if len(q) < 8:
+            continue
+        xy = np.stack([(q - base) @ e1, (q - base) @ e2], 1)
+        r, _, _ = circle_fit(xy)
+        ts.append(a + p.taper_slice_mm / 2)
+        ds.append(2 * r)
+    if len(ts) < 4:
+        return None
+    ts, ds = np.asarray(ts), np.asarray(ds)
+    slope, _, lo, hi = theilslopes(ds, ts)
+    slope = min(float(slope), 0.0)
+    d0 = float(np.median(ds - slope * ts))
+    resid = ds - (d0 + slope * ts)
+    u = math.hypot(1.2533 * float(np.std(resid)) / math.sqrt(len(ts)), 0.5 * float(hi - lo) / 1.96 * float(ts.mean()))
+    return {"diameter": d0, "taper_mm_per_mm": round(-slope, 5), "slices": int(len(ts)),
+            "uncertainty": u}
 
 
 def _basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -185,7 +226,18 @@ def measure(points: np.ndarray, labels: np.ndarray, params: TraitParams = TraitP
             e1, e2 = _basis(n0)
             xy = np.stack([(dslice - base) @ e1, (dslice - base) @ e2], 1)
             r, se, _ = circle_fit(xy)
-            if 0.5 * w_seed <= 2 * r <= 1.5 * w_seed:
+            taper = _taper_to_base(stem, t, near & stem_seen, T[0], n0, t0, params)
+            if taper is not None and 0.5 * w_seed <= taper["diameter"] <= 1.5 * w_seed:
+                values["ground_diameter_mm"] = taper["diameter"]
+                methods["ground_diameter_mm"] = {
+                    "method": f"robust circle fits (soft-L1) of {params.taper_slice_mm:g} mm slices of the seen stem "
+                              f"over {params.taper_span_mm:g} mm from the slice start, carried down their taper "
+                              f"(Theil-Sen line) to the base",
+                    "uncertainty_mm": round(taper["uncertainty"], 4),
+                    "slice_points": int(len(dslice)), "slice_start_mm": round(t0, 3),
+                    "slice_circle_fit_mm": round(2 * r, 4), "taper_mm_per_mm": taper["taper_mm_per_mm"],
+                    "taper_slices": taper["slices"]}
+            elif 0.5 * w_seed <= 2 * r <= 1.5 * w_seed:
                 values["ground_diameter_mm"] = 2 * r
                 methods["ground_diameter_mm"] = {
                     "method": "robust circle fit (soft-L1) of the same slice in the plane perpendicular to the skeleton",
@@ -223,7 +275,7 @@ def measure(points: np.ndarray, labels: np.ndarray, params: TraitParams = TraitP
         values["height_diameter_ratio"] = H / W
         uh = methods["plant_height_mm"]["uncertainty_mm"] or 0.0
         uw = methods["ground_diameter_mm"]["uncertainty_mm"] or 0.0
-        methods["height_diameter_ratio"] = {"method": "H / W (seed eq. 11), W the circle fit",
+        methods["height_diameter_ratio"] = {"method": "H / W (seed eq. 11), W as ground_diameter_mm",
                                             "uncertainty": round(H / W * math.hypot(uh / H, uw / W), 4)}
     elif len(stem):
         messages.append("height-to-diameter ratio not measured (needs plant height and ground diameter)")

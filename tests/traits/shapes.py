@@ -8,9 +8,11 @@ import numpy as np
 
 
 def cylinder(length: float, radius: float, n: int, rng, bow_radius: float | None = None,
-             noise: float = 0.0, uneven: bool = False, hole: bool = False) -> np.ndarray:
+             noise: float = 0.0, uneven: bool = False, hole: bool = False,
+             radius_top: float | None = None) -> np.ndarray:
     """Surface of a cylinder of `radius` whose axis (length `length`, starting at the
-    origin, going up +y) is straight or an arc of radius `bow_radius` in the x-y plane."""
+    origin, going up +y) is straight or an arc of radius `bow_radius` in the x-y plane;
+    with `radius_top`, a cone frustum tapering linearly from `radius` to it."""
     s = rng.uniform(0, length, n * 3)
     if uneven:  # density falls tenfold from one side of the stem to the other
         phi = rng.uniform(0, 2 * np.pi, n * 3)
@@ -31,7 +33,8 @@ def cylinder(length: float, radius: float, n: int, rng, bow_radius: float | None
     e1 = np.cross(t, [0.0, 0.0, 1.0])
     e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
     e2 = np.cross(t, e1)
-    p = c + radius * (np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2)
+    rad = radius if radius_top is None else (radius + (radius_top - radius) * s / length)[:, None]
+    p = c + rad * (np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2)
     if noise:
         p = p + rng.normal(0, noise, p.shape)
     return p

@@ -72,6 +72,30 @@ def test_ground_diameter_is_measured_on_the_stem_the_cameras_saw():
         measure(pts, labels, TraitParams(), inferred=inferred[:-1])
 
 
+def test_an_unseen_base_gets_the_diameter_the_seen_taper_leads_to():
+    """A stem tapering from 4.0 mm at the soil to 2.0 mm at 100 mm, seen only from 8 mm up
+    (the lowest 8 mm inferred, too thin): the seen slice reads about 3.8 mm; carried down
+    the taper of the seen stem, W is the diameter at the soil. A stem that does not taper
+    is not extrapolated into a bulge either way."""
+    rng = np.random.default_rng(11)
+    stem = cylinder(100.0, 2.0, 6000, rng, radius_top=1.0, noise=0.05)
+    inferred = stem[:, 1] < 8.0
+    stem[inferred, 0] *= 0.8  # the staircase of the inferred part: it must not count
+    stem[inferred, 2] *= 0.8
+    m = measure(stem, np.ones(len(stem), np.uint8), TraitParams(), inferred=inferred)
+    how = m.methods["ground_diameter_mm"]
+    assert how["slice_start_mm"] == pytest.approx(8.0, abs=1.0)
+    assert how["slice_circle_fit_mm"] < 3.9  # what the seen slice alone reads
+    assert m.values["ground_diameter_mm"] == pytest.approx(4.0, rel=0.02)
+    assert how["taper_mm_per_mm"] == pytest.approx(0.02, rel=0.25)
+    straight = cylinder(100.0, 2.0, 6000, rng, noise=0.05)
+    m = measure(straight, np.ones(len(straight), np.uint8), TraitParams(), inferred=straight[:, 1] < 8.0)
+    assert m.values["ground_diameter_mm"] == pytest.approx(4.0, rel=0.02)
+    # seen from the base: the slice itself, no extrapolation
+    m = measure(stem, np.ones(len(stem), np.uint8), TraitParams())
+    assert "taper_mm_per_mm" not in m.methods["ground_diameter_mm"]
+
+
 def test_a_branch_does_not_pull_the_main_stem():
     rng = np.random.default_rng(5)
     main = cylinder(100.0, RADIUS, 3000, rng)
