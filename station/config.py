@@ -347,6 +347,9 @@ class ReconstructConfig:
     # the stem between the soil and the rim, seen against the soil by the views that look
     # into the pot (reconstruct/below_rim.py; needs clean.drop_lid)
     stem_below_rim: bool = True
+    # needle and leaf tips above the cloud's top, thinner than the carving's test, from a
+    # relaxed carving grown upwards out of the hull (reconstruct/tips.py)
+    thin_tips: bool = True
     # SfM: "auto" only when a camera has no turntable calibration, "check" also cross-checks
     # calibrated encoder poses (costs about a minute per 72 views), "never" refuses uncalibrated scans
     sfm: Literal["auto", "check", "never"] = "auto"

@@ -232,31 +232,41 @@ def reconstruct(folder, out_dir: Path, *, progress: Progress | None = None) -> R
         colours = colours[keep] if colours is not None else None
         normals = normals[keep] if normals is not None else None
 
+    # inferred points join the silhouette surface: `hidden` flags them (0 seen, 1 stem in the
+    # crown, 2 stem below the rim; None while there is none)
     hidden = None
+
+    def add(pot, wld, col, nrm, flag: int) -> None:
+        nonlocal P, world, colours, normals, hidden
+        if not len(pot):
+            return
+        flags = hidden if hidden is not None else np.zeros(len(P), np.uint8)
+        hidden = np.concatenate([flags, np.full(len(pot), flag, np.uint8)])
+        P, world = np.concatenate([P, pot]), np.concatenate([world, wld])
+        colours = np.concatenate([colours, col]) if colours is not None else None
+        normals = np.concatenate([normals, nrm]) if normals is not None else None
+        record["points"]["clean"] = int(len(P))
+
+    T_inv = np.linalg.inv(np.asarray(T, np.float64))
     if getattr(rc, "hidden_stem", True) and dense.hull_cells is not None and len(P):
         with timer("hidden_stem"):
             add_w, add_c, add_n = _hidden_stem(dense, T, frame, world, record)
-        if len(add_w):
-            hidden = np.concatenate([np.zeros(len(P), np.uint8), np.ones(len(add_w), np.uint8)])
-            P = np.concatenate([P, align_mod.apply_transform(T, add_w)])
-            world = np.concatenate([world, add_w])
-            colours = np.concatenate([colours, add_c]) if colours is not None else None
-            normals = np.concatenate([normals, _rotate_normals(T, add_n)]) if normals is not None else None
+        add(align_mod.apply_transform(T, add_w), add_w, add_c, _rotate_normals(T, add_n), 1)
         record["points"]["hidden_stem"] = int(len(add_w))
-        record["points"]["clean"] = int(len(P))
+
+    if getattr(rc, "thin_tips", True) and dense.hull_cells is not None and len(P):
+        with timer("tips"):
+            add_w, add_c, add_n = _tips(dense, T, P, colours, record)
+        add(align_mod.apply_transform(T, add_w), add_w, add_c, add_n, 0)
+        record["points"]["tips"] = int(len(add_w))
 
     if getattr(rc, "stem_below_rim", True) and rc.clean.drop_lid and len(P):
         with timer("stem_below_rim"):
             add_p, add_c, add_n = _stem_below_rim(dense, T, frame, P, colours, record)
-        if len(add_p):
-            flags = hidden if hidden is not None else np.zeros(len(P), np.uint8)
-            hidden = np.concatenate([flags, np.full(len(add_p), 2, np.uint8)])
-            P = np.concatenate([P, add_p])
-            world = np.concatenate([world, align_mod.apply_transform(np.linalg.inv(np.asarray(T, np.float64)), add_p)])
-            colours = np.concatenate([colours, add_c]) if colours is not None else None
-            normals = np.concatenate([normals, add_n]) if normals is not None else None
+        add(add_p, align_mod.apply_transform(T_inv, add_p), add_c, add_n, 2)
         record["points"]["stem_below_rim"] = int(len(add_p))
-        record["points"]["clean"] = int(len(P))
+    if hidden is not None and not hidden.any():
+        hidden = None
 
     # --- quality check -----------------------------------------------------------------
     with timer("qc"):
@@ -328,6 +338,20 @@ def _hidden_stem(dense, T, frame, surface_world, record):
 
     pts, col, nrm, info = hidden_stem_points(views(), cells[sel], vox, surface_world)
     record["hidden_stem"] = {**info, "floor_mm": floor, "radius_mm": 1.2 * R}
+    return pts, col, nrm
+
+
+def _tips(dense, T, P, colours, record):
+    """Needle and leaf tips above the cloud's top, thinner than the carving's test
+    (station.reconstruct.tips); (world points, colours of their nearest cloud points,
+    pot-frame normals pointing up)."""
+    from station.reconstruct.tips import upward_tips
+
+    sils = [sil for _, sil in dense.silhouettes]
+    pts, nearest, info = upward_tips(sils, T, P, dense.hull_cells, float(dense.voxel_mm))
+    record["tips"] = info
+    col = colours[nearest] if colours is not None else None
+    nrm = np.tile(np.array([0.0, 1.0, 0.0], np.float32), (len(pts), 1))
     return pts, col, nrm
 
 
