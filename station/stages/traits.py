@@ -25,6 +25,19 @@ def data_dir_of(folder) -> "object | None":
     return p.parent.parent if p.parent.name == "scans" else None
 
 
+def soil_level(stages_dir) -> float | None:
+    """The soil level the reconstruction measured (reconstruction.json's
+    stem_below_rim.soil_y_mm, pot frame), or None (not measured, or no such record)."""
+    import json
+
+    try:
+        rec = json.loads((stages_dir / "reconstruction.json").read_text())
+        v = (rec.get("stem_below_rim") or {}).get("soil_y_mm")
+        return float(v) if v is not None else None
+    except (OSError, ValueError, TypeError, AttributeError):
+        return None
+
+
 def run(ctx) -> dict:
     from station.traits.cloud_read import CloudReadError, read_cloud
     from station.traits.pipeline import analyse, summary
@@ -44,8 +57,11 @@ def run(ctx) -> dict:
     doc = ctx.folder.status()
     profile = ctx.profile()
     inferred = np.asarray(cloud.fields["hidden_stem"]) > 0 if "hidden_stem" in cloud.fields else None
+    ground_y = soil_level(out)
     rec, _ = analyse(cloud.points, cloud.fields["label"], out, profile.traits,
-                     title=f"{doc.get('plant_id')}  {doc.get('scan_id')}  ({profile.name})", inferred=inferred)
+                     title=f"{doc.get('plant_id')}  {doc.get('scan_id')}  ({profile.name})", inferred=inferred,
+                     ground_y=ground_y)
+    rec["soil_y_mm"] = ground_y
     data_dir = data_dir_of(ctx.folder)
     if data_dir is not None:
         meta = {"scan_id": doc.get("scan_id"), "plant_id": doc.get("plant_id"), "species": profile.species,

@@ -30,6 +30,7 @@ class TraitParams:
     taper_span_mm: float = 20.0
     taper_slice_mm: float = 2.5
     taper_max_mm: float = 25.0  # no extrapolation over a longer unseen stretch
+    ground_gap_max_mm: float = 30.0  # a soil level further below the stem's lowest point is not its foot
     skeleton_step_mm: float = 3.0  # spacing of the refined skeleton's slices
     raw_spacing_mm: float = 6.0  # pooling of the contracted points into raw skeleton points
     refine_iterations: int = 3
@@ -106,10 +107,11 @@ def circle_fit(xy: np.ndarray) -> tuple[float, float, np.ndarray]:
 
 
 def _taper_to_base(stem: np.ndarray, t: np.ndarray, use: np.ndarray, base: np.ndarray, n0: np.ndarray,
-                   t0: float, p: TraitParams) -> dict | None:
+                   t0: float, p: TraitParams, t_base: float = 0.0) -> dict | None:
     """The seen stem's diameter carried down its taper to the base (t = 0) when the lowest
     `t0` mm of the stem were not seen: circle fits of `taper_slice_mm` slices over
-    `taper_span_mm` from t0, a Theil-Sen line through them, its value at t = 0.
+    `taper_span_mm` from t0, a Theil-Sen line through them, its value at `t_base` (0, or
+    below 0 where the skeleton was carried down to the soil).
 
     Why: the seed's W is the diameter at the soil; the cameras see the stem only from the
     pot's lid up (t0 is 5-10 mm on the simulated pots), and a stem tapers (on the tuning
@@ -117,7 +119,7 @@ def _taper_to_base(stem: np.ndarray, t: np.ndarray, use: np.ndarray, base: np.nd
     pot). A slope that widens upwards (a bulge, a fragment) is not carried (slope 0)."""
     from scipy.stats import theilslopes
 
-    if t0 <= 0.5 or t0 > p.taper_max_mm:
+    if t0 - t_base <= 0.5 or t0 - t_base > p.taper_max_mm:
         return None
     e1, e2 = _basis(n0)
     ts, ds = [], []
@@ -136,8 +138,9 @@ def _taper_to_base(stem: np.ndarray, t: np.ndarray, use: np.ndarray, base: np.nd
     slope = min(float(slope), 0.0)
     d0 = float(np.median(ds - slope * ts))
     resid = ds - (d0 + slope * ts)
-    u = math.hypot(1.2533 * float(np.std(resid)) / math.sqrt(len(ts)), 0.5 * float(hi - lo) / 1.96 * float(ts.mean()))
-    return {"diameter": d0, "taper_mm_per_mm": round(-slope, 5), "slices": int(len(ts)),
+    u = math.hypot(1.2533 * float(np.std(resid)) / math.sqrt(len(ts)),
+                   0.5 * float(hi - lo) / 1.96 * float(ts.mean() - t_base))
+    return {"diameter": d0 + slope * t_base, "taper_mm_per_mm": round(-slope, 5), "slices": int(len(ts)),
             "uncertainty": u}
 
 
@@ -149,11 +152,14 @@ def _basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def measure(points: np.ndarray, labels: np.ndarray, params: TraitParams = TraitParams(),
-            inferred: np.ndarray | None = None) -> Measured:
+            inferred: np.ndarray | None = None, ground_y: float | None = None) -> Measured:
     """`inferred` (N,) bool marks points whose surface was inferred, not seen as a
     silhouette (the reconstruction's stem inside the crown and below the rim): they count
     for the skeleton, the height and the length, but the ground diameter is measured on
-    the lowest stem the cameras saw, since the inferred surface is a staircase of cells."""
+    the lowest stem the cameras saw, since the inferred surface is a staircase of cells.
+    `ground_y`: the soil's level where it was measured (the reconstruction's sweep): a
+    stem stands on the soil, so when its lowest point lies above that level (its foot
+    hidden by the wall or needles) height, length and diameter are taken down to it."""
     P = np.asarray(points, dtype=np.float64)
     lab = np.asarray(labels).astype(np.int64)
     if P.ndim != 2 or P.shape[1] != 3 or len(lab) != len(P):
@@ -177,12 +183,23 @@ def measure(points: np.ndarray, labels: np.ndarray, params: TraitParams = TraitP
         messages.append("no stem points in the segments: height from the leaves only is not the seed's "
                         "height; ground diameter, stem length and ratio not measured")
     # plant height (seed eq. 8): top of the leaves minus the bottom of the stem
+    # the stem's foot: its lowest point, or the soil below it where the soil was measured
+    foot = None
+    if len(stem):
+        lowest = float(stem[:, 1].min())
+        foot = lowest
+        if ground_y is not None and math.isfinite(ground_y) and 0.0 < lowest - ground_y <= params.ground_gap_max_mm:
+            foot = float(ground_y)
+            messages.append(f"the stem's lowest point lies {lowest - ground_y:.1f} mm above the measured soil: "
+                            f"height, length and ground diameter are taken down to the soil")
     if len(stem) and len(leaf):
-        top, bottom = float(leaf[:, 1].max()), float(stem[:, 1].min())
+        top, bottom = float(leaf[:, 1].max()), foot
         values["plant_height_mm"] = top - bottom
         u = math.hypot(_top_spread(leaf[:, 1]), _top_spread(-stem[:, 1]))
-        methods["plant_height_mm"] = {"method": "max y of leaf points - min y of stem points (seed eq. 8)",
-                                      "uncertainty_mm": None if math.isnan(u) else round(u, 3)}
+        methods["plant_height_mm"] = {
+            "method": "max y of leaf points - " + ("min y of stem points (seed eq. 8)" if bottom == float(stem[:, 1].min())
+                                                  else "the measured soil level below the stem's lowest point"),
+            "uncertainty_mm": None if math.isnan(u) else round(u, 3)}
         geometry["height_y"] = [bottom, top]
     elif len(stem):
         messages.append("no leaf points: plant height not measured (the seed's height is to the top leaf)")
@@ -208,6 +225,10 @@ def measure(points: np.ndarray, labels: np.ndarray, params: TraitParams = TraitP
         n0 /= np.linalg.norm(n0)
         q = stem - T[0]
         t = q @ n0
+        # the unseen foot: straight down the skeleton's first direction to the soil
+        extension = 0.0
+        if foot is not None and foot < T[0][1] and n0[1] > 0.2:
+            extension = float((T[0][1] - foot) / n0[1])
         radial = np.linalg.norm(q - np.outer(t, n0), axis=1)
         near = radial <= sk.radius_limit_mm
         # the slice starts at the base, or at the lowest stem the cameras saw when the base was inferred
@@ -226,7 +247,7 @@ def measure(points: np.ndarray, labels: np.ndarray, params: TraitParams = TraitP
             e1, e2 = _basis(n0)
             xy = np.stack([(dslice - base) @ e1, (dslice - base) @ e2], 1)
             r, se, _ = circle_fit(xy)
-            taper = _taper_to_base(stem, t, near & stem_seen, T[0], n0, t0, params)
+            taper = _taper_to_base(stem, t, near & stem_seen, T[0], n0, t0, params, t_base=-extension)
             if taper is not None and 0.5 * w_seed <= taper["diameter"] <= 1.5 * w_seed:
                 values["ground_diameter_mm"] = taper["diameter"]
                 methods["ground_diameter_mm"] = {
@@ -257,16 +278,20 @@ def measure(points: np.ndarray, labels: np.ndarray, params: TraitParams = TraitP
             messages.append(f"stem broken: no stem points over {g['length_mm']:.0f} mm from y = {g['at_mm'][1]:.0f} mm; "
                             f"stem length not measured")
         else:
-            values["stem_length_mm"] = sk.refined_length
+            values["stem_length_mm"] = sk.refined_length + extension
             it = sk.iterations
             u = abs(it[-1] - it[-2]) if len(it) >= 2 else float("nan")
             methods["stem_length_mm"] = {
                 "method": f"length of the refined skeleton (seed eq. 10; {len(it)} plane-method iterations, "
                           f"{params.skeleton_step_mm:g} mm slices)",
                 "uncertainty_mm": None if math.isnan(u) else round(u, 3)}
-            values["stem_length_raw_mm"] = sk.raw_length
+            values["stem_length_raw_mm"] = sk.raw_length + extension
             methods["stem_length_raw_mm"] = {"method": "length of the raw (contracted, NN-sorted) skeleton",
                                               "uncertainty_mm": None}
+            if extension > 0:
+                for k in ("stem_length_mm", "stem_length_raw_mm"):
+                    methods[k]["method"] += " + a straight foot down to the measured soil"
+                    methods[k]["foot_mm"] = round(extension, 3)
         if sk.info.get("detached_stem_parts"):
             messages.append(f"{sk.info['detached_stem_parts']} stem part(s) not connected to the main stem were "
                             f"left out of the skeleton")

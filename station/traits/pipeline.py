@@ -20,12 +20,14 @@ def params_from_profile(traits_cfg) -> TraitParams:
 
 
 def analyse(points: np.ndarray, labels: np.ndarray, out: Path, traits_cfg=None, title: str = "",
-            params: TraitParams | None = None, inferred: np.ndarray | None = None) -> tuple[dict, object]:
+            params: TraitParams | None = None, inferred: np.ndarray | None = None,
+            ground_y: float | None = None) -> tuple[dict, object]:
     """Measure, grade, write skeleton_raw.ply, skeleton_refined.ply and traits.png into `out`.
     `inferred` marks points the reconstruction inferred rather than saw (cloud.ply's
-    hidden_stem). Returns (record for traits.json, the Measured)."""
+    hidden_stem); `ground_y` the soil level it measured (pot frame, mm). Returns (record
+    for traits.json, the Measured)."""
     params = params or params_from_profile(traits_cfg)
-    m = measure(points, labels, params, inferred=inferred)
+    m = measure(points, labels, params, inferred=inferred, ground_y=ground_y)
     rec = m.record()
     g = grade_of(rec, getattr(traits_cfg, "grading", None), rec["messages"])
     rec["grade"] = g

@@ -96,6 +96,32 @@ def test_an_unseen_base_gets_the_diameter_the_seen_taper_leads_to():
     assert "taper_mm_per_mm" not in m.methods["ground_diameter_mm"]
 
 
+def test_a_stem_whose_foot_is_hidden_is_measured_down_to_the_measured_soil():
+    """The same cone, its lowest point 5 mm above the soil the reconstruction measured
+    (the foot hidden by the pot's wall): height from the soil, length with a straight
+    foot, the diameter read on the taper at the soil (4.1 mm there)."""
+    rng = np.random.default_rng(12)
+    stem = cylinder(100.0, 2.0, 6000, rng, radius_top=1.0, noise=0.05)
+    inferred = stem[:, 1] < 8.0
+    leaf = rng.uniform([-10, 95, -10], [10, 110, 10], (300, 3))
+    pts = np.vstack([stem, leaf])
+    labels = np.r_[np.ones(len(stem), np.uint8), np.full(len(leaf), 2, np.uint8)]
+    flags = np.r_[inferred, np.zeros(len(leaf), bool)]
+    seen_foot = measure(pts, labels, TraitParams(), inferred=flags)
+    m = measure(pts, labels, TraitParams(), inferred=flags, ground_y=-5.0)
+    top = leaf[:, 1].max()
+    assert seen_foot.values["plant_height_mm"] == pytest.approx(top - stem[:, 1].min(), abs=1e-9)
+    assert m.values["plant_height_mm"] == pytest.approx(top + 5.0, abs=1e-9)
+    assert m.values["stem_length_mm"] == pytest.approx(seen_foot.values["stem_length_mm"] + 5.0, abs=0.3)
+    assert m.methods["stem_length_mm"]["foot_mm"] == pytest.approx(5.0, abs=0.3)
+    assert m.values["ground_diameter_mm"] == pytest.approx(4.1, rel=0.02)
+    assert any("above the measured soil" in s for s in m.messages)
+    # a soil level above the stem's foot, or far below it, is not the foot
+    for g in (3.0, -60.0):
+        other = measure(pts, labels, TraitParams(), inferred=flags, ground_y=g)
+        assert other.values["plant_height_mm"] == pytest.approx(seen_foot.values["plant_height_mm"], abs=1e-9)
+
+
 def test_a_branch_does_not_pull_the_main_stem():
     rng = np.random.default_rng(5)
     main = cylinder(100.0, RADIUS, 3000, rng)
