@@ -346,7 +346,12 @@ def _fit_rim(P: np.ndarray, u: np.ndarray, centre: np.ndarray, radius: float, to
     inw = np.abs(np.hypot(*(W - c).T) - r) < 0.5
     res = np.hypot(*(W[inw] - c).T) - r
     xyS = np.stack([(S - pc) @ f1, (S - pc) @ f2], axis=1)
-    on_rim = inl & (np.abs(np.hypot(*(xyS - c).T) - r) < 4.5)  # the top lies between r - wall and r
+    # the top lies between r - wall and r; the samples were taken up to 4.5 mm inside the
+    # rough circle, and the refined one may lie half a millimetre off it (a filled top
+    # flush with the rim puts every bin's top-most point at that inner edge: tuning
+    # seedling 104's pot had 48 of 90 at 4.5-4.6 mm inside and failed at 4.5)
+    dr = np.hypot(*(xyS - c).T) - r
+    on_rim = inl & (dr > -5.0) & (dr < 4.5)
     c3 = pc + c[0] * f1 + c[1] * f2
     c3 = c3 + _top_face_offset(P, c3, n, r) * n
     return c3, n, float(r), int(on_rim.sum()), len(S), float(np.sqrt(np.mean(res ** 2)))

@@ -128,3 +128,26 @@ def test_filled_top_as_a_visual_hull_makes_it(scene):
     assert np.linalg.norm(a.rim.centre - [0, s.rim_y_mm, 0]) < 0.5
     assert R - 1.0 < a.rim.radius < R + 0.5
     assert math.degrees(math.acos(min(1.0, a.rim.normal[1]))) < 0.2
+
+
+def test_a_cap_a_little_above_the_rim_still_leaves_the_rim_found():
+    """The hull's cap over the pot's opening can stand a fraction of a millimetre above the
+    rim: then every direction's top-most point lies on the cap at the inner edge of the
+    samples' window (4.5 mm inside the rough circle), and a rough radius 0.2 mm short puts
+    them 4.7 mm inside the fitted circle. They are still the rim's plane, not a missing
+    rim (tuning seedling 104 failed so: rough radius 54.7, fitted 54.88, 48 of 90 samples
+    4.5-4.6 mm inside)."""
+    from station.reconstruct.align import _fit_rim
+
+    rng = np.random.default_rng(4)
+    R, n = 50.0, 40_000
+    a = rng.uniform(0, 2 * np.pi, n)
+    wall = np.stack([R * np.cos(a), rng.uniform(-8.0, 0.0, n), R * np.sin(a)], 1)
+    b = rng.uniform(0, 2 * np.pi, n)
+    rr = np.sqrt(rng.uniform(0, (R - 0.3) ** 2, n))
+    cap = np.stack([rr * np.cos(b), 0.3 + 0.1 * (R - rr), rr * np.sin(b)], 1)  # bulging inwards
+    P = np.vstack([wall, cap]) + rng.normal(0, 0.05, (2 * n, 3))
+    centre, normal, r, inliers, samples, _ = _fit_rim(P, np.array([0.0, 1.0, 0.0]), np.zeros(3), R - 0.2, 1.0)
+    assert inliers >= 0.5 * samples
+    assert r == pytest.approx(R, abs=0.3)
+    assert np.linalg.norm(centre[[0, 2]]) < 0.3
