@@ -12,8 +12,9 @@ of tolerance and `miss_share` of the views allowed to disagree. That relaxed hul
 fat to use as it is (around the crown it keeps cells up to a needle's width from the
 needles), so only what grows *upwards* out of the original hull is kept: a relaxed cell
 outside the hull joins when one of the nine cells below it (straight or diagonally below)
-is in the hull or has joined, one layer at a time. A needle leaning up to 45 degrees is
-followed; nothing spreads sideways. Points within `dedup_mm` of the cloud are left out.
+is in the hull or has joined, one layer at a time, and only in a patch of its layer no
+wider than `max_width_mm` (a needle is thin; a skin over a flat top or the fattened
+crown is not). A needle leaning up to 45 degrees is followed; nothing spreads sideways. Points within `dedup_mm` of the cloud are left out.
 Up is the station frame's +y (the turntable axis), also for SfM poses, which are moved
 into that frame before the dense step.
 """
@@ -25,6 +26,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+from scipy import ndimage
 
 from station.reconstruct.carve import GridSpec, Silhouette, _keys, _member, carve
 
@@ -38,6 +40,7 @@ class TipParams:
     tolerance_px: float = 1.0
     miss_share: float = 0.1  # share of the views that may see background at a tip cell
     dedup_mm: float = 1.0  # a skin half a cell above a flat top is not a tip
+    max_width_mm: float = 3.0  # a layer's patch wider than this is no tip
 
 
 def upward_tips(silhouettes: list[Silhouette], T: np.ndarray, cloud_pot: np.ndarray, hull_cells: np.ndarray,
@@ -79,14 +82,30 @@ def upward_tips(silhouettes: list[Silhouette], T: np.ndarray, cloud_pot: np.ndar
     ys = cells[order, 1]
     bounds = np.flatnonzero(np.diff(ys)) + 1
     below = np.array([(dx, -1, dz) for dx in (-1, 0, 1) for dz in (-1, 0, 1)], np.int64)
+    max_cells = max(1, int(round((p.max_width_mm / p.voxel_mm) ** 2)))
+    wide = 0
     for layer in np.split(order, bounds):
         cand = layer[~grown[layer]]
         if len(cand) == 0:
             continue
         ok_keys = np.sort(_keys(cells[grown]))
         nb = (cells[cand][:, None, :] + below[None]).reshape(-1, 3)
-        hit = _member(_keys(nb), ok_keys).reshape(len(cand), len(below)).any(axis=1)
-        grown[cand[hit]] = True
+        hit = cand[_member(_keys(nb), ok_keys).reshape(len(cand), len(below)).any(axis=1)]
+        if len(hit) == 0:
+            continue
+        # a tip is thin: a patch of the layer wider than max_width_mm is a skin over a
+        # flat top or a fattened crown, not a needle, and grows no further
+        xz = cells[hit][:, [0, 2]]
+        xz = xz - xz.min(axis=0)
+        grid = np.zeros(xz.max(axis=0) + 1, np.int32)
+        grid[xz[:, 0], xz[:, 1]] = 1
+        lab, _ = ndimage.label(grid, np.ones((3, 3), int))
+        comp = lab[xz[:, 0], xz[:, 1]]
+        size = np.bincount(comp)
+        thin = size[comp] <= max_cells
+        wide += int((~thin).sum())
+        grown[hit[thin]] = True
+    info["wide_cells"] = wide
     tip = grown & ~inside
     Xp = X[tip] @ T[:3, :3].T + T[:3, 3]
     up = Xp[:, 1] > ytop

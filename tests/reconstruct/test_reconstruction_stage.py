@@ -87,9 +87,11 @@ def test_stage_writes_the_cloud_its_pictures_and_record(processed):
     cloud = o3d.io.read_point_cloud(str(out / "cloud.ply"))
     raw = o3d.io.read_point_cloud(str(out / "cloud_raw.ply"))
     assert cloud.has_colors() and cloud.has_normals() and len(cloud.points) == on_disk["points"]["clean"]
-    # the cleaned cloud: the raw one less what cleaning removed, plus the stem hidden in the crown
+    # the cleaned cloud: the raw one less what cleaning removed, plus the inferred points
+    # (the stem hidden in the crown, the tips above the hull, the stem below the rim)
     assert len(raw.points) == on_disk["points"]["raw"]
-    added = on_disk["points"].get("hidden_stem", 0) + on_disk["points"].get("stem_below_rim", 0)
+    added = sum(on_disk["points"].get(k, 0) for k in ("hidden_stem", "tips", "stem_below_rim"))
+    assert on_disk["tips"]["points"] == on_disk["points"]["tips"]
     assert on_disk["points"]["raw"] + added >= len(cloud.points) > 10_000
     from station.cloud_io import read_ply
 

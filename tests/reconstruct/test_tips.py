@@ -44,8 +44,8 @@ def _mask(model: CameraModel, needle: bool) -> np.ndarray:
     return hit.reshape(i.height, i.width)
 
 
-def _scene(needle: bool, needle_missing_in: tuple[int, ...] = ()):
-    intr = Intrinsics(160, 256, 600.0, 600.0, 79.5, 127.5)
+def _scene(needle: bool, needle_missing_in: tuple[int, ...] = (), focal: float = 600.0):
+    intr = Intrinsics(160, 256, focal, focal, 79.5, 127.5)
     sils = []
     for cam_y in (15.0, 80.0):  # a front ring and an oblique ring
         base = Pose.look_at((0.0, cam_y, -150.0), (0.0, 15.0, 0.0))
@@ -76,10 +76,16 @@ def test_the_needle_that_the_carving_cut_is_grown_back_to_its_tip(with_needle):
     assert info["top_after_mm"] == pytest.approx(pts[:, 1].max(), abs=1e-3)
 
 
-def test_a_plain_top_grows_nothing():
-    sils, cr, cloud = _scene(False)
+@pytest.mark.parametrize("focal", [600.0, 150.0], ids=["4px-per-mm", "1px-per-mm"])
+def test_a_plain_top_grows_nothing(focal):
+    """With coarse pixels the relaxed test passes a skin several cells thick over the
+    body's flat top; it is wider than any needle, so nothing of it grows."""
+    sils, cr, cloud = _scene(False, focal=focal)
     pts, _, info = upward_tips(sils, np.eye(4), cloud, cr.cells, cr.voxel_mm)
     assert len(pts) == 0 and info["points"] == 0
+    if focal < 600.0:
+        skin, _, _ = upward_tips(sils, np.eye(4), cloud, cr.cells, cr.voxel_mm, TipParams(max_width_mm=100.0))
+        assert len(skin) > 0  # what the width rule holds back
 
 
 def test_views_that_miss_the_needle_are_outvoted_only_when_allowed():
