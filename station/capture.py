@@ -139,6 +139,8 @@ class Capturer:
                                       confidence=st.fit_confidence)
                 if res.fit is not None and res.settled:
                     self.watch = res.watch
+                    if not res.identified and self.sway is not None:
+                        self.sway = self.sway.pooled(res.fit)  # the tracker's noise, over the views so far
                     if res.identified:  # a fit without prior (the first, or a re-identification)
                         self.sway = res.fit.estimate()
                         self.identification = res

@@ -19,6 +19,7 @@ their displacements back into full-resolution pixels).
 from __future__ import annotations
 
 import logging
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
@@ -231,8 +232,20 @@ class SwayEstimate:
     freq_hz: float  # natural frequency
     damping_ratio: float
     amplitude_px: float = math.nan  # displacement envelope at the end of the identifying move
-    rms_px: float = math.nan  # fit residual
+    rms_px: float = math.nan  # the tracker's noise: fit residual (pooled over the views fitted so far)
     frames: int = 0
+    noise_dof: float = 0.0  # degrees of freedom behind rms_px (0: rms_px is one fit's, uncorrected)
+
+    def pooled(self, fit: "SwayFit") -> "SwayEstimate":
+        """This estimate with a later view's fit residuals pooled into `rms_px`: the tracker's
+        noise grows with the swing it follows (0.05 px on a still crown, 0.08-0.12 px on a
+        swinging one at 160 px settle frames), and a short view's own residuals, a few
+        degrees of freedom, understate it."""
+        if fit.dof <= 0 or not math.isfinite(fit.rss):
+            return self
+        rss0 = self.rms_px**2 * self.noise_dof if self.noise_dof > 0 and math.isfinite(self.rms_px) else 0.0
+        dof = self.noise_dof + fit.dof
+        return dataclasses.replace(self, rms_px=math.sqrt((rss0 + fit.rss) / dof), noise_dof=dof)
 
     @property
     def sigma(self) -> float:
@@ -303,12 +316,27 @@ class SwayFit:
     t_ref: float  # time origin of the model
     samples: int = 0
     amp_sd_unit: tuple = ()  # per camera: standard deviation of the amplitude per px of tracker noise
+    amp_var_unit: tuple = ()  # per camera: the noise's mean contribution to amplitude², per axis, per px²
+    rss: float = math.nan  # residual sum of squares (px²)
+    dof: float = 0.0  # residual degrees of freedom (samples x axes - fitted parameters)
+
+    def amplitudes_debiased_px(self, noise_px: float) -> list[float]:
+        """Per camera, the amplitude less what the tracker's noise adds to it: √(a² + b²) of
+        noisy a, b is biased up (on average by noise² x tr of their covariance, per axis), and
+        on a still crown or an axis the swing hardly moves, the fitted amplitude is mostly
+        that bias."""
+        amps = self.amplitudes_px()
+        var = list(self.amp_var_unit) + [0.0] * (len(amps) - len(self.amp_var_unit))
+        axes = self.coefs[0].shape[1] if self.coefs else 1
+        return [math.sqrt(max(a * a - axes * noise_px**2 * v, 0.0)) if math.isfinite(v) else a
+                for a, v in zip(amps, var)]
 
     def amplitude_bound_px(self, noise_px: float, k: float) -> float:
-        """Upper confidence bound of the displacement envelope at t_ref (worst camera):
-        amplitude + k x its standard deviation for tracker noise `noise_px` (a burst of
-        frames over a small part of a period leaves the amplitude poorly determined)."""
-        amps = self.amplitudes_px()
+        """Upper confidence bound of the displacement envelope at t_ref (worst camera): the
+        amplitude, less the noise's bias, + k x its standard deviation for tracker noise
+        `noise_px` (a burst of frames over a small part of a period leaves the amplitude
+        poorly determined)."""
+        amps = self.amplitudes_debiased_px(noise_px)
         sds = list(self.amp_sd_unit) + [0.0] * (len(amps) - len(self.amp_sd_unit))
         # (a camera with under 3 frames has no amplitude of its own: offset only, skipped)
         return max((a + k * noise_px * s for a, s in zip(amps, sds) if math.isfinite(s)), default=0.0)
@@ -330,7 +358,7 @@ class SwayFit:
         envelope x interval, the quantity the settle threshold is set on (with `k` > 0:
         its upper confidence bound, see amplitude_bound_px)."""
         w = 2 * math.pi * self.freq_hz
-        amp = self.amplitude_bound_px(noise_px, k) if k > 0 else self.amplitude_px
+        amp = self.amplitude_bound_px(noise_px, k) if k > 0 or noise_px > 0 else self.amplitude_px
         return amp * math.exp(-self.sigma * max(t - self.t_ref, 0.0)) * w * interval_s
 
     def predict(self, cam: int, t) -> np.ndarray:
@@ -348,7 +376,9 @@ class SwayFit:
         return self.t_ref + math.log(e0 / threshold_px) / self.sigma
 
     def estimate(self) -> SwayEstimate:
-        return SwayEstimate(self.freq_hz, self.damping_ratio, self.amplitude_px, self.rms_px, self.samples)
+        noise = math.sqrt(self.rss / self.dof) if self.dof > 0 and math.isfinite(self.rss) else self.rms_px
+        return SwayEstimate(self.freq_hz, self.damping_ratio, self.amplitude_px, noise, self.samples,
+                            max(self.dof, 0.0))
 
 
 def _basis(tt: np.ndarray, freq_hz: float, zeta: float) -> np.ndarray:
@@ -360,18 +390,21 @@ def _basis(tt: np.ndarray, freq_hz: float, zeta: float) -> np.ndarray:
 
 def _linear_fit(groups, freq_hz: float, zeta: float, with_sd: bool = False):
     """Offset, amplitude and phase per group for a given mode: (coefs, rss, residuals),
-    and with `with_sd` the amplitude's standard deviation per unit noise per group (the
-    largest of the (a, b) block of (AᵀA)⁻¹: the direction the frames pin down worst)."""
-    coefs, res, sds = [], [], []
+    and with `with_sd` per group the amplitude's standard deviation per unit noise (the
+    largest of the (a, b) block of (AᵀA)⁻¹: the direction the frames pin down worst) and
+    that block's trace (what unit noise adds to a² + b² on average, per axis)."""
+    coefs, res, sds, vs = [], [], [], []
     for tt, d in groups:
         a = _basis(tt, freq_hz, zeta)
-        sd = math.inf
+        sd = var = math.inf
         if len(tt) >= 3:
             ata = a.T @ a + 1e-12 * np.eye(3)
             try:  # normal equations: a 3 x 3 solve (the grid search makes hundreds)
                 coef = np.linalg.solve(ata, a.T @ d)
                 if with_sd:
-                    sd = math.sqrt(max(float(np.linalg.eigvalsh(np.linalg.inv(ata)[1:, 1:])[-1]), 0.0))
+                    block = np.linalg.inv(ata)[1:, 1:]
+                    sd = math.sqrt(max(float(np.linalg.eigvalsh(block)[-1]), 0.0))
+                    var = max(float(np.trace(block)), 0.0)
             except np.linalg.LinAlgError:
                 coef, *_ = np.linalg.lstsq(a, d, rcond=None)
         else:  # too few samples for this camera: offset only
@@ -379,10 +412,11 @@ def _linear_fit(groups, freq_hz: float, zeta: float, with_sd: bool = False):
             coef[0] = d.mean(axis=0) if len(d) else 0.0
         coefs.append(coef)
         sds.append(sd)
+        vs.append(var)
         res.append((d - a @ coef).ravel())
     r = np.concatenate(res) if res else np.zeros(0)
     if with_sd:
-        return coefs, float((r**2).sum()), r, tuple(sds)
+        return coefs, float((r**2).sum()), r, tuple(sds), tuple(vs)
     return coefs, float((r**2).sum()), r
 
 
@@ -440,9 +474,13 @@ def fit_sway(samples, prior: SwayEstimate | None = None, t_ref: float = 0.0,
     if n < 4:
         return None
     size = sum(g[1].size for g in groups)
+    # fitted parameters: offset, amplitude and phase per camera and axis (offset only for a
+    # camera with under 3 samples), and frequency and damping when identifying
+    params = sum((3 if len(g[0]) >= 3 else 1) * g[1].shape[1] for g in groups) + (0 if prior is not None else 2)
     if prior is not None:
-        coefs, rss, _, sds = _linear_fit(groups, prior.freq_hz, prior.damping_ratio, with_sd=True)
-        return SwayFit(prior.freq_hz, prior.damping_ratio, coefs, math.sqrt(rss / size), t_ref, n, sds)
+        coefs, rss, _, sds, vs = _linear_fit(groups, prior.freq_hz, prior.damping_ratio, with_sd=True)
+        return SwayFit(prior.freq_hz, prior.damping_ratio, coefs, math.sqrt(rss / size), t_ref, n, sds, vs, rss,
+                       size - params)
     if n < 8:
         return None
     lo, hi = freq_range_hz
@@ -455,8 +493,8 @@ def fit_sway(samples, prior: SwayEstimate | None = None, t_ref: float = 0.0,
         fs = f * np.geomspace(1 / fstep, fstep, 15)
         zs = np.clip(z * np.geomspace(0.5, 2.0, 15), 0.003, 0.6)
     f, z = _refine(groups, f, z, (lo, hi), damping_prior)
-    coefs, rss, _, sds = _linear_fit(groups, f, z, with_sd=True)
-    return SwayFit(f, z, coefs, math.sqrt(rss / size), t_ref, n, sds)
+    coefs, rss, _, sds, vs = _linear_fit(groups, f, z, with_sd=True)
+    return SwayFit(f, z, coefs, math.sqrt(rss / size), t_ref, n, sds, vs, rss, size - params)
 
 
 def _refine(groups, f: float, z: float, freq_range_hz: tuple[float, float],
@@ -661,12 +699,11 @@ def wait_predictive(camera: Camera | Sequence[Camera], clock: Clock, threshold_p
 
 
 def _noise_px(fit: SwayFit, prior: SwayEstimate | None, min_rms_px: float, cams: int) -> float:
-    """The tracker's noise a fit's uncertainty is taken for: the identification's rms
-    (many frames) and this fit's own (corrected for the parameters it fitted: a burst of
-    four frames fits itself almost exactly), at least `min_rms_px`."""
-    size = 2 * fit.samples
-    params = 6 * cams + 1
-    own = fit.rms_px * math.sqrt(size / (size - params)) if size > params else 0.0
+    """The tracker's noise a fit's uncertainty is taken for: the prior's (the
+    identification's rms, pooled with the seedling's later views: SwayEstimate.pooled) and
+    this fit's own (per degree of freedom: a burst of four frames fits itself almost
+    exactly), at least `min_rms_px`."""
+    own = math.sqrt(fit.rss / fit.dof) if fit.dof > 0 and math.isfinite(fit.rss) else 0.0
     ident = prior.rms_px if prior is not None and math.isfinite(prior.rms_px) else 0.0
     return max(own, ident, min_rms_px)
 

@@ -285,7 +285,8 @@ def test_a_short_burst_leaves_the_amplitude_uncertain_and_the_capture_waits_for_
     spread = np.arange(8) * (1 / f / 8)
     fb, fs = fit_sway((burst, swing(burst)), known), fit_sway((spread, swing(spread)), known)
     assert fb.amp_sd_unit[0] > 3 * fs.amp_sd_unit[0]
-    assert fs.amplitude_bound_px(0.05, 1.0) == pytest.approx(fs.amplitude_px + 0.05 * fs.amp_sd_unit[0])
+    debiased = math.sqrt(fs.amplitude_px**2 - 2 * 0.05**2 * fs.amp_var_unit[0])  # (two axes of noise)
+    assert fs.amplitude_bound_px(0.05, 1.0) == pytest.approx(debiased + 0.05 * fs.amp_sd_unit[0])
     assert fb.amplitude_bound_px(0.0, 1.0) == pytest.approx(fb.amplitude_px)
     thr = 0.2
     assert fb.time_below(thr, 0.05, 0.05, 1.0) > fb.time_below(thr, 0.05) + 0.05  # waits for a surer fit
