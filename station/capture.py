@@ -145,9 +145,8 @@ class Capturer:
                         self.sway = res.fit.estimate()
                         self.identification = res
                         self._shaper_given = False
-                        log.info("sway identified: %.3f Hz, damping %.3f (amplitude %.3f px, %d frames; tracker "
-                                 "noise %.3f px, correlated over %.3f s)", self.sway.freq_hz, self.sway.damping_ratio,
-                                 res.fit.amplitude_px, res.frames, self.sway.rms_px, self.sway.noise_corr_s)
+                        log.info("sway identified: %.3f Hz, damping %.3f (amplitude %.3f px, %d frames)",
+                                 self.sway.freq_hz, self.sway.damping_ratio, res.fit.amplitude_px, res.frames)
             else:
                 res = wait_settled(cams, self.clock, st.threshold_px, st.consecutive_frames, st.frame_interval_s,
                                    st.max_wait_s, widths, self.grab_timeout_s, should_abort, self.meter)

@@ -235,7 +235,6 @@ class SwayEstimate:
     rms_px: float = math.nan  # the tracker's noise: fit residual (pooled over the views fitted so far)
     frames: int = 0
     noise_dof: float = 0.0  # degrees of freedom behind rms_px (0: rms_px is one fit's, uncorrected)
-    noise_corr_s: float = 0.0  # correlation time of the tracker's errors (0: independent from frame to frame)
 
     def pooled(self, fit: "SwayFit") -> "SwayEstimate":
         """This estimate with a later view's fit residuals pooled into `rms_px`: the tracker's
@@ -320,7 +319,6 @@ class SwayFit:
     amp_var_unit: tuple = ()  # per camera: the noise's mean contribution to amplitude², per axis, per px²
     rss: float = math.nan  # residual sum of squares (px²)
     dof: float = 0.0  # residual degrees of freedom (samples x axes - fitted parameters)
-    noise_corr_s: float = 0.0  # the tracker errors' correlation time this fit was weighted for
 
     def amplitudes_debiased_px(self, noise_px: float) -> list[float]:
         """Per camera, the amplitude less what the tracker's noise adds to it: √(a² + b²) of
@@ -333,14 +331,12 @@ class SwayFit:
         return [math.sqrt(max(a * a - axes * noise_px**2 * v, 0.0)) if math.isfinite(v) else a
                 for a, v in zip(amps, var)]
 
-    def amplitude_bound_px(self, noise_px: float, k: float, bias_noise_px: float | None = None) -> float:
+    def amplitude_bound_px(self, noise_px: float, k: float) -> float:
         """Upper confidence bound of the displacement envelope at t_ref (worst camera): the
-        amplitude, less the bias of `bias_noise_px` of noise (default `noise_px`), + k x its
-        standard deviation for tracker noise `noise_px` (a burst of frames over a small
-        part of a period leaves the amplitude poorly determined). The bias is taken for
-        the noise known before this view (the seedling's pooled residuals): a view whose own
-        residuals are large does not follow the fit, and its amplitude is no surer for it."""
-        amps = self.amplitudes_debiased_px(noise_px if bias_noise_px is None else min(noise_px, bias_noise_px))
+        amplitude, less the noise's bias, + k x its standard deviation for tracker noise
+        `noise_px` (a burst of frames over a small part of a period leaves the amplitude
+        poorly determined)."""
+        amps = self.amplitudes_debiased_px(noise_px)
         sds = list(self.amp_sd_unit) + [0.0] * (len(amps) - len(self.amp_sd_unit))
         # (a camera with under 3 frames has no amplitude of its own: offset only, skipped)
         return max((a + k * noise_px * s for a, s in zip(amps, sds) if math.isfinite(s)), default=0.0)
@@ -357,24 +353,22 @@ class SwayFit:
     def amplitude_px(self) -> float:
         return max(self.amplitudes_px(), default=0.0)
 
-    def envelope_px(self, t: float, interval_s: float, noise_px: float = 0.0, k: float = 0.0,
-                    bias_noise_px: float | None = None) -> float:
+    def envelope_px(self, t: float, interval_s: float, noise_px: float = 0.0, k: float = 0.0) -> float:
         """Motion over `interval_s` at time t, the envelope of the worst camera: velocity
         envelope x interval, the quantity the settle threshold is set on (with `k` > 0:
         its upper confidence bound, see amplitude_bound_px)."""
         w = 2 * math.pi * self.freq_hz
-        amp = self.amplitude_bound_px(noise_px, k, bias_noise_px) if k > 0 or noise_px > 0 else self.amplitude_px
+        amp = self.amplitude_bound_px(noise_px, k) if k > 0 or noise_px > 0 else self.amplitude_px
         return amp * math.exp(-self.sigma * max(t - self.t_ref, 0.0)) * w * interval_s
 
     def predict(self, cam: int, t) -> np.ndarray:
         tt = np.atleast_1d(np.asarray(t, float)) - self.t_ref
         return _basis(tt, self.freq_hz, self.damping_ratio) @ self.coefs[cam]
 
-    def time_below(self, threshold_px: float, interval_s: float, noise_px: float = 0.0, k: float = 0.0,
-                   bias_noise_px: float | None = None) -> float:
+    def time_below(self, threshold_px: float, interval_s: float, noise_px: float = 0.0, k: float = 0.0) -> float:
         """When the envelope (its upper bound with `k` > 0) falls below `threshold_px`
         (t_ref if it already is)."""
-        e0 = self.envelope_px(self.t_ref, interval_s, noise_px, k, bias_noise_px)
+        e0 = self.envelope_px(self.t_ref, interval_s, noise_px, k)
         if e0 <= threshold_px:
             return self.t_ref
         if self.sigma <= 0:
@@ -384,7 +378,7 @@ class SwayFit:
     def estimate(self) -> SwayEstimate:
         noise = math.sqrt(self.rss / self.dof) if self.dof > 0 and math.isfinite(self.rss) else self.rms_px
         return SwayEstimate(self.freq_hz, self.damping_ratio, self.amplitude_px, noise, self.samples,
-                            max(self.dof, 0.0), self.noise_corr_s)
+                            max(self.dof, 0.0))
 
 
 def _basis(tt: np.ndarray, freq_hz: float, zeta: float) -> np.ndarray:
@@ -394,20 +388,14 @@ def _basis(tt: np.ndarray, freq_hz: float, zeta: float) -> np.ndarray:
     return np.stack([np.ones_like(tt), e * np.cos(wd * tt), e * np.sin(wd * tt)], axis=1)
 
 
-def _linear_fit(groups, freq_hz: float, zeta: float, with_sd: bool = False, corr_s: float = 0.0):
+def _linear_fit(groups, freq_hz: float, zeta: float, with_sd: bool = False):
     """Offset, amplitude and phase per group for a given mode: (coefs, rss, residuals),
     and with `with_sd` per group the amplitude's standard deviation per unit noise (the
     largest of the (a, b) block of (AᵀA)⁻¹: the direction the frames pin down worst) and
-    that block's trace (what unit noise adds to a² + b² on average, per axis).
-    With `corr_s` > 0 the tracker's errors are taken as correlated, exp(-|Δt| / corr_s)
-    between two frames of a camera: generalised least squares (the frames whitened by the
-    correlation's Cholesky factor), so that a burst of frames a few ms apart counts for
-    about as much as the few independent samples it holds; residuals are whitened ones."""
+    that block's trace (what unit noise adds to a² + b² on average, per axis)."""
     coefs, res, sds, vs = [], [], [], []
     for tt, d in groups:
         a = _basis(tt, freq_hz, zeta)
-        if corr_s > 0 and len(tt) >= 2:
-            a, d = _whiten(tt, corr_s, a, d)
         sd = var = math.inf
         if len(tt) >= 3:
             ata = a.T @ a + 1e-12 * np.eye(3)
@@ -430,37 +418,6 @@ def _linear_fit(groups, freq_hz: float, zeta: float, with_sd: bool = False, corr
     if with_sd:
         return coefs, float((r**2).sum()), r, tuple(sds), tuple(vs)
     return coefs, float((r**2).sum()), r
-
-
-def _whiten(tt: np.ndarray, corr_s: float, *arrays: np.ndarray) -> list[np.ndarray]:
-    """L⁻¹ x for each array, L the Cholesky factor of the errors' correlation exp(-|Δt| / corr_s)."""
-    c = np.exp(-np.abs(tt[:, None] - tt[None, :]) / corr_s) + 1e-9 * np.eye(len(tt))
-    try:
-        low = np.linalg.cholesky(c)
-    except np.linalg.LinAlgError:
-        return list(arrays)
-    return [np.linalg.solve(low, x) for x in arrays]
-
-
-def error_correlation_s(fit: "SwayFit", groups) -> float:
-    """Correlation time of a fit's residuals (s): from their lag-one autocorrelation ρ over
-    each camera's median frame spacing δ, -δ / ln ρ (0 when ρ <= 0.05)."""
-    num = den = 0.0
-    gaps = []
-    for i, (tt, d) in enumerate(groups):
-        tt, d = np.asarray(tt, float), np.asarray(d, float).reshape(len(tt), -1)
-        ok = np.all(np.isfinite(d), axis=1)
-        tt, d = tt[ok], d[ok]
-        if len(tt) < 4 or i >= len(fit.coefs):
-            continue
-        r = d - fit.predict(i, tt)
-        num += float((r[1:] * r[:-1]).sum())
-        den += float((r**2).sum())
-        gaps.append(float(np.median(np.diff(tt))))
-    if den <= 0 or not gaps:
-        return 0.0
-    rho = min(num / den, 0.95)
-    return -float(np.median(gaps)) / math.log(rho) if rho > 0.05 else 0.0
 
 
 def _grid_rss(groups, fs: np.ndarray, zs: np.ndarray) -> np.ndarray:
@@ -521,10 +478,9 @@ def fit_sway(samples, prior: SwayEstimate | None = None, t_ref: float = 0.0,
     # camera with under 3 samples), and frequency and damping when identifying
     params = sum((3 if len(g[0]) >= 3 else 1) * g[1].shape[1] for g in groups) + (0 if prior is not None else 2)
     if prior is not None:
-        corr = prior.noise_corr_s
-        coefs, rss, _, sds, vs = _linear_fit(groups, prior.freq_hz, prior.damping_ratio, with_sd=True, corr_s=corr)
+        coefs, rss, _, sds, vs = _linear_fit(groups, prior.freq_hz, prior.damping_ratio, with_sd=True)
         return SwayFit(prior.freq_hz, prior.damping_ratio, coefs, math.sqrt(rss / size), t_ref, n, sds, vs, rss,
-                       size - params, corr)
+                       size - params)
     if n < 8:
         return None
     lo, hi = freq_range_hz
@@ -694,19 +650,16 @@ def wait_predictive(camera: Camera | Sequence[Camera], clock: Clock, threshold_p
             if fit is not None:
                 period = 1.0 / fit.freq_hz
                 pinned = True
-                # how long the tracker's errors stay alike, for the later views' fits (_linear_fit)
-                fit.noise_corr_s = error_correlation_s(fit, [(times[i], disps[i]) for i in order])
         if fit is not None and not math.isfinite(fit.amplitude_px):
             fit = None
         if fit is not None:
             noise = _noise_px(fit, prior, min_rms_px, len(order))
-            known = max(prior.rms_px, min_rms_px) if prior is not None and math.isfinite(prior.rms_px) else None
-            t_below = fit.time_below(margin * threshold_px, frame_interval_s, noise, confidence, known)
+            t_below = fit.time_below(margin * threshold_px, frame_interval_s, noise, confidence)
             if log.isEnabledFor(logging.DEBUG):
                 log.debug("settle fit t=%.3f n=%d f=%.3f z=%.4f amp=%s sd=%s noise=%.4f env=%.3f bound=%.3f t_below=%.3f",
                           ts, fit.samples, fit.freq_hz, fit.damping_ratio, np.round(fit.amplitudes_px(), 3),
                           np.round(fit.amp_sd_unit, 2), noise, fit.envelope_px(ts, frame_interval_s),
-                          fit.envelope_px(ts, frame_interval_s, noise, confidence, known), t_below)
+                          fit.envelope_px(ts, frame_interval_s, noise, confidence), t_below)
             consistent = True
             if pending and prev is not None and c < len(prev.coefs):
                 err = float(np.linalg.norm(prev.predict(order.index(c) if c in order else 0, ts)[0] - d))
