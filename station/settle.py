@@ -575,9 +575,10 @@ def wait_predictive(camera: Camera | Sequence[Camera], clock: Clock, threshold_p
     - With one, `burst_frames` frames of the `watch` camera fit offset, amplitude and
       phase; then frames come every quarter period (of each camera) until the
       predicted crossing, each refitting.
-    The crossing is that of the envelope's upper confidence bound: the amplitude plus
-    `confidence` standard deviations (for the tracker's noise, the identification's rms
-    and at least `min_rms_px`; a short burst pins the amplitude down badly). The capture
+    The crossing is that of the envelope's upper confidence bound: the amplitude, less the
+    noise's bias, plus `confidence` standard deviations (for the tracker's noise: the
+    prior's rms, pooled over the seedling's views, or this view's own, and at least
+    `min_rms_px`; a short burst pins the amplitude down badly). The capture
     needs one more frame at or after the predicted instant that agrees with the fit
     (within 3 x that noise) and, refitted, is still below the threshold: the next frame
     confirms. `max_wait_s` ends in a warning.

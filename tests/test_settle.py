@@ -304,3 +304,33 @@ def test_the_fit_constants_are_profile_keys_and_bad_values_name_the_field(tmp_pa
         p.write_text(f"profile:\n  name: a\n  species: massoniana\n  settle:\n    {key}: {value}\n")
         with pytest.raises(ConfigError, match=rf"profile\.settle\.{key}: expected {msg}"):
             load_profile(p)
+
+
+def test_the_noise_s_bias_comes_off_the_amplitude_and_the_noise_is_pooled_over_views():
+    """√(a² + b²) of noisy a, b is biased up: on a still crown it is mostly that bias, and
+    the capture waited for it (stiff seedlings, 0.1-0.5 s a view where their swing was
+    already far below the threshold). A clear swing keeps its amplitude."""
+    f, z, noise = 3.0, 0.06, 0.1
+    known = SwayEstimate(f, z, rms_px=noise)
+    t = np.arange(12) * (1 / f / 12)
+    raw, debiased = [], []
+    for s in range(30):
+        d = np.random.default_rng(s).normal(0, noise, (len(t), 2))  # a still crown: noise only
+        fit = fit_sway((t, d), known)
+        raw.append(fit.amplitude_px)
+        debiased.append(fit.amplitude_bound_px(noise, 0.0))
+    assert np.mean(debiased) < 0.6 * np.mean(raw)
+    w = 2 * math.pi * f
+    x = np.exp(-z * w * t) * np.cos(w * math.sqrt(1 - z * z) * t + 0.3)
+    clear = fit_sway((t, np.stack([x, 0.2 * x], 1) + np.random.default_rng(1).normal(0, noise, (len(t), 2))), known)
+    assert clear.amplitude_bound_px(noise, 0.0) == pytest.approx(clear.amplitude_px, rel=0.05)
+
+    # pooling: each view's residuals, by their degrees of freedom
+    ident = SwayEstimate(f, z, rms_px=0.05, noise_dof=100)
+    assert clear.dof == 2 * len(t) - 6
+    pooled = ident.pooled(clear)
+    assert pooled.noise_dof == 100 + clear.dof
+    assert pooled.rms_px == pytest.approx(math.sqrt((0.05**2 * 100 + clear.rss) / (100 + clear.dof)))
+    assert pooled.rms_px > ident.rms_px  # (this view's noise, 0.1 px, is larger)
+    assert pooled.freq_hz == f and pooled.damping_ratio == z
+
