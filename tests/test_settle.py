@@ -285,7 +285,8 @@ def test_a_short_burst_leaves_the_amplitude_uncertain_and_the_capture_waits_for_
     spread = np.arange(8) * (1 / f / 8)
     fb, fs = fit_sway((burst, swing(burst)), known), fit_sway((spread, swing(spread)), known)
     assert fb.amp_sd_unit[0] > 3 * fs.amp_sd_unit[0]
-    assert fs.amplitude_bound_px(0.05, 1.0) == pytest.approx(fs.amplitude_px + 0.05 * fs.amp_sd_unit[0])
+    debiased = math.sqrt(fs.amplitude_px**2 - 2 * 0.05**2 * fs.amp_var_unit[0])  # (two axes of noise)
+    assert fs.amplitude_bound_px(0.05, 1.0) == pytest.approx(debiased + 0.05 * fs.amp_sd_unit[0])
     assert fb.amplitude_bound_px(0.0, 1.0) == pytest.approx(fb.amplitude_px)
     thr = 0.2
     assert fb.time_below(thr, 0.05, 0.05, 1.0) > fb.time_below(thr, 0.05) + 0.05  # waits for a surer fit
@@ -303,3 +304,33 @@ def test_the_fit_constants_are_profile_keys_and_bad_values_name_the_field(tmp_pa
         p.write_text(f"profile:\n  name: a\n  species: massoniana\n  settle:\n    {key}: {value}\n")
         with pytest.raises(ConfigError, match=rf"profile\.settle\.{key}: expected {msg}"):
             load_profile(p)
+
+
+def test_the_noise_s_bias_comes_off_the_amplitude_and_the_noise_is_pooled_over_views():
+    """√(a² + b²) of noisy a, b is biased up: on a still crown it is mostly that bias, and
+    the capture waited for it (stiff seedlings, 0.1-0.5 s a view where their swing was
+    already far below the threshold). A clear swing keeps its amplitude."""
+    f, z, noise = 3.0, 0.06, 0.1
+    known = SwayEstimate(f, z, rms_px=noise)
+    t = np.arange(12) * (1 / f / 12)
+    raw, debiased = [], []
+    for s in range(30):
+        d = np.random.default_rng(s).normal(0, noise, (len(t), 2))  # a still crown: noise only
+        fit = fit_sway((t, d), known)
+        raw.append(fit.amplitude_px)
+        debiased.append(fit.amplitude_bound_px(noise, 0.0))
+    assert np.mean(debiased) < 0.6 * np.mean(raw)
+    w = 2 * math.pi * f
+    x = np.exp(-z * w * t) * np.cos(w * math.sqrt(1 - z * z) * t + 0.3)
+    clear = fit_sway((t, np.stack([x, 0.2 * x], 1) + np.random.default_rng(1).normal(0, noise, (len(t), 2))), known)
+    assert clear.amplitude_bound_px(noise, 0.0) == pytest.approx(clear.amplitude_px, rel=0.05)
+
+    # pooling: each view's residuals, by their degrees of freedom
+    ident = SwayEstimate(f, z, rms_px=0.05, noise_dof=100)
+    assert clear.dof == 2 * len(t) - 6
+    pooled = ident.pooled(clear)
+    assert pooled.noise_dof == 100 + clear.dof
+    assert pooled.rms_px == pytest.approx(math.sqrt((0.05**2 * 100 + clear.rss) / (100 + clear.dof)))
+    assert pooled.rms_px > ident.rms_px  # (this view's noise, 0.1 px, is larger)
+    assert pooled.freq_hz == f and pooled.damping_ratio == z
+
