@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from raycast import pixel_rays, vertical_cylinder_roots
+
 from station.camera_model import CameraModel, Intrinsics, Pose, rotation_y
 from station.reconstruct.bark import BarkParams, bark_mask, hidden_stem_points
 from station.reconstruct.carve import GridSpec, Silhouette, carve
@@ -33,23 +35,12 @@ def _bars():
 def _render(model: CameraModel, stem_colour) -> tuple[np.ndarray, np.ndarray]:
     """(image, foreground) of the stem and the bars (vertical cylinders, y in [Y0, Y1])."""
     i = model.intrinsics
-    u, v = np.meshgrid(np.arange(i.width), np.arange(i.height))
-    d_cam = np.stack([(u - i.cx) / i.fx, (v - i.cy) / i.fy, np.ones_like(u, float)], -1).reshape(-1, 3)
-    d = d_cam @ model.pose.R
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    o = model.pose.center
+    o, d = pixel_rays(model)
     best = np.full(len(d), np.inf)
     colour = np.zeros((len(d), 3))
     circles = [((0.0, 0.0), STEM_R, stem_colour)] + [(tuple(c), BAR_R, NEEDLE) for c in _bars()]
-    for (cx, cz), r, col in circles:
-        # |(o + t d)_xz - c|^2 = r^2
-        ox, oz = o[0] - cx, o[2] - cz
-        a = d[:, 0] ** 2 + d[:, 2] ** 2
-        b = 2 * (ox * d[:, 0] + oz * d[:, 2])
-        c = ox * ox + oz * oz - r * r
-        disc = b * b - 4 * a * c
-        ok = disc >= 0
-        t = np.where(ok, (-b - np.sqrt(np.where(ok, disc, 0))) / (2 * a), np.inf)
+    for centre, r, col in circles:
+        ok, t, _ = vertical_cylinder_roots(o, d, centre, r)
         y = o[1] + t * d[:, 1]
         hit = ok & (t > 0) & (y >= Y0) & (y <= Y1) & (t < best)
         best[hit] = t[hit]

@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from raycast import pixel_rays, vertical_cylinder_roots
+
 from station.camera_model import CameraModel, Intrinsics, Pose
 from station.reconstruct.below_rim import BelowRimParams, stem_below_rim
 
@@ -39,23 +41,9 @@ def _noise(xz: np.ndarray, cell: float) -> np.ndarray:
     return a + (b - a) * f[:, 1]
 
 
-def _cyl_roots(o, d, c, r):
-    ox, oz = o[0] - c[0], o[2] - c[1]
-    a = d[:, 0] ** 2 + d[:, 2] ** 2
-    b = 2 * (ox * d[:, 0] + oz * d[:, 2])
-    q = ox * ox + oz * oz - r * r
-    disc = b * b - 4 * a * q
-    ok = disc >= 0
-    s = np.sqrt(np.where(ok, disc, 0))
-    return ok, np.where(ok, (-b - s) / (2 * a), np.inf), np.where(ok, (-b + s) / (2 * a), np.inf)
-
-
 def _render(model: CameraModel, stem_colour) -> np.ndarray:
     i = model.intrinsics
-    u, v = np.meshgrid(np.arange(i.width), np.arange(i.height))
-    d = np.stack([(u - i.cx) / i.fx, (v - i.cy) / i.fy, np.ones_like(u, float)], -1).reshape(-1, 3) @ model.pose.R
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    o = model.pose.center
+    o, d = pixel_rays(model)
     best = np.full(len(d), np.inf)
     col = np.zeros((len(d), 3))
 
@@ -64,13 +52,13 @@ def _render(model: CameraModel, stem_colour) -> np.ndarray:
         best[hit] = t[hit]
         col[hit] = colour[hit] if np.ndim(colour) == 2 else colour
 
-    ok, t0, _ = _cyl_roots(o, d, STEM_XZ, STEM_R)
+    ok, t0, _ = vertical_cylinder_roots(o, d, STEM_XZ, STEM_R)
     y = o[1] + t0 * d[:, 1]
     take(t0, ok & (y >= SOIL_Y) & (y <= STEM_TOP), np.asarray(stem_colour, float))
-    ok, t0, _ = _cyl_roots(o, d, (0.0, 0.0), RIM_R)  # the pot's outside
+    ok, t0, _ = vertical_cylinder_roots(o, d, (0.0, 0.0), RIM_R)  # the pot's outside
     y = o[1] + t0 * d[:, 1]
     take(t0, ok & (y >= -POT_H) & (y <= 0), POT)
-    ok, _, t1 = _cyl_roots(o, d, (0.0, 0.0), RIM_R - WALL)  # its inside, seen over the rim
+    ok, _, t1 = vertical_cylinder_roots(o, d, (0.0, 0.0), RIM_R - WALL)  # its inside, seen over the rim
     y = o[1] + t1 * d[:, 1]
     take(t1, ok & (y >= SOIL_Y) & (y <= 0), POT)
     ts = (SOIL_Y - o[1]) / d[:, 1]

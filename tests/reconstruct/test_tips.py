@@ -11,6 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from raycast import pixel_rays, vertical_cylinder_roots
+
 from station.camera_model import CameraModel, Intrinsics, Pose
 from station.reconstruct.carve import GridSpec, Silhouette, carve
 from station.reconstruct.tips import TipParams, upward_tips
@@ -21,20 +23,12 @@ NEEDLE_XZ, NEEDLE_R, NEEDLE_TOP = (1.25, 0.25), 0.15, 30.0
 
 def _mask(model: CameraModel, needle: bool) -> np.ndarray:
     i = model.intrinsics
-    u, v = np.meshgrid(np.arange(i.width), np.arange(i.height))
-    d = np.stack([(u - i.cx) / i.fx, (v - i.cy) / i.fy, np.ones_like(u, float)], -1).reshape(-1, 3) @ model.pose.R
-    o = model.pose.center
+    o, d = pixel_rays(model)
     hit = np.zeros(len(d), bool)
     parts = [((0.0, 0.0), BODY_R, 0.0, BODY_TOP)] + ([(NEEDLE_XZ, NEEDLE_R, BODY_TOP, NEEDLE_TOP)] if needle else [])
     for (cx, cz), r, y0, y1 in parts:
-        ox, oz = o[0] - cx, o[2] - cz
-        a = d[:, 0] ** 2 + d[:, 2] ** 2
-        b = 2 * (ox * d[:, 0] + oz * d[:, 2])
-        c = ox * ox + oz * oz - r * r
-        disc = b * b - 4 * a * c
-        ok = disc >= 0
-        sq = np.sqrt(np.where(ok, disc, 0.0))
-        for t in ((-b - sq) / (2 * a), (-b + sq) / (2 * a)):  # the near and the far wall
+        ok, near, far = vertical_cylinder_roots(o, d, (cx, cz), r)
+        for t in (near, far):  # the near and the far wall
             y = o[1] + t * d[:, 1]
             hit |= ok & (t > 0) & (y >= y0) & (y <= y1)
         if r == BODY_R:  # the body's flat top
