@@ -14,8 +14,8 @@ needles), so only what grows *upwards* out of the original hull is kept: a relax
 outside the hull joins when one of the nine cells below it (straight or diagonally below)
 is in the hull or has joined, one layer at a time, and only in a patch of its layer no
 wider than `max_width_mm` (a needle is thin; a skin over a flat top or the fattened
-crown is not). A needle leaning up to 45 degrees is followed; nothing spreads sideways. Points within `dedup_mm` of the cloud are left out.
-Up is the station frame's +y (the turntable axis), also for SfM poses, which are moved
+crown is not). A needle leaning up to 45 degrees is followed; nothing spreads sideways.
+Points within `dedup_mm` of the cloud are left out. Up is the station frame's +y (the turntable axis), also for SfM poses, which are moved
 into that frame before the dense step.
 """
 
@@ -84,14 +84,18 @@ def upward_tips(silhouettes: list[Silhouette], T: np.ndarray, cloud_pot: np.ndar
     below = np.array([(dx, -1, dz) for dx in (-1, 0, 1) for dz in (-1, 0, 1)], np.int64)
     max_cells = max(1, int(round((p.max_width_mm / p.voxel_mm) ** 2)))
     wide = 0
+    grown_keys = {}  # layer y -> sorted keys of its grown cells: a cell looks only one layer down
     for layer in np.split(order, bounds):
+        y = int(cells[layer[0], 1])
         cand = layer[~grown[layer]]
-        if len(cand) == 0:
+        ok_keys = grown_keys.get(y - 1)
+        if len(cand) == 0 or ok_keys is None or len(ok_keys) == 0:
+            grown_keys[y] = np.sort(_keys(cells[layer[grown[layer]]]))
             continue
-        ok_keys = np.sort(_keys(cells[grown]))
         nb = (cells[cand][:, None, :] + below[None]).reshape(-1, 3)
         hit = cand[_member(_keys(nb), ok_keys).reshape(len(cand), len(below)).any(axis=1)]
         if len(hit) == 0:
+            grown_keys[y] = np.sort(_keys(cells[layer[grown[layer]]]))
             continue
         # a tip is thin: a patch of the layer wider than max_width_mm is a skin over a
         # flat top or a fattened crown, not a needle, and grows no further
@@ -105,6 +109,7 @@ def upward_tips(silhouettes: list[Silhouette], T: np.ndarray, cloud_pot: np.ndar
         thin = size[comp] <= max_cells
         wide += int((~thin).sum())
         grown[hit[thin]] = True
+        grown_keys[y] = np.sort(_keys(cells[layer[grown[layer]]]))
     info["wide_cells"] = wide
     tip = grown & ~inside
     Xp = X[tip] @ T[:3, :3].T + T[:3, 3]

@@ -184,12 +184,12 @@ def measure(points: np.ndarray, labels: np.ndarray, params: TraitParams = TraitP
                         "height; ground diameter, stem length and ratio not measured")
     # plant height (seed eq. 8): top of the leaves minus the bottom of the stem
     # the stem's foot: its lowest point, or the soil below it where the soil was measured
-    foot = None
+    foot, on_soil = None, False
     if len(stem):
         lowest = float(stem[:, 1].min())
         foot = lowest
         if ground_y is not None and math.isfinite(ground_y) and 0.0 < lowest - ground_y <= params.ground_gap_max_mm:
-            foot = float(ground_y)
+            foot, on_soil = float(ground_y), True
             messages.append(f"the stem's lowest point lies {lowest - ground_y:.1f} mm above the measured soil: "
                             f"height, length and ground diameter are taken down to the soil")
     if len(stem) and len(leaf):
@@ -197,8 +197,8 @@ def measure(points: np.ndarray, labels: np.ndarray, params: TraitParams = TraitP
         values["plant_height_mm"] = top - bottom
         u = math.hypot(_top_spread(leaf[:, 1]), _top_spread(-stem[:, 1]))
         methods["plant_height_mm"] = {
-            "method": "max y of leaf points - " + ("min y of stem points (seed eq. 8)" if bottom == float(stem[:, 1].min())
-                                                  else "the measured soil level below the stem's lowest point"),
+            "method": "max y of leaf points - " + ("the measured soil level below the stem's lowest point" if on_soil
+                                                  else "min y of stem points (seed eq. 8)"),
             "uncertainty_mm": None if math.isnan(u) else round(u, 3)}
         geometry["height_y"] = [bottom, top]
     elif len(stem):
@@ -225,7 +225,8 @@ def measure(points: np.ndarray, labels: np.ndarray, params: TraitParams = TraitP
         n0 /= np.linalg.norm(n0)
         q = stem - T[0]
         t = q @ n0
-        # the unseen foot: straight down the skeleton's first direction to the soil
+        # the foot below the skeleton's first point: straight down its first direction to the
+        # stem's lowest point, or to the soil where that was measured below it
         extension = 0.0
         if foot is not None and foot < T[0][1] and n0[1] > 0.2:
             extension = float((T[0][1] - foot) / n0[1])
@@ -290,7 +291,8 @@ def measure(points: np.ndarray, labels: np.ndarray, params: TraitParams = TraitP
                                               "uncertainty_mm": None}
             if extension > 0:
                 for k in ("stem_length_mm", "stem_length_raw_mm"):
-                    methods[k]["method"] += " + a straight foot down to the measured soil"
+                    methods[k]["method"] += (" + a straight foot down to the measured soil" if on_soil
+                                             else " + a straight foot down to the stem's lowest point")
                     methods[k]["foot_mm"] = round(extension, 3)
         if sk.info.get("detached_stem_parts"):
             messages.append(f"{sk.info['detached_stem_parts']} stem part(s) not connected to the main stem were "
