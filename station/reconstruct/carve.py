@@ -81,6 +81,11 @@ class Silhouette:
         self.foreground_px = int(self._crop.sum())
         self.mask = None  # only the crop is kept: one full-size mask per view would not fit at 3840 x 2748
 
+    @property
+    def reaches_top(self) -> bool:
+        """Whether the foreground touches the image's top row (the scene leaves the frame there)."""
+        return self.foreground_px > 0 and self.roi[0] == 0
+
     def full_mask(self) -> np.ndarray:
         m = np.zeros((self.height, self.width), bool)
         r0, r1, c0, c1 = self.roi

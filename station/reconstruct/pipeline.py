@@ -268,6 +268,10 @@ def reconstruct(folder, out_dir: Path, *, progress: Progress | None = None) -> R
     if hidden is not None and not hidden.any():
         hidden = None
 
+    # --- is the plant's top inside the frame? ------------------------------------------
+    if dense.silhouettes:
+        record["frame_top"] = frame_top_record(sil for _, sil in dense.silhouettes)
+
     # --- quality check -----------------------------------------------------------------
     with timer("qc"):
         qc_views = ((model, sil.full_mask()) for model, sil in dense.silhouettes) if dense.silhouettes else None
@@ -290,6 +294,25 @@ def reconstruct(folder, out_dir: Path, *, progress: Progress | None = None) -> R
     record["total_s"] = round(sum(v for k, v in timer.s.items() if "." not in k), 3)
     return Reconstruction(dense.points, dense.colors, dense.normals, P, colours, normals, record, sfm_dir, messages,
                           hidden_stem=hidden)
+
+
+def frame_top_record(silhouettes, share: float = 0.5) -> dict:
+    """Whether the plant's top is inside some camera's frame: {"views_cut": {camera: [views
+    whose foreground reaches the image's top row, views]}, "plant_top_in_view": bool}.
+
+    Why: a plant taller than every camera's field of view leaves the frame at the top, and
+    the cloud's top is then the frame's, not the plant's (population seedling 5008, 284 mm:
+    its tip lies above every image of both cameras, and the cloud read 257 mm). One camera
+    that frames the top in more than `share` of its views is enough: the oblique camera cuts
+    a tall crown while the front one still sees over it (seedling 5000, 235 mm). The
+    traits stage reads this and does not report a height it cannot see."""
+    cut: dict[str, list[int]] = {}
+    for sil in silhouettes:
+        seen = cut.setdefault(sil.name.split("/")[0], [0, 0])
+        seen[0] += int(sil.reaches_top)
+        seen[1] += 1
+    in_view = any(t <= share * n for t, n in cut.values() if n)
+    return {"views_cut": cut, "share": share, "plant_top_in_view": bool(in_view)}
 
 
 def _lid_keep(P, T, views, frame, record) -> np.ndarray:

@@ -25,17 +25,40 @@ def data_dir_of(folder) -> "object | None":
     return p.parent.parent if p.parent.name == "scans" else None
 
 
-def soil_level(stages_dir) -> float | None:
-    """The soil level the reconstruction measured (reconstruction.json's
-    stem_below_rim.soil_y_mm, pot frame), or None (not measured, or no such record)."""
+def _reconstruction_record(stages_dir) -> dict:
+    """stages/reconstruction.json, or {} (not there or not readable: a cloud from elsewhere)."""
     import json
 
     try:
         rec = json.loads((stages_dir / "reconstruction.json").read_text())
-        v = (rec.get("stem_below_rim") or {}).get("soil_y_mm")
+    except (OSError, ValueError):
+        return {}
+    return rec if isinstance(rec, dict) else {}
+
+
+def soil_level(stages_dir) -> float | None:
+    """The soil level the reconstruction measured (reconstruction.json's
+    stem_below_rim.soil_y_mm, pot frame), or None (not measured, or no such record)."""
+    try:
+        v = (_reconstruction_record(stages_dir).get("stem_below_rim") or {}).get("soil_y_mm")
         return float(v) if v is not None else None
-    except (OSError, ValueError, TypeError, AttributeError):
+    except (ValueError, TypeError, AttributeError):
         return None
+
+
+def top_cut(stages_dir) -> str | None:
+    """Why the plant's top is not in the cloud, or None: reconstruction.json's frame_top
+    says the foreground reached the top row of the image in most views of every camera
+    (station.reconstruct.pipeline.frame_top_record)."""
+    ft = _reconstruction_record(stages_dir).get("frame_top")
+    if not isinstance(ft, dict) or ft.get("plant_top_in_view", True):
+        return None
+    try:
+        seen = ", ".join(f"{cam} {int(t)} of {int(n)}" for cam, (t, n) in sorted(ft.get("views_cut", {}).items()))
+    except (TypeError, ValueError, AttributeError):
+        seen = "every camera"
+    return (f"the plant is taller than the cameras' field of view (it reaches the top edge of the image "
+            f"in {seen} views)")
 
 
 def run(ctx) -> dict:
@@ -60,7 +83,7 @@ def run(ctx) -> dict:
     ground_y = soil_level(out)
     rec, _ = analyse(cloud.points, cloud.fields["label"], out, profile.traits,
                      title=f"{doc.get('plant_id')}  {doc.get('scan_id')}  ({profile.name})", inferred=inferred,
-                     ground_y=ground_y)
+                     ground_y=ground_y, top_cut=top_cut(out))
     rec["soil_y_mm"] = ground_y
     data_dir = data_dir_of(ctx.folder)
     if data_dir is not None:

@@ -152,14 +152,18 @@ def _basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def measure(points: np.ndarray, labels: np.ndarray, params: TraitParams = TraitParams(),
-            inferred: np.ndarray | None = None, ground_y: float | None = None) -> Measured:
+            inferred: np.ndarray | None = None, ground_y: float | None = None,
+            top_cut: str | None = None) -> Measured:
     """`inferred` (N,) bool marks points whose surface was inferred, not seen as a
     silhouette (the reconstruction's stem inside the crown and below the rim): they count
     for the skeleton, the height and the length, but the ground diameter is measured on
     the lowest stem the cameras saw, since the inferred surface is a staircase of cells.
     `ground_y`: the soil's level where it was measured (the reconstruction's sweep): a
     stem stands on the soil, so when its lowest point lies above that level (its foot
-    hidden by the wall or needles) height, length and diameter are taken down to it."""
+    hidden by the wall or needles) height, length and diameter are taken down to it.
+    `top_cut`: why the plant's top is not in the cloud (it left every camera's frame), or
+    None: the height, the crown's height and the ratio are then not measured, since the
+    cloud's top is the frame's."""
     P = np.asarray(points, dtype=np.float64)
     lab = np.asarray(labels).astype(np.int64)
     if P.ndim != 2 or P.shape[1] != 3 or len(lab) != len(P):
@@ -192,7 +196,9 @@ def measure(points: np.ndarray, labels: np.ndarray, params: TraitParams = TraitP
             foot, on_soil = float(ground_y), True
             messages.append(f"the stem's lowest point lies {lowest - ground_y:.1f} mm above the measured soil: "
                             f"height, length and ground diameter are taken down to the soil")
-    if len(stem) and len(leaf):
+    if top_cut:
+        messages.append(f"{top_cut}: plant height, crown height and ratio not measured")
+    elif len(stem) and len(leaf):
         top, bottom = float(leaf[:, 1].max()), foot
         values["plant_height_mm"] = top - bottom
         u = math.hypot(_top_spread(leaf[:, 1]), _top_spread(-stem[:, 1]))
@@ -207,10 +213,11 @@ def measure(points: np.ndarray, labels: np.ndarray, params: TraitParams = TraitP
     if len(leaf) >= 10:
         lo, hi = np.percentile(leaf, 0.5, axis=0), np.percentile(leaf, 99.5, axis=0)
         values["crown_width_mm"] = float(((hi[0] - lo[0]) + (hi[2] - lo[2])) / 2)
-        values["crown_height_mm"] = float(leaf[:, 1].max() - lo[1])
         methods["crown_width_mm"] = {"method": "((x range) + (z range)) / 2 of leaf points, 0.5-99.5 percentile",
                                      "uncertainty_mm": None}
-        methods["crown_height_mm"] = {"method": "max y - 0.5 percentile y of leaf points", "uncertainty_mm": None}
+        if not top_cut:
+            values["crown_height_mm"] = float(leaf[:, 1].max() - lo[1])
+            methods["crown_height_mm"] = {"method": "max y - 0.5 percentile y of leaf points", "uncertainty_mm": None}
     sk: Skeleton | None = None
     dslice = None
     if len(stem):
@@ -304,7 +311,7 @@ def measure(points: np.ndarray, labels: np.ndarray, params: TraitParams = TraitP
         uw = methods["ground_diameter_mm"]["uncertainty_mm"] or 0.0
         methods["height_diameter_ratio"] = {"method": "H / W (seed eq. 11), W as ground_diameter_mm",
                                             "uncertainty": round(H / W * math.hypot(uh / H, uw / W), 4)}
-    elif len(stem):
+    elif len(stem) and not top_cut:
         messages.append("height-to-diameter ratio not measured (needs plant height and ground diameter)")
     # leaf area: given per-leaf labels (>= 3 present) or connected components of the leaf points
     leaves = None

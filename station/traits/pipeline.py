@@ -21,13 +21,14 @@ def params_from_profile(traits_cfg) -> TraitParams:
 
 def analyse(points: np.ndarray, labels: np.ndarray, out: Path, traits_cfg=None, title: str = "",
             params: TraitParams | None = None, inferred: np.ndarray | None = None,
-            ground_y: float | None = None) -> tuple[dict, object]:
+            ground_y: float | None = None, top_cut: str | None = None) -> tuple[dict, object]:
     """Measure, grade, write skeleton_raw.ply, skeleton_refined.ply and traits.png into `out`.
     `inferred` marks points the reconstruction inferred rather than saw (cloud.ply's
-    hidden_stem); `ground_y` the soil level it measured (pot frame, mm). Returns (record
+    hidden_stem); `ground_y` the soil level it measured (pot frame, mm); `top_cut` why the
+    plant's top is outside the cloud (station.traits.measure.measure). Returns (record
     for traits.json, the Measured)."""
     params = params or params_from_profile(traits_cfg)
-    m = measure(points, labels, params, inferred=inferred, ground_y=ground_y)
+    m = measure(points, labels, params, inferred=inferred, ground_y=ground_y, top_cut=top_cut)
     rec = m.record()
     g = grade_of(rec, getattr(traits_cfg, "grading", None), rec["messages"])
     rec["grade"] = g

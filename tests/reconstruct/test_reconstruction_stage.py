@@ -153,3 +153,37 @@ def test_no_calibration_and_no_sfm_is_refused_with_what_to_do(scan, tmp_path):
     (bad / "profile.yaml").write_text(yaml.safe_dump(prof, sort_keys=False))
     with pytest.raises(StageFailed, match="station calibrate"):
         run_stage(ScanFolder.open(bad), STAGE)
+
+
+def test_the_record_says_whether_the_plants_top_is_in_the_frame(processed):
+    """frame_top counts, per camera, the views whose foreground reaches the image's top row;
+    the counts agree with the images themselves (a lit plant against the dark box), and the
+    plant's top is in view when some camera frames it in most of its views."""
+    scan, rec, _ = processed
+    ft = json.loads((scan / "stages/reconstruction.json").read_text())["frame_top"]
+    used = {(p["camera"], p["view"]) for p in rec["dense"]["views_left_out"]}
+    for cam in ("front", "oblique"):
+        imgs = sorted((scan / "images" / cam).glob("view_*.png"))
+        tops = [int((g[0] > 40).any()) for f in imgs if (cam, int(f.stem.split("_")[1])) not in used
+                for g in [cv2.imread(str(f), cv2.IMREAD_GRAYSCALE)]]
+        cut, n = ft["views_cut"][cam]
+        assert n == len(tops) == 23
+        assert abs(cut - sum(tops)) <= 2, (cam, cut, sum(tops))
+    assert ft["plant_top_in_view"] == any(t <= 0.5 * n for t, n in ft["views_cut"].values())
+
+
+def test_a_frame_top_record_from_silhouettes():
+    from station.reconstruct.carve import Silhouette
+    from station.reconstruct.pipeline import frame_top_record
+
+    def sil(name, top_row):
+        m = np.zeros((20, 30), bool)
+        m[top_row:15, 10:12] = True
+        return Silhouette(m, project=None, name=name)
+
+    # the oblique camera cuts the crown in every view, the front one frames it: in view
+    r = frame_top_record([sil(f"front/{i}", 3) for i in range(4)] + [sil(f"oblique/{i}", 0) for i in range(4)])
+    assert r["views_cut"] == {"front": [0, 4], "oblique": [4, 4]} and r["plant_top_in_view"] is True
+    # both cameras cut it in 3 of 4 views: the cloud's top is the frame's
+    r = frame_top_record([sil(f"{c}/{i}", 0 if i else 2) for c in ("front", "oblique") for i in range(4)])
+    assert r["views_cut"] == {"front": [3, 4], "oblique": [3, 4]} and r["plant_top_in_view"] is False

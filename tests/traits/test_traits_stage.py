@@ -105,3 +105,30 @@ def test_panel_poll_survives_a_broken_registry():
 
     ui.poll_last_result(broken, now=0.0)
     assert ui.render()[2] == "START=scan BACK=del"
+
+
+def test_a_plant_taller_than_the_frame_gets_no_height_but_the_rest(tmp_path):
+    """When the reconstruction found the plant's top outside every camera's frame
+    (reconstruction.json frame_top), the cloud's top is the frame's: the height, the crown's
+    height and the ratio are null with the reason, the diameter and the length are still
+    measured, and the plant is not graded."""
+    seedling = build_seedling(draw_spec(5, "massoniana"))
+    gt = ground_truth(seedling)
+    s = sample_surface(seedling, 40000, np.random.default_rng(5))
+    folder = _scan(tmp_path, "massoniana-1y.yaml", "P10")
+    _segments(folder, s.points - [0, gt["rim_y_mm"], 0], s.labels)
+    seen = run_stage(folder, traits_stage.STAGE)
+    assert seen["plant_height_mm"] == pytest.approx(gt["plant_height_mm"], rel=0.03)
+    record = {"frame_top": {"views_cut": {"front": [70, 72], "oblique": [72, 72]}, "plant_top_in_view": False}}
+    (folder.path / "stages/reconstruction.json").write_text(json.dumps(record))
+    doc = run_stage(folder, traits_stage.STAGE)
+    for k in ("plant_height_mm", "height_diameter_ratio", "crown_height_mm"):
+        assert doc[k] is None, k
+    assert any("taller than the cameras' field of view" in m and "front 70 of 72" in m for m in doc["messages"])
+    for k in ("ground_diameter_mm", "stem_length_mm", "crown_width_mm"):
+        assert doc[k] == seen[k], k
+    assert doc["grade"]["graded"] is False and "field of view" in doc["grade"]["text"]
+    # the front camera framing the top in most views is enough
+    record["frame_top"] = {"views_cut": {"front": [10, 72], "oblique": [72, 72]}, "plant_top_in_view": True}
+    (folder.path / "stages/reconstruction.json").write_text(json.dumps(record))
+    assert run_stage(folder, traits_stage.STAGE)["plant_height_mm"] == seen["plant_height_mm"]
