@@ -161,9 +161,11 @@ def _process(scan: Path, segmentation: str) -> dict:
 
 
 def scores(pred: list, true: list) -> dict:
-    """R² (1 - SS_res / SS_tot, against the truth's mean), RMSE, MAPE (%) over the pairs measured."""
+    """R² (1 - SS_res / SS_tot, against the truth's mean), RMSE, MAPE (%) over the pairs
+    measured; `not_measured` counts the plants with a truth but no prediction (a failed
+    scan, a trait the report left null with its reason), which the figures leave out."""
     pairs = [(p, t) for p, t in zip(pred, true) if p is not None and t is not None and math.isfinite(p)]
-    out: dict = {"n": len(pairs)}
+    out: dict = {"n": len(pairs), "not_measured": sum(t is not None for t in true) - len(pairs)}
     if len(pairs) < 2:
         return {**out, "r2": None, "rmse": None, "mape": None}
     P, T = np.array(pairs, dtype=float).T
@@ -212,6 +214,20 @@ def scatter_png(rows: list[dict], path: Path) -> None:
     write_bytes_atomic(path, buf.getvalue())
 
 
+def trait_scores(rows: list[dict]) -> dict:
+    """{trait: scores} over `rows` (the plants with a truth for it), the seed's R² beside."""
+    traits = {}
+    for k, tk in COMPARED.items():
+        use = [r for r in rows if tk in r["true"] and r["true"][tk] is not None]
+        if not use:
+            continue
+        s = scores([r["pred"][k] for r in use], [r["true"][tk] for r in use])
+        if k in SEED_R2:
+            s["seed_r2"] = SEED_R2[k]
+        traits[k] = s
+    return traits
+
+
 def measure(args) -> dict:
     from station.bench.process import make_scan
 
@@ -247,21 +263,15 @@ def measure(args) -> dict:
                      "pred": {k: tr.get(k) for k in COMPARED},
                      "true": {k: gt.get(k) for k in set(COMPARED.values())},
                      "messages": tr.get("messages", [])})
-    traits = {}
-    for k, tk in COMPARED.items():
-        use = [r for r in rows if tk in r["true"] and r["true"][tk] is not None]
-        if not use:
-            continue
-        s = scores([r["pred"][k] for r in use], [r["true"][tk] for r in use])
-        if k in SEED_R2:
-            s["seed_r2"] = SEED_R2[k]
-        traits[k] = s
+    traits = trait_scores(rows)
+    species = sorted({r["species"] for r in rows})
+    by_species = {sp: trait_scores([r for r in rows if r["species"] == sp]) for sp in species} if len(species) > 1 else {}
     plot = args.work / f"traits_scatter_seed{args.seed}_n{args.n}.png"
     scatter_png(rows, plot)
     made = [r["scan_made_s"] for r in rows if r["scan_made_s"] is not None]
     figures = {"n": len(rows), "seed": args.seed, "seeds": [r["seed"] for r in rows], "species": args.species,
                "segmentation": args.segmentation, "views": args.views, "cameras": 2, "size": args.size,
-               "traits": traits,
+               "traits": traits, "by_species": by_species,
                "refined_better_than_raw": (traits.get("stem_length_mm", {}).get("rmse") or math.inf)
                < (traits.get("stem_length_raw_mm", {}).get("rmse") or math.inf),
                "stage_s": {k: round(v, 3) for k, v in stage_s.items()},

@@ -18,7 +18,7 @@ def test_seedlings_come_from_the_benchmark_range_and_alternate_species():
 
 def test_scores_are_r2_rmse_mape_against_the_truth():
     s = scores([11.0, 19.0, 30.0, None], [10.0, 20.0, 30.0, 40.0])
-    assert s["n"] == 3 and s["rmse"] == pytest.approx((2 / 3) ** 0.5, abs=1e-4)
+    assert s["n"] == 3 and s["not_measured"] == 1 and s["rmse"] == pytest.approx((2 / 3) ** 0.5, abs=1e-4)
     assert s["r2"] == pytest.approx(1 - 2 / 200, abs=1e-4)
     assert s["mape"] == pytest.approx((10 + 5 + 0) / 3, abs=1e-3)
     assert scores([1.0], [1.0])["r2"] is None
@@ -29,3 +29,19 @@ def test_truth_segmentation_stands_in_until_a_model_exists():
     stages = stage_map("truth")
     assert [n for n in ("reconstruction", "segmentation", "traits") if n in stages] == [
         "reconstruction", "segmentation", "traits"]
+
+
+def test_trait_scores_pool_the_plants_with_a_truth_and_split_by_species():
+    from station.bench.traits import trait_scores
+
+    def row(sp, h, th, la=None, tla=None):
+        return {"species": sp, "pred": {"plant_height_mm": h, "leaf_area_mm2": la},
+                "true": {"plant_height_mm": th, "leaf_area_mm2": tla}}
+
+    rows = [row("massoniana", 100.0, 101.0), row("massoniana", None, 250.0), row("millet", 50.0, 49.0, 10.0, 11.0),
+            row("millet", 60.0, 62.0, 20.0, 19.0)]
+    t = trait_scores(rows)
+    assert t["plant_height_mm"]["n"] == 3 and t["plant_height_mm"]["not_measured"] == 1
+    assert t["plant_height_mm"]["seed_r2"] == SEED_R2["plant_height_mm"]
+    assert t["leaf_area_mm2"]["n"] == 2 and "seed_r2" not in t["leaf_area_mm2"]  # massoniana has no truth for it
+    assert "leaf_area_mm2" not in trait_scores(rows[:2])
