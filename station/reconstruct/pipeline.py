@@ -271,6 +271,10 @@ def reconstruct(folder, out_dir: Path, *, progress: Progress | None = None) -> R
     # --- is the plant's top inside the frame? ------------------------------------------
     if dense.silhouettes:
         record["frame_top"] = frame_top_record(sil for _, sil in dense.silhouettes)
+        if not record["frame_top"]["plant_top_in_view"]:
+            cut = ", ".join(f"{c} {t} of {n}" for c, (t, n) in sorted(record["frame_top"]["views_cut"].items()))
+            messages.append(f"the plant reaches the top edge of the image in every camera ({cut} views): it is "
+                            f"taller than the field of view, and the cloud's top is the frame's")
 
     # --- quality check -----------------------------------------------------------------
     with timer("qc"):

@@ -114,7 +114,8 @@ def test_stage_writes_the_cloud_its_pictures_and_record(processed):
         img = cv2.imread(str(out / f"cloud_{view}.png"))
         assert img is not None and img.std() > 5
     acc = on_disk["accuracy"]  # the simulator's truth travels with the scan
-    # 480 px: needle tips under a pixel are carved away (-11 % height on this seedling)
+    # -11 % height on this seedling: it leaves both cameras' frames at the top (frame_top,
+    # below), and at 480 px needle tips under a pixel are carved away
     assert abs(acc["scale_rel_err"]) < 0.01 and abs(acc["height_rel_err"]) < 0.15
     assert acc["stem_completeness_1mm"] > 0.3 and acc["median_dist_mm"] < 3.0
 
@@ -158,9 +159,11 @@ def test_no_calibration_and_no_sfm_is_refused_with_what_to_do(scan, tmp_path):
 def test_the_record_says_whether_the_plants_top_is_in_the_frame(processed):
     """frame_top counts, per camera, the views whose foreground reaches the image's top row;
     the counts agree with the images themselves (a lit plant against the dark box), and the
-    plant's top is in view when some camera frames it in most of its views."""
+    plant's top is in view when some camera frames it in most of its views. Seedling 23
+    leaves both cameras' frames in every view: the record says so and warns."""
     scan, rec, _ = processed
-    ft = json.loads((scan / "stages/reconstruction.json").read_text())["frame_top"]
+    on_disk = json.loads((scan / "stages/reconstruction.json").read_text())
+    ft = on_disk["frame_top"]
     used = {(p["camera"], p["view"]) for p in rec["dense"]["views_left_out"]}
     for cam in ("front", "oblique"):
         imgs = sorted((scan / "images" / cam).glob("view_*.png"))
@@ -170,6 +173,8 @@ def test_the_record_says_whether_the_plants_top_is_in_the_frame(processed):
         assert n == len(tops) == 23
         assert abs(cut - sum(tops)) <= 2, (cam, cut, sum(tops))
     assert ft["plant_top_in_view"] == any(t <= 0.5 * n for t, n in ft["views_cut"].values())
+    assert ft["plant_top_in_view"] is False
+    assert any("taller than the field of view" in m for m in on_disk["messages"])
 
 
 def test_a_frame_top_record_from_silhouettes():
