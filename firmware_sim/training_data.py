@@ -334,7 +334,7 @@ def make_seedling(job: Job) -> dict:
     """Scan, reconstruct and label one seedling; writes its .npz and returns its entry."""
     from firmware_sim.world.population import draw_spec
     from firmware_sim.world.spec import save_spec
-    from station.bench.process import _complete_scan, make_scan
+    from station.bench.process import complete_scan, make_scan
     from station.scan.folder import ScanFolder
     from station.stages import StageFailed, run_stages
 
@@ -343,7 +343,7 @@ def make_seedling(job: Job) -> dict:
     work = data / "scratch" / "scans" / f"{job.split}_{job.species}_{job.seed}_{cfg.key}"
     key = f"{cfg.width}x{cfg.height}"
     data_dir = work / key / f"seed{job.seed}_v{cfg.views}"
-    if _complete_scan(data_dir) is None and work.exists():
+    if complete_scan(data_dir) is None and work.exists():
         shutil.rmtree(work)  # an interrupted scan: start it again from nothing
     work.mkdir(parents=True, exist_ok=True)
     spec_file = work / "seedling.yaml"

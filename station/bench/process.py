@@ -85,7 +85,8 @@ def station_file_for(base: Path, size: tuple[int, int], out: Path) -> Path:
     return out
 
 
-def _complete_scan(data_dir: Path) -> Path | None:
+def complete_scan(data_dir: Path) -> Path | None:
+    """The first complete scan folder under data_dir/scans, or None (none made, or none finished)."""
     scans = data_dir / "scans"
     if not scans.is_dir():
         return None
@@ -114,7 +115,7 @@ def make_scan(work: Path, size: tuple[int, int], args, calibration_from: Path | 
 
     key = f"{size[0]}x{size[1]}"
     data_dir = work / key / f"seed{args.seed}_v{args.views}"
-    found = _complete_scan(data_dir)
+    found = complete_scan(data_dir)
     if found is not None:
         return found, None
     if calibration_from is not None and (calibration_from / "calibration").is_dir() \
@@ -127,7 +128,7 @@ def make_scan(work: Path, size: tuple[int, int], args, calibration_from: Path | 
     cmd += [str(a) for a in getattr(args, "scan_args", ())]  # e.g. --seedling SPEC (training data)
     print(f"bench process: scanning at {key} ({args.views} views) into {data_dir}", file=sys.stderr, flush=True)
     r = subprocess.run(cmd)
-    found = _complete_scan(data_dir)
+    found = complete_scan(data_dir)
     if r.returncode != 0 or found is None:
         raise RuntimeError(f"bench process: the simulated scan at {key} did not complete "
                            f"(exit {r.returncode}); see {data_dir}")

@@ -39,6 +39,11 @@ COMPARED = {"plant_height_mm": "plant_height_mm", "ground_diameter_mm": "ground_
             "leaf_area_mm2": "leaf_area_mm2"}
 SEED_BASE = 5000
 STAGES = ("reconstruction", "segmentation", "traits")
+# the reconstruction's accuracy figures and their targets (docs/reconstruction.md): (limit,
+# compared in absolute value); completeness is a floor, the others ceilings
+ACCURACY_TARGETS = {"mean_dist_mm": (1.0, False), "stem_mean_dist_mm": (0.5, False),
+                    "stem_completeness_1mm": (0.90, False), "stem_width_rel_err": (0.05, True),
+                    "height_rel_err": (0.02, True), "scale_rel_err": (0.005, True)}
 
 _CHILD = r"""
 import json, sys
@@ -112,6 +117,10 @@ def register(sub) -> None:
                    help="labels from the segmentation stage (default) or from the scan's true surfaces")
     p.add_argument("--station", type=Path, default=DEFAULT_STATION)
     p.add_argument("--profiles", type=Path, default=PROFILES, help="folder of <species> profiles")
+    p.add_argument("--score-only", action="store_true",
+                   help="scan and process nothing: score the kept scans as their stages/ last left them "
+                        "(interim figures while a long run is under way; seedlings not yet processed are "
+                        "counted as such)")
     p.add_argument("--json", metavar="PATH", help="also write the figures as JSON here")
     p.set_defaults(func=_run)
 
@@ -130,6 +139,43 @@ def _profile_for(profiles: Path, species: str) -> Path:
     if not p.is_file():
         raise ValueError(f"no profile for {species}: {p} not found")
     return p
+
+
+def _kept_outputs(scan: Path) -> dict:
+    """A scan's stage records and traits as they are on disk (nothing is run)."""
+    from station.stages import record_file
+
+    stages = scan / "stages"
+    out: dict = {"stage_s": {}}
+    status = "ok"
+    for name in STAGES:
+        try:
+            rec = json.loads((stages / record_file(name)).read_text())
+        except (OSError, ValueError):
+            status = f"not processed: no {record_file(name)}" if status == "ok" else status
+            continue
+        out["stage_s"][name] = rec.get("wall_s", 0.0)
+        if rec.get("status") not in (None, "ok") and status == "ok":
+            status = f"failed: {'; '.join((rec.get('qc') or {}).get('reasons') or [str(rec.get('error'))])}"
+    out["status"] = status
+    return out
+
+
+def _collect(scan: Path, out: dict) -> dict:
+    """Add the traits record and the reconstruction's accuracy to a result."""
+    from station.stages import record_file
+
+    stages = scan / "stages"
+    try:
+        out["traits"] = json.loads((stages / "traits.json").read_text())
+    except (OSError, ValueError):
+        out["traits"] = None
+    try:
+        acc = json.loads((stages / record_file("reconstruction")).read_text()).get("accuracy") or {}
+        out["accuracy"] = {k: acc.get(k) for k in ACCURACY_TARGETS}
+    except (OSError, ValueError, AttributeError):
+        out["accuracy"] = None
+    return out
 
 
 def _process(scan: Path, segmentation: str) -> dict:
@@ -153,10 +199,23 @@ def _process(scan: Path, segmentation: str) -> dict:
             out["stage_s"][name] = json.loads((stages / record_file(name)).read_text())["wall_s"]
         except (OSError, ValueError, KeyError):
             pass
-    try:
-        out["traits"] = json.loads((stages / "traits.json").read_text())
-    except (OSError, ValueError):
-        out["traits"] = None
+    return _collect(scan, out)
+
+
+def accuracy_summary(rows: list[dict]) -> dict:
+    """The reconstruction's accuracy over the benchmark's seedlings (never tuned on), per
+    figure: median, worst, and how many meet the reconstruction issue's target."""
+    out: dict = {}
+    for k, (limit, absolute) in ACCURACY_TARGETS.items():
+        vals = [r["accuracy"][k] for r in rows if r.get("accuracy") and r["accuracy"].get(k) is not None]
+        if not vals:
+            continue
+        v = np.asarray(vals, float)
+        size = np.abs(v) if absolute else v
+        worst = float(v[np.argmax(size)]) if k != "stem_completeness_1mm" else float(v.min())
+        ok = (v >= limit) if k == "stem_completeness_1mm" else (size <= limit)
+        out[k] = {"n": len(v), "median": round(float(np.median(v)), 4), "worst": round(worst, 4),
+                  "target": limit, "meet": int(ok.sum())}
     return out
 
 
@@ -244,13 +303,27 @@ def measure(args) -> dict:
     # the first seedling's station is calibrated by the simulated technician; the others copy
     # that calibration and are scanned `--jobs` at a time, each by its own simulated station
     # in its own process (a scan depends on its seed only: the same scans as one at a time)
-    first = scan_one(plants[0], None)
-    first_data = first[2].parent.parent
-    with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
-        scans = [first] + list(pool.map(lambda p: scan_one(p, first_data), plants[1:]))
-    print(f"bench traits: processing {len(scans)} scans ({args.jobs} at a time)", file=sys.stderr, flush=True)
-    with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
-        results = list(pool.map(lambda s: _process(s[2], args.segmentation), scans))
+    if getattr(args, "score_only", False):
+        from station.bench.process import complete_scan
+
+        scans, results = [], []
+        for species, seed in plants:
+            d = args.work / species / f"{size[0]}x{size[1]}" / f"seed{seed}_v{args.views}"
+            scan = complete_scan(d) if d.is_dir() else None
+            if scan is None:
+                continue  # not scanned yet: left out of the figures (`seeds` lists those scored)
+            scans.append((species, seed, scan, None))
+            results.append(_collect(scan, _kept_outputs(scan)))
+        if not scans:
+            raise RuntimeError(f"bench traits --score-only: no complete scan under {args.work}")
+    else:
+        first = scan_one(plants[0], None)
+        first_data = first[2].parent.parent
+        with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+            scans = [first] + list(pool.map(lambda p: scan_one(p, first_data), plants[1:]))
+        print(f"bench traits: processing {len(scans)} scans ({args.jobs} at a time)", file=sys.stderr, flush=True)
+        with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
+            results = list(pool.map(lambda s: _process(s[2], args.segmentation), scans))
     rows = []
     stage_s = {n: 0.0 for n in STAGES}
     for (species, seed, scan, made_s), res in zip(scans, results):
@@ -262,16 +335,17 @@ def measure(args) -> dict:
                      "scan_made_s": made_s,
                      "pred": {k: tr.get(k) for k in COMPARED},
                      "true": {k: gt.get(k) for k in set(COMPARED.values())},
-                     "messages": tr.get("messages", [])})
+                     "messages": tr.get("messages", []), "accuracy": res.get("accuracy")})
     traits = trait_scores(rows)
     species = sorted({r["species"] for r in rows})
     by_species = {sp: trait_scores([r for r in rows if r["species"] == sp]) for sp in species} if len(species) > 1 else {}
-    plot = args.work / f"traits_scatter_seed{args.seed}_n{args.n}.png"
+    plot = args.work / f"traits_scatter_seed{args.seed}_n{args.n}{'_interim' if getattr(args, 'score_only', False) else ''}.png"
     scatter_png(rows, plot)
     made = [r["scan_made_s"] for r in rows if r["scan_made_s"] is not None]
-    figures = {"n": len(rows), "seed": args.seed, "seeds": [r["seed"] for r in rows], "species": args.species,
+    figures = {"n": len(rows), "score_only": bool(getattr(args, "score_only", False)), "seed": args.seed, "seeds": [r["seed"] for r in rows], "species": args.species,
                "segmentation": args.segmentation, "views": args.views, "cameras": 2, "size": args.size,
                "traits": traits, "by_species": by_species,
+               "reconstruction": {sp: accuracy_summary([r for r in rows if r["species"] == sp]) for sp in species},
                "refined_better_than_raw": (traits.get("stem_length_mm", {}).get("rmse") or math.inf)
                < (traits.get("stem_length_raw_mm", {}).get("rmse") or math.inf),
                "stage_s": {k: round(v, 3) for k, v in stage_s.items()},
