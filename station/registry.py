@@ -198,7 +198,8 @@ class Registry(Database):
 
     def last_result(self) -> dict | None:
         """The most recent scan's outcome for the panel: {"plant_id", "text", "result"}; the
-        text is the grade line, "not graded: <why>" when processing failed, or "processing"."""
+        text is the grade line in the panel's few words (the traits' `panel`, else their
+        `text`), "not graded: <why>" when processing failed, or "processing"."""
         import json
 
         r = self.conn.execute(
@@ -209,7 +210,7 @@ class Registry(Database):
             return None
         result = json.loads(r["result"]) if r["result"] else None
         if result is not None:
-            text = result.get("text", "")
+            text = result.get("panel") or result.get("text", "")
         elif r["job_status"] == "failed":
             errs = json.loads(r["errors"] or "[]")
             text = "not graded: " + (errs[-1].get("error", "processing failed") if errs else "processing failed")

@@ -43,5 +43,6 @@ def summary(rec: dict) -> dict:
     """What the registry keeps of a traits record: the grade line and the trait values."""
     from station.traits.measure import EXTRA_KEYS, TRAIT_KEYS
 
-    return {"text": rec["grade"]["text"], "grade": rec["grade"]["grade"], "graded": rec["grade"]["graded"],
+    return {"text": rec["grade"]["text"], "panel": rec["grade"].get("panel", rec["grade"]["text"]),
+            "grade": rec["grade"]["grade"], "graded": rec["grade"]["graded"],
             "traits": {k: rec.get(k) for k in TRAIT_KEYS + EXTRA_KEYS}, "messages": rec["messages"][:5]}

@@ -21,7 +21,15 @@ def test_first_matching_grade_wins_and_nulls_are_not_graded():
     assert grade({"ground_diameter_mm": 3.5, "height_diameter_ratio": 90}, g, [])["grade"] == "cull"
     r = grade({"ground_diameter_mm": None, "height_diameter_ratio": 60}, g, ["stem too short to skeletonise"])
     assert not r["graded"] and r["text"].startswith("not graded: ground_diameter_mm not measured")
-    assert "stem too short" in r["text"]
+    assert "stem too short" in r["text"] and r["panel"] == "not graded: no diameter"
+    # the why is the message about the missing trait, not merely the first one
+    r = grade({"ground_diameter_mm": None, "height_diameter_ratio": None}, g,
+              ["the stem's lowest point lies 3.0 mm above the measured soil",
+               "ground slice holds 3 stem points (need 8): ground diameter not measured"])
+    assert r["reason"] == ("ground_diameter_mm, height_diameter_ratio not measured (ground slice holds 3 stem "
+                           "points (need 8): ground diameter not measured)")
+    assert r["panel"] == "not graded: no diameter, ratio"
+    assert grade({"ground_diameter_mm": 4.2, "height_diameter_ratio": 90}, g, [])["panel"] == "grade I"
     assert grade({}, None, [])["text"] == "not graded: the profile sets no grades"
 
 

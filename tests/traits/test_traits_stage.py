@@ -128,6 +128,11 @@ def test_a_plant_taller_than_the_frame_gets_no_height_but_the_rest(tmp_path):
     for k in ("ground_diameter_mm", "stem_length_mm", "crown_width_mm"):
         assert doc[k] == seen[k], k
     assert doc["grade"]["graded"] is False and "field of view" in doc["grade"]["text"]
+    assert doc["grade"]["panel"] == "not graded: no height"
+    ui = PanelUI(None)
+    ui.show_idle()
+    ui.poll_last_result(lambda: Registry(tmp_path), now=0.0)
+    assert ui.render()[2:4] == ["Last P10: not", "graded: no height"]
     # the front camera framing the top in most views is enough
     record["frame_top"] = {"views_cut": {"front": [10, 72], "oblique": [72, 72]}, "plant_top_in_view": True}
     (folder.path / "stages/reconstruction.json").write_text(json.dumps(record))
