@@ -213,7 +213,8 @@ class Registry(Database):
             text = result.get("panel") or result.get("text", "")
         elif r["job_status"] == "failed":
             errs = json.loads(r["errors"] or "[]")
-            text = "not graded: " + (errs[-1].get("error", "processing failed") if errs else "processing failed")
+            text = "not graded: " + panel_reason(errs[-1].get("error", "processing failed") if errs else
+                                                 "processing failed")
         elif r["job_status"] in ("queued", "running"):
             text = "processing"
         else:
@@ -235,3 +236,18 @@ class Registry(Database):
             except ScanFolderError:
                 continue
         return n
+
+
+def panel_reason(error: str) -> str:
+    """A job's error in the front panel's few words: the failing stage's name and the
+    reason's details go (the queue and the report keep them), a failed quality check
+    becomes "QC: <its first reason>". "stage reconstruction: quality check failed: stem
+    too sparse: 0.8 points/mm < 3.0 ..." -> "QC: stem too sparse"."""
+    import re
+
+    e = re.sub(r"^stage [\w-]+: ", "", str(error).strip())
+    qc = e.startswith("quality check failed: ")
+    if qc:
+        e = e[len("quality check failed: "):].split("; ")[0]
+    e = e.split(": ")[0].strip() or "processing failed"
+    return f"QC: {e}" if qc else e

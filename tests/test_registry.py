@@ -102,3 +102,27 @@ def test_default_data_dir_follows_systemd(monkeypatch):
     assert str(default_data_dir()) == "/var/lib/station"
     monkeypatch.delenv("STATE_DIRECTORY")
     assert str(default_data_dir()) == "station-data"
+
+
+def test_a_failed_job_shows_on_the_panel_in_few_words(tmp_path, scan):
+    from station.panel_ui import PanelUI
+    from station.registry import panel_reason
+
+    assert panel_reason("stage reconstruction: quality check failed: stem too sparse: 0.8 points/mm < 3.0 "
+                        "between 5 and 45 mm above the rim; mask IoU 0.61 < 0.75") == "QC: stem too sparse"
+    assert panel_reason("stage reconstruction: pot not found: no rim in 90 samples") == "pot not found"
+    assert panel_reason("cannot open the scan: scan.json missing") == "cannot open the scan"
+    reg = Registry(tmp_path)
+    a = scan("P3")
+    a.set_status("complete")
+    reg.register_scan(a)
+    q = JobQueue(tmp_path)
+    q.enqueue(a.path)
+    job = q.claim("w1", 60.0)
+    q.fail(job.id, "w1", "stage reconstruction: quality check failed: stem too sparse: 0.8 points/mm < 3.0",
+           retry=False)
+    assert reg.last_result()["text"] == "not graded: QC: stem too sparse"
+    ui = PanelUI(None)
+    ui.show_idle()
+    ui.poll_last_result(lambda: Registry(tmp_path), now=0.0)
+    assert ui.render()[2:4] == ["Last P3: not graded:", "QC: stem too sparse"]
