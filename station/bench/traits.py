@@ -303,7 +303,7 @@ def measure(args) -> dict:
     # the first seedling's station is calibrated by the simulated technician; the others copy
     # that calibration and are scanned `--jobs` at a time, each by its own simulated station
     # in its own process (a scan depends on its seed only: the same scans as one at a time)
-    if getattr(args, "score_only", False):
+    if getattr(args, "score_only", False):  # nothing is run: what the kept scans' stages/ hold
         from station.bench.process import complete_scan
 
         scans, results = [], []
@@ -338,11 +338,14 @@ def measure(args) -> dict:
                      "messages": tr.get("messages", []), "accuracy": res.get("accuracy")})
     traits = trait_scores(rows)
     species = sorted({r["species"] for r in rows})
-    by_species = {sp: trait_scores([r for r in rows if r["species"] == sp]) for sp in species} if len(species) > 1 else {}
-    plot = args.work / f"traits_scatter_seed{args.seed}_n{args.n}{'_interim' if getattr(args, 'score_only', False) else ''}.png"
+    by_species = ({sp: trait_scores([r for r in rows if r["species"] == sp]) for sp in species}
+                  if len(species) > 1 else {})
+    score_only = bool(getattr(args, "score_only", False))
+    plot = args.work / f"traits_scatter_seed{args.seed}_n{args.n}{'_interim' if score_only else ''}.png"
     scatter_png(rows, plot)
     made = [r["scan_made_s"] for r in rows if r["scan_made_s"] is not None]
-    figures = {"n": len(rows), "score_only": bool(getattr(args, "score_only", False)), "seed": args.seed, "seeds": [r["seed"] for r in rows], "species": args.species,
+    figures = {"n": len(rows), "score_only": score_only, "seed": args.seed, "seeds": [r["seed"] for r in rows],
+               "species": args.species,
                "segmentation": args.segmentation, "views": args.views, "cameras": 2, "size": args.size,
                "traits": traits, "by_species": by_species,
                "reconstruction": {sp: accuracy_summary([r for r in rows if r["species"] == sp]) for sp in species},

@@ -307,9 +307,9 @@ def frame_top_record(silhouettes, share: float = 0.5) -> dict:
     Why: a plant taller than every camera's field of view leaves the frame at the top, and
     the cloud's top is then the frame's, not the plant's (population seedling 5008, 284 mm:
     its tip lies above every image of both cameras, and the cloud read 257 mm). One camera
-    that frames the top in more than `share` of its views is enough: the oblique camera cuts
-    a tall crown while the front one still sees over it (seedling 5000, 235 mm). The
-    traits stage reads this and does not report a height it cannot see."""
+    whose foreground reaches the top row in at most `share` of its views is enough: the
+    oblique camera cuts a tall crown while the front one still sees over it (seedling
+    5000, 235 mm). The traits stage reads this and does not report a height it cannot see."""
     cut: dict[str, list[int]] = {}
     for sil in silhouettes:
         seen = cut.setdefault(sil.name.split("/")[0], [0, 0])

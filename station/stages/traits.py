@@ -55,10 +55,10 @@ def top_cut(stages_dir) -> str | None:
         return None
     try:
         seen = ", ".join(f"{cam} {int(t)} of {int(n)}" for cam, (t, n) in sorted(ft.get("views_cut", {}).items()))
+        where = f"in {seen} views" if seen else "in most views of every camera"
     except (TypeError, ValueError, AttributeError):
-        seen = "every camera"
-    return (f"the plant is taller than the cameras' field of view (it reaches the top edge of the image "
-            f"in {seen} views)")
+        where = "in most views of every camera"
+    return f"the plant is taller than the cameras' field of view (it reaches the top edge of the image {where})"
 
 
 def run(ctx) -> dict:

@@ -28,7 +28,9 @@ def grade(values: dict, grading, messages: list[str]) -> dict:
     missing = [k for k in needed if values.get(k) is None]
     if missing:
         word = _MESSAGE_WORDS.get(missing[0], missing[0])
-        why = next((m for m in messages if word in m), messages[0] if messages else None)
+        # the message that says this trait was not measured, else any that says one was not
+        said = [m for m in messages if "not measured" in m]
+        why = next((m for m in said if word in m), (said or messages or [None])[0])
         reason = f"{', '.join(missing)} not measured" + (f" ({why})" if why else "")
         short = "no " + ", ".join(SHORT_NAMES.get(k, k) for k in missing)
         return _not(reason, grading.example, short)

@@ -24,7 +24,8 @@ def test_first_matching_grade_wins_and_nulls_are_not_graded():
     assert "stem too short" in r["text"] and r["panel"] == "not graded: no diameter"
     # the why is the message about the missing trait, not merely the first one
     r = grade({"ground_diameter_mm": None, "height_diameter_ratio": None}, g,
-              ["the stem's lowest point lies 3.0 mm above the measured soil",
+              ["the stem's lowest point lies 3.0 mm above the measured soil: height, length and ground diameter "
+               "are taken down to the soil",
                "ground slice holds 3 stem points (need 8): ground diameter not measured"])
     assert r["reason"] == ("ground_diameter_mm, height_diameter_ratio not measured (ground slice holds 3 stem "
                            "points (need 8): ground diameter not measured)")
