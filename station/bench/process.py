@@ -11,6 +11,8 @@ the seed's 3840 x 2748.
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import os
 import subprocess
@@ -111,13 +113,40 @@ def make_scan(work: Path, size: tuple[int, int], args, calibration_from: Path | 
     others get a copy of that calibration (the same lens on a re-binned sensor: the scan's
     cameras scale the intrinsics to the images), so the seed's 3840 x 2748 costs no
     calibration renders at full size."""
-    import shutil
-
     key = f"{size[0]}x{size[1]}"
     data_dir = work / key / f"seed{args.seed}_v{args.views}"
     found = complete_scan(data_dir)
     if found is not None:
         return found, None
+    with scan_lock(data_dir) as lock:
+        return _make_scan(work, key, data_dir, args, calibration_from, lock)
+
+
+@contextlib.contextmanager
+def scan_lock(data_dir: Path):
+    """An exclusive lock on making the scan in `data_dir` (`.scan.lock`, flock), yielding
+    its open file. Why: two bench runs sharing a work folder, or a new run beside the scan
+    of one that was stopped (the scan is its own process and outlives it), would write the
+    same station folder at once. The scan's process inherits the lock, so it is held until
+    that process ends too. Raises RuntimeError naming the folder, at once."""
+    data_dir.mkdir(parents=True, exist_ok=True)
+    with open(data_dir / ".scan.lock", "a+") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RuntimeError(f"bench: a scan is already being made in {data_dir} (by another bench run, or "
+                               f"left running by one that was stopped); wait for it to end or stop it") from None
+        yield f
+
+
+def _make_scan(work: Path, key: str, data_dir: Path, args, calibration_from: Path | None, lock
+               ) -> tuple[Path, float | None]:
+    import shutil
+
+    found = complete_scan(data_dir)  # another run may have finished it between the first look and the lock
+    if found is not None:
+        return found, None
+    size = tuple(int(v) for v in key.split("x"))
     if calibration_from is not None and (calibration_from / "calibration").is_dir() \
             and not (data_dir / "calibration").exists():
         shutil.copytree(calibration_from / "calibration", data_dir / "calibration")
@@ -127,7 +156,7 @@ def make_scan(work: Path, size: tuple[int, int], args, calibration_from: Path | 
                             "--seed", str(args.seed), "--views", str(args.views), "--out", str(data_dir)]
     cmd += [str(a) for a in getattr(args, "scan_args", ())]  # e.g. --seedling SPEC (training data)
     print(f"bench process: scanning at {key} ({args.views} views) into {data_dir}", file=sys.stderr, flush=True)
-    r = subprocess.run(cmd)
+    r = subprocess.run(cmd, pass_fds=(lock.fileno(),))
     found = complete_scan(data_dir)
     if r.returncode != 0 or found is None:
         raise RuntimeError(f"bench process: the simulated scan at {key} did not complete "

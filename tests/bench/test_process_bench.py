@@ -34,3 +34,25 @@ def test_each_size_is_the_same_lens_on_a_rebinned_sensor(tmp_path):
         fa, fb = a.nominal_intrinsics(), b.nominal_intrinsics()
         assert fb.fx / fb.width == pytest.approx(fa.fx / fa.width, rel=1e-6)  # same field of view
         assert b.position_mm == a.position_mm and b.focal_mm == a.focal_mm
+
+
+def test_a_scan_being_made_is_not_made_twice(tmp_path):
+    """Two runs sharing a work folder (or one beside the scan a stopped run left running):
+    the second is refused at once with the folder named; a kept complete scan is reused
+    without the lock."""
+    import argparse
+    import json
+
+    from station.bench.process import make_scan, scan_lock
+
+    args = argparse.Namespace(seed=7, views=72, station=None, profile=None)
+    data_dir = tmp_path / "1280x916" / "seed7_v72"
+    with scan_lock(data_dir):
+        with pytest.raises(RuntimeError, match=r"a scan is already being made in .*seed7_v72"):
+            make_scan(tmp_path, (1280, 916), args)
+        done = data_dir / "scans" / "20261217_P1_1"
+        done.mkdir(parents=True)
+        (done / "scan.json").write_text(json.dumps({"status": "complete"}))
+        assert make_scan(tmp_path, (1280, 916), args) == (done, None)
+    with scan_lock(data_dir):  # released
+        pass
