@@ -141,40 +141,43 @@ def _profile_for(profiles: Path, species: str) -> Path:
     return p
 
 
-def _kept_outputs(scan: Path) -> dict:
-    """A scan's stage records and traits as they are on disk (nothing is run)."""
+def _stage_records(scan: Path) -> dict:
+    """{stage: its record} for the stages whose record under stages/ can be read."""
     from station.stages import record_file
 
-    stages = scan / "stages"
-    out: dict = {"stage_s": {}}
-    status = "ok"
+    out = {}
     for name in STAGES:
         try:
-            rec = json.loads((stages / record_file(name)).read_text())
+            out[name] = json.loads((scan / "stages" / record_file(name)).read_text())
         except (OSError, ValueError):
-            status = f"not processed: no {record_file(name)}" if status == "ok" else status
             continue
-        out["stage_s"][name] = rec.get("wall_s", 0.0)
-        if rec.get("status") not in (None, "ok") and status == "ok":
-            status = f"failed: {'; '.join((rec.get('qc') or {}).get('reasons') or [str(rec.get('error'))])}"
-    out["status"] = status
     return out
 
 
-def _collect(scan: Path, out: dict) -> dict:
-    """Add the traits record and the reconstruction's accuracy to a result."""
+def _kept_outputs(scan: Path) -> dict:
+    """A scan's result as its stages/ holds it (nothing is run)."""
     from station.stages import record_file
 
-    stages = scan / "stages"
-    try:
-        out["traits"] = json.loads((stages / "traits.json").read_text())
-    except (OSError, ValueError):
-        out["traits"] = None
-    try:
-        acc = json.loads((stages / record_file("reconstruction")).read_text()).get("accuracy") or {}
-        out["accuracy"] = {k: acc.get(k) for k in ACCURACY_TARGETS}
-    except (OSError, ValueError, AttributeError):
-        out["accuracy"] = None
+    records = _stage_records(scan)
+    status = "ok"
+    for name in STAGES:
+        rec = records.get(name)
+        if rec is None:
+            status = f"not processed: no {record_file(name)}"
+            break
+        if rec.get("status") not in (None, "ok"):
+            status = f"failed: {'; '.join((rec.get('qc') or {}).get('reasons') or [str(rec.get('error'))])}"
+            break
+    return _collect({"status": status}, records)
+
+
+def _collect(out: dict, records: dict) -> dict:
+    """Add each stage's seconds, the traits record (the traits stage's record is
+    traits.json) and the reconstruction's accuracy."""
+    out["stage_s"] = {n: r["wall_s"] for n, r in records.items() if isinstance(r.get("wall_s"), (int, float))}
+    out["traits"] = records.get("traits")
+    acc = (records.get("reconstruction") or {}).get("accuracy")
+    out["accuracy"] = {k: acc.get(k) for k in ACCURACY_TARGETS} if isinstance(acc, dict) else None
     return out
 
 
@@ -192,14 +195,7 @@ def _process(scan: Path, segmentation: str) -> dict:
     line = next((ln for ln in r.stdout.splitlines() if ln.startswith("BENCH-TRAITS ")), None)
     if r.returncode != 0 or line is None:
         return {"status": f"crashed (exit {r.returncode}): {r.stderr.strip()[-400:]}"}
-    out = json.loads(line.split(" ", 1)[1])
-    out["stage_s"] = {}
-    for name in STAGES:
-        try:
-            out["stage_s"][name] = json.loads((stages / record_file(name)).read_text())["wall_s"]
-        except (OSError, ValueError, KeyError):
-            pass
-    return _collect(scan, out)
+    return _collect(json.loads(line.split(" ", 1)[1]), _stage_records(scan))
 
 
 def accuracy_summary(rows: list[dict]) -> dict:
@@ -313,7 +309,7 @@ def measure(args) -> dict:
             if scan is None:
                 continue  # not scanned yet: left out of the figures (`seeds` lists those scored)
             scans.append((species, seed, scan, None))
-            results.append(_collect(scan, _kept_outputs(scan)))
+            results.append(_kept_outputs(scan))
         if not scans:
             raise RuntimeError(f"bench traits --score-only: no complete scan under {args.work}")
     else:

@@ -272,9 +272,9 @@ def reconstruct(folder, out_dir: Path, *, progress: Progress | None = None) -> R
     if dense.silhouettes:
         record["frame_top"] = frame_top_record(sil for _, sil in dense.silhouettes)
         if not record["frame_top"]["plant_top_in_view"]:
-            cut = ", ".join(f"{c} {t} of {n}" for c, (t, n) in sorted(record["frame_top"]["views_cut"].items()))
-            messages.append(f"the plant reaches the top edge of the image in every camera ({cut} views): it is "
-                            f"taller than the field of view, and the cloud's top is the frame's")
+            messages.append(f"the plant reaches the top edge of the image in every camera "
+                            f"({views_cut_text(record['frame_top'])}): it is taller than the field of view, and "
+                            f"the cloud's top is the frame's")
 
     # --- quality check -----------------------------------------------------------------
     with timer("qc"):
@@ -317,6 +317,15 @@ def frame_top_record(silhouettes, share: float = 0.5) -> dict:
         seen[1] += 1
     in_view = any(t <= share * n for t, n in cut.values() if n)
     return {"views_cut": cut, "share": share, "plant_top_in_view": bool(in_view)}
+
+
+def views_cut_text(frame_top: dict) -> str:
+    """frame_top_record's counts in words: "front 72 of 72, oblique 70 of 72 views"."""
+    try:
+        cut = ", ".join(f"{c} {int(t)} of {int(n)}" for c, (t, n) in sorted(frame_top.get("views_cut", {}).items()))
+    except (TypeError, ValueError, AttributeError):
+        cut = ""
+    return f"{cut} views" if cut else "most views of every camera"
 
 
 def _lid_keep(P, T, views, frame, record) -> np.ndarray:

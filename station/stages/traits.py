@@ -50,15 +50,13 @@ def top_cut(stages_dir) -> str | None:
     """Why the plant's top is not in the cloud, or None: reconstruction.json's frame_top
     says the foreground reached the top row of the image in most views of every camera
     (station.reconstruct.pipeline.frame_top_record)."""
+    from station.reconstruct.pipeline import views_cut_text
+
     ft = _reconstruction_record(stages_dir).get("frame_top")
     if not isinstance(ft, dict) or ft.get("plant_top_in_view", True):
         return None
-    try:
-        seen = ", ".join(f"{cam} {int(t)} of {int(n)}" for cam, (t, n) in sorted(ft.get("views_cut", {}).items()))
-        where = f"in {seen} views" if seen else "in most views of every camera"
-    except (TypeError, ValueError, AttributeError):
-        where = "in most views of every camera"
-    return f"the plant is taller than the cameras' field of view (it reaches the top edge of the image {where})"
+    return (f"the plant is taller than the cameras' field of view (it reaches the top edge of the image in "
+            f"{views_cut_text(ft)})")
 
 
 def run(ctx) -> dict:
