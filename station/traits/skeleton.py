@@ -321,15 +321,25 @@ def skeletonise(stem: np.ndarray, step_mm: float = 3.0, raw_spacing_mm: float = 
     if polyline_length(raw) > 1.05 * polyline_length(main):  # the sort jumped back and forth
         raw, ordering = main, "tree path order (the nearest-neighbour sort jumped: it was over 5 % longer)"
     gaps_detached = []
+    fragments_above = 0
     top = float(main[:, 1].max())
-    for comp in others:  # a sizeable stem part above the top the base reaches: the stem is broken
+    for comp in others:
         if len(comp) >= 3 and float(nodes[comp][:, 1].min()) > top - raw_spacing_mm:
             d = np.linalg.norm(nodes[comp][:, None] - main[None], axis=2)
             i, j = np.unravel_index(np.argmin(d), d.shape)
+            span = float(np.linalg.norm(nodes[comp].max(0) - nodes[comp].min(0))) + raw_spacing_mm
+            if span < d[i, j]:
+                # shorter than the gap below it: not the stem going on above an occlusion but
+                # a fragment (in a pine's crown, bark-coloured votes of the needle tuft above
+                # the stem's tip): left out, the main stem measured
+                fragments_above += 1
+                continue
+            # a stem part above the top the base reaches, as long as the gap: the stem is broken
             gaps_detached.append({"at_mm": [float(v) for v in main[j]], "length_mm": float(d[i, j]),
-                                  "detached_nodes": int(len(comp))})
+                                  "detached_nodes": int(len(comp)), "detached_span_mm": round(span, 2)})
     info = {"contraction_points": int(len(sub)), "raw_nodes": int(len(nodes)),
-            "main_path_nodes": int(len(path)), "detached_stem_parts": int(len(others)), "raw_order": ordering}
+            "main_path_nodes": int(len(path)), "detached_stem_parts": int(len(others)),
+            "detached_fragments_above_top": fragments_above, "raw_order": ordering}
     # the radius limit of a slice: twice a generous base radius, 1.5 to 10 mm; the base
     # direction from the first raw point at least 10 mm up (the nearest ones may sit side by side)
     far = np.flatnonzero(np.linalg.norm(raw - raw[0], axis=1) >= 10.0)

@@ -149,6 +149,24 @@ def test_broken_and_short_stems_say_so():
         skeletonise(cylinder(50.0, RADIUS, 10, rng))
 
 
+def test_a_fragment_above_the_top_shorter_than_its_gap_is_left_out():
+    """A small stem-labelled clump above the stem's top (in a pine's crown, bark-coloured
+    votes of the needle tuft above the tip) is not the stem going on: the stem below is
+    measured and the clump reported as left out; a part as long as its gap is a break."""
+    rng = np.random.default_rng(4)
+    stem = cylinder(100.0, RADIUS, 3000, rng)
+    clump = cylinder(6.0, RADIUS, 200, rng) + [0, 125.0, 0]  # 6 mm of "stem", 25 mm above the top
+    m = measure(np.vstack([stem, clump]), np.ones(3200), TraitParams())
+    assert m.values["stem_length_mm"] == pytest.approx(100.0, rel=0.03)
+    assert any("stem part(s) not connected" in s for s in m.messages)
+    assert not any("stem broken" in s for s in m.messages)
+    sk = skeletonise(np.vstack([stem, clump]))
+    assert sk.gaps == [] and sk.info["detached_fragments_above_top"] == 1
+    upper = cylinder(40.0, RADIUS, 1200, rng) + [0, 125.0, 0]  # 40 mm of stem above a 25 mm gap
+    sk = skeletonise(np.vstack([stem, upper]))
+    assert len(sk.gaps) == 1 and sk.info["detached_fragments_above_top"] == 0
+
+
 def test_seed_ordering_and_geometric_median():
     pts = np.array([[0, 5.0, 0], [0, 0.0, 0], [0, 2.0, 0], [0, 9.0, 0]])
     assert nearest_neighbour_order(pts).tolist() == [1, 2, 0, 3]
