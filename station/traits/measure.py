@@ -301,6 +301,14 @@ def measure(points: np.ndarray, labels: np.ndarray, params: TraitParams = TraitP
                     methods[k]["method"] += (" + a straight foot down to the measured soil" if on_soil
                                              else " + a straight foot down to the stem's lowest point")
                     methods[k]["foot_mm"] = round(extension, 3)
+        for f in sk.info.get("top_fragments", []):
+            if f["above_mm"] > 0:
+                messages.append(f"the skeleton stops below a {f['gap_mm']:.0f} mm gap at y = {f['at_mm'][1]:.0f} mm: "
+                                f"the {f['above_mm']:.0f} mm of stem above it, shorter than the gap, is not the stem "
+                                f"going on and was left out")
+            else:
+                messages.append(f"the skeleton ends at the last stem points, y = {f['at_mm'][1]:.0f} mm (its guide ran "
+                                f"{f['gap_mm']:.0f} mm on past them)")
         if sk.info.get("detached_stem_parts"):
             messages.append(f"{sk.info['detached_stem_parts']} stem part(s) not connected to the main stem were "
                             f"left out of the skeleton")

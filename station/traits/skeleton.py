@@ -194,15 +194,17 @@ def resample(poly: np.ndarray, step: float) -> np.ndarray:
 
 
 def refine(stem: np.ndarray, guide: np.ndarray, step: float, radius_limit: float, iterations: int = 3,
-           max_gap_mm: float = 12.0) -> tuple[np.ndarray, list[float], list[dict]]:
+           max_gap_mm: float = 12.0) -> tuple[np.ndarray, list[float], list[dict], list[dict]]:
     """The multi-iteration plane method: slices between planes perpendicular to the guide at
     consecutive points, a geometric median per slice, two light smoothing passes, the ends carried to the stem's extreme
-    points along the end directions. Returns (refined polyline, length per iteration, gaps)."""
+    points along the end directions. Returns (refined polyline, length per iteration, gaps,
+    fragments: guide beyond a gap too short to be the stem going on, left out; _walk_end)."""
     from scipy.spatial import cKDTree
 
     tree = cKDTree(stem)
     lengths: list[float] = []
     gaps: list[dict] = []
+    fragments: list[dict] = []
     cur = guide
     for _ in range(iterations):
         g = resample(cur, step)
@@ -210,27 +212,17 @@ def refine(stem: np.ndarray, guide: np.ndarray, step: float, radius_limit: float
             break
         out: list[np.ndarray] = []
         gaps = []
-        empty_run = 0.0
-        for a, b in zip(g[:-1], g[1:]):
-            d = b - a
-            h = np.linalg.norm(d)
-            if h <= 1e-9:
+        segs = _slices(g, stem, tree, radius_limit)
+        end = _walk_end(segs, max_gap_mm)
+        if end is not None and end["kind"] == "gap":
+            gaps.append({"at_mm": [float(v) for v in end["at"]], "length_mm": float(end["length"])})
+        if end is not None and end["kind"] == "fragment":
+            fragments.append({"at_mm": [float(v) for v in end["at"]], "gap_mm": round(float(end["length"]), 2),
+                              "above_mm": round(float(end["rest"]), 2)})
+        for a, nrm, _h, sel in segs[:None if end is None else end["stop"]]:
+            if sel is None:
                 continue
-            nrm = d / h
-            idx = tree.query_ball_point((a + b) / 2, np.hypot(h / 2, radius_limit))
-            if idx:
-                q = stem[idx] - a
-                t = q @ nrm
-                radial = np.linalg.norm(q - t[:, None] * nrm, axis=1)
-                m = (t >= 0) & (t < h) & (radial <= radius_limit)
-            if not idx or not m.any():
-                empty_run += h
-                if empty_run > max_gap_mm:
-                    gaps.append({"at_mm": [float(v) for v in a], "length_mm": float(empty_run)})
-                    break
-                continue
-            empty_run = 0.0
-            c = slice_centre(stem[idx][m], nrm, radius_limit)
+            c = slice_centre(sel, nrm, radius_limit)
             # a median pulled sideways (a branch or a leaf base in the slice) is held to half
             # the radius limit off the guide, so the walk cannot wander off along a branch
             off = (c - a) - ((c - a) @ nrm) * nrm
@@ -249,7 +241,53 @@ def refine(stem: np.ndarray, guide: np.ndarray, step: float, radius_limit: float
         cur = T
         if gaps:
             break
-    return cur, lengths, gaps
+    return cur, lengths, gaps, fragments
+
+
+def _slices(g: np.ndarray, stem: np.ndarray, tree, radius_limit: float) -> list[tuple]:
+    """Per step of the guide g: (start, direction, length, the stem points of its slice or
+    None where the slice is empty)."""
+    out = []
+    for a, b in zip(g[:-1], g[1:]):
+        d = b - a
+        h = float(np.linalg.norm(d))
+        if h <= 1e-9:
+            continue
+        nrm = d / h
+        sel = None
+        idx = tree.query_ball_point((a + b) / 2, np.hypot(h / 2, radius_limit))
+        if idx:
+            q = stem[idx] - a
+            t = q @ nrm
+            radial = np.linalg.norm(q - t[:, None] * nrm, axis=1)
+            m = (t >= 0) & (t < h) & (radial <= radius_limit)
+            if m.any():
+                sel = stem[idx][m]
+        out.append((a, nrm, h, sel))
+    return out
+
+
+def _walk_end(segs: list[tuple], max_gap_mm: float) -> dict | None:
+    """Where the walk up the guide ends early: at the first stretch of over `max_gap_mm`
+    without stem points. Beyond it, a stretch of guide shorter than the gap is a fragment
+    (in a pine's crown, the needle tuft's bark votes above the stem's tip): the walk stops
+    at the gap and the stem below is measured ("fragment"); a longer one is the stem going
+    on above an occlusion ("gap": a broken stem). None: no such stretch."""
+    i, n = 0, len(segs)
+    while i < n:
+        if segs[i][3] is not None:
+            i += 1
+            continue
+        j, run = i, 0.0
+        while j < n and segs[j][3] is None:
+            run += segs[j][2]
+            j += 1
+        if run > max_gap_mm:
+            rest = sum(s[2] for s in segs[j:])
+            kind = "fragment" if rest < run else "gap"
+            return {"kind": kind, "at": segs[i][0], "length": run, "rest": rest, "stop": i}
+        i = j
+    return None
 
 
 def _extend_ends(T: np.ndarray, stem: np.ndarray, tree, radius_limit: float, step: float) -> np.ndarray:
@@ -348,7 +386,10 @@ def skeletonise(stem: np.ndarray, step_mm: float = 3.0, raw_spacing_mm: float = 
     base = stem[np.argmin(stem[:, 1])]
     r = stem_radius(stem, base, axis0, 3 * step_mm)
     rlim = min(max(2.0 * r, 1.5), 10.0)  # a seedling's stem is under 10 mm in radius
-    refined, lengths, gaps = refine(stem, raw, step_mm, rlim, iterations, max_gap_mm=max(4 * step_mm, 12.0))
+    refined, lengths, gaps, fragments = refine(stem, raw, step_mm, rlim, iterations,
+                                               max_gap_mm=max(4 * step_mm, 12.0))
+    info["detached_fragments_above_top"] += len(fragments)
+    info["top_fragments"] = fragments
     if len(refined) < 2 or polyline_length(refined) < min_length_mm:
         raise SkeletonError(f"stem too short to skeletonise: refined skeleton {polyline_length(refined):.1f} mm")
     return Skeleton(raw=raw, refined=refined, contracted=X, radius_limit_mm=rlim, iterations=lengths,

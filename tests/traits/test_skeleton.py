@@ -167,6 +167,24 @@ def test_a_fragment_above_the_top_shorter_than_its_gap_is_left_out():
     assert len(sk.gaps) == 1 and sk.info["detached_fragments_above_top"] == 0
 
 
+def test_the_walk_stops_below_a_gap_only_where_less_lies_above_it():
+    """The walk up the guide (_walk_end): a stretch without stem points of over the limit
+    is a break where as much guide or more lies above it, and the end of the stem where
+    less does (what lies above is left out)."""
+    from station.traits.skeleton import _walk_end
+
+    def segs(pattern):  # one 3 mm step per character: '#' has stem points, '.' none
+        pts = np.zeros((1, 3))
+        return [(np.array([0.0, 3.0 * i, 0.0]), np.array([0.0, 1.0, 0.0]), 3.0, pts if c == "#" else None)
+                for i, c in enumerate(pattern)]
+
+    assert _walk_end(segs("#" * 30 + "...." + "#" * 30), 12.0) is None  # 12 mm: not over the limit
+    frag = _walk_end(segs("#" * 30 + "....." + "###"), 12.0)
+    assert frag["kind"] == "fragment" and frag["stop"] == 30 and frag["length"] == 15.0 and frag["rest"] == 9.0
+    brk = _walk_end(segs("#" * 30 + "....." + "#" * 6), 12.0)
+    assert brk["kind"] == "gap" and brk["length"] == 15.0
+
+
 def test_seed_ordering_and_geometric_median():
     pts = np.array([[0, 5.0, 0], [0, 0.0, 0], [0, 2.0, 0], [0, 9.0, 0]])
     assert nearest_neighbour_order(pts).tolist() == [1, 2, 0, 3]
