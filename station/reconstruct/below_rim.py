@@ -24,6 +24,14 @@ Two measurements, both from the images only:
 The kept cells' boundary (not the faces on the region's top or on the soil) is the stem's
 surface there. What the views cannot see is not made: a stem hidden by needles or the
 wall in too many views is not found, and nothing is placed below the found soil level.
+
+What stands in front: a grass's leaves spread from just above the rim, and every view into
+the pot looks past them at the cells below; their pixels (the culm's own green) counted as
+bark there, and a millet seedling's 2.4 mm culm came out as a 17 mm cone. So a view counts
+for a cell only where the ray to it is clear of the cloud above the lid (drawn into each
+view as a depth buffer), the soil's colour is learnt where no leaf stands in front of it,
+and the stem may not widen upwards by more than `widen_mm` over its foot on the soil (the
+cells just under the fan lie within the fan's own depth, so occlusion alone keeps them).
 """
 
 from __future__ import annotations
@@ -47,6 +55,10 @@ class BelowRimParams:
     max_miss_share: float = 0.1  # share of those that may show something else than bark on a kept cell
     band_mm: float = 10.0  # the stem above the lid whose colours are the bark's
     min_separation: float = 3.0  # bark and soil this many sds apart along Fisher's direction, or no stem
+    occlusion_mm: float = 1.5  # a cell this much behind the cloud above the lid is hidden in that view
+    min_rise_mm: float = 3.0  # a stem part not joined to the column's top must rise this far above the soil
+    foot_mm: float = 3.0  # the stem's foot: its lowest this many mm, standing on the soil
+    widen_mm: float = 1.0  # how much wider than its foot the stem may be up to the lid
 
 
 class _View:
@@ -54,18 +66,52 @@ class _View:
 
     def __init__(self, P: np.ndarray, centre: np.ndarray, image: np.ndarray, r0: int = 0, c0: int = 0):
         self.P, self.C, self.image, self.r0, self.c0 = P, centre, image, r0, c0
+        self.depth: np.ndarray | None = None  # the occluders' nearest depth per crop pixel (inf: none)
 
-    def sample(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(colours (N,3) float, in-crop mask) at the pixels under the world points X."""
+    def project(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(crop row, crop column, camera depth, in-crop mask) of the world points X."""
         h = X @ self.P[:, :3].T + self.P[:, 3]
         H, W = self.image.shape[:2]
         with np.errstate(divide="ignore", invalid="ignore"):
             u = np.floor(h[:, 0] / h[:, 2] + 0.5) - self.c0
             v = np.floor(h[:, 1] / h[:, 2] + 0.5) - self.r0
         ok = (h[:, 2] > 1e-6) & (u >= 0) & (v >= 0) & (u < W) & (v < H)
+        vi = np.where(ok, v, 0).astype(np.intp)
+        ui = np.where(ok, u, 0).astype(np.intp)
+        return vi, ui, h[:, 2], ok
+
+    def sample(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(colours (N,3) float, in-crop mask) at the pixels under the world points X."""
+        vi, ui, _, ok = self.project(X)
         out = np.zeros((len(X), 3), np.float32)
-        out[ok] = self.image[v[ok].astype(np.intp), u[ok].astype(np.intp)]
+        out[ok] = self.image[vi[ok], ui[ok]]
         return out, ok
+
+    def draw_occluders(self, Xw: np.ndarray, spacing_mm: float) -> None:
+        """The depth buffer of the occluding points (world): each point covers a square of
+        its spacing's size in pixels, so that a surface sampled at that spacing has no holes."""
+        vi, ui, z, ok = self.project(Xw)
+        H, W = self.image.shape[:2]
+        depth = np.full((H, W), np.inf, np.float32)
+        np.minimum.at(depth, (vi[ok], ui[ok]), z[ok].astype(np.float32))
+        if ok.any():
+            f = float(np.sqrt(abs(np.linalg.det(self.P[:, :3]))))  # det(K R) = fx fy
+            r = int(np.ceil(0.5 * spacing_mm * f / float(np.median(z[ok]))))
+            if r > 0:
+                import cv2
+
+                depth = cv2.erode(depth, np.ones((2 * r + 1, 2 * r + 1), np.uint8), borderValue=np.inf)
+        self.depth = depth
+
+    def look(self, X: np.ndarray, margin_mm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(colours (N,3) float, seen: in the crop with the ray clear of the occluders,
+        hidden: in the crop but more than `margin_mm` behind them) for the world points X,
+        from one projection."""
+        vi, ui, z, ok = self.project(X)
+        seen = ok if self.depth is None else ok & (self.depth[vi, ui] >= z - margin_mm)
+        out = np.zeros((len(X), 3), np.float32)
+        out[seen] = self.image[vi[seen], ui[seen]]
+        return out, seen, ok & ~seen
 
 
 def _through_opening(C: np.ndarray, X: np.ndarray, y_levels, radius: float, centre_xz) -> np.ndarray:
@@ -154,27 +200,56 @@ class _Lda:
         return f @ self.w > self.cut
 
 
-def _connected_to_top(cells: np.ndarray, keep: np.ndarray, x0: int, gy: np.ndarray, z0: int) -> np.ndarray:
+def _connected_to_top(cells: np.ndarray, keep: np.ndarray, x0: int, gy: np.ndarray, z0: int,
+                      rise_layers: int = 0) -> np.ndarray:
     """The kept cells joined (6-connected) to the column's top layer, where the stem goes on
-    above the lid: a patch of soil whose grain happens to look like bark, photo-consistent
-    as any soil is, stands apart from the stem and is dropped."""
+    above the lid, or standing on the soil and rising `rise_layers` above it (a stem foot
+    whose upper part the cloud above hides in too many views): a patch of soil whose grain
+    happens to look like bark, photo-consistent as any soil is, lies flat and is dropped."""
     from scipy import ndimage
 
     idx = cells - np.array([int(x0), int(gy[0]), int(z0)], np.int64)
     grid = np.zeros(idx.max(axis=0) + 1, bool)
     grid[tuple(idx[keep].T)] = True
-    lab, _ = ndimage.label(grid)
+    lab, n = ndimage.label(grid)
     top = np.unique(lab[:, -1, :])
-    top = top[top > 0]
-    return np.isin(lab[tuple(idx.T)], top) & keep
+    good = set(int(t) for t in top[top > 0])
+    if rise_layers > 0 and n:
+        for k, sl in enumerate(ndimage.find_objects(lab), start=1):
+            if sl is not None and sl[1].start <= 1 and sl[1].stop - 1 >= rise_layers:
+                good.add(k)
+    return np.isin(lab[tuple(idx.T)], sorted(good)) & keep
+
+
+def _no_wider_than_the_foot(X: np.ndarray, keep: np.ndarray, soil_y: float, p: BelowRimParams):
+    """Between the soil and the rim a stem does not widen upwards: cells farther from their
+    layer's centre than the foot's radius (its lowest `foot_mm` on the soil) + `widen_mm`
+    are not stem. They are the underside of leaves spreading from just above the lid (a
+    grass's fan), seen from every view in front of its own cells. (keep, figures)."""
+    foot = keep & (X[:, 1] <= soil_y + p.foot_mm + p.voxel_mm)
+    if foot.sum() < 8:
+        return keep, {"cells": int(foot.sum()), "reason": "no stem standing on the soil"}
+    c = np.median(X[foot][:, [0, 2]], axis=0)
+    r_foot = float(np.percentile(np.hypot(*(X[foot][:, [0, 2]] - c).T), 90)) + 0.5 * p.voxel_mm
+    out = keep.copy()
+    ki = np.flatnonzero(keep)
+    layers = np.round(X[ki, 1] / p.voxel_mm).astype(np.int64)
+    for layer in np.unique(layers):
+        m = ki[layers == layer]
+        cl = np.median(X[m][:, [0, 2]], axis=0)
+        out[m] = np.hypot(*(X[m][:, [0, 2]] - cl).T) <= r_foot + p.widen_mm
+    return out, {"cells": int(foot.sum()), "radius_mm": round(r_foot, 3), "cells_dropped": int((keep & ~out).sum())}
 
 
 def stem_below_rim(views, T: np.ndarray, rim_radius: float, axis_xz, column_radius: float, top_y: float,
-                   bark_colours: np.ndarray, p: BelowRimParams = BelowRimParams()):
+                   bark_colours: np.ndarray, p: BelowRimParams = BelowRimParams(),
+                   occluders: np.ndarray | None = None):
     """Stem surface points between the soil and `top_y` (pot frame): (points (M,3) pot frame,
     colours uint8, normals, figures). `views`: (pinhole model world -> camera, undistorted
     RGB image or a callable that reads it) pairs; `T`: pot frame = T @ world; `bark_colours`: the cloud's colours on the
-    stem just above the lid. Only the crop of each image around the pot's opening is kept."""
+    stem just above the lid; `occluders`: the cloud (pot frame), of which the points above
+    `top_y` hide what lies behind them. Only the crop of each image around the pot's
+    opening is kept."""
     t0 = time.perf_counter()
     empty = (np.zeros((0, 3)), np.zeros((0, 3), np.uint8), np.zeros((0, 3), np.float32))
     info: dict = {"axis_xz_mm": [float(a) for a in axis_xz], "column_radius_mm": float(column_radius)}
@@ -188,6 +263,17 @@ def stem_below_rim(views, T: np.ndarray, rim_radius: float, axis_xz, column_radi
     hull = np.concatenate([ring + [0.0, max(float(top_y), 0.0), 0.0], ring + [0.0, -p.depth_mm, 0.0]])
     hull_w = hull @ Ti[:3, :3].T + Ti[:3, 3]
     probe = np.array([[axis_xz[0], -5.0, axis_xz[1]]])
+    occ_w, spacing = None, 0.0
+    if occluders is not None and len(occluders):
+        occ = np.asarray(occluders, np.float64)
+        occ = occ[occ[:, 1] > float(top_y)]
+        if len(occ) >= 2:
+            from scipy.spatial import cKDTree
+
+            d, _ = cKDTree(occ).query(occ, k=2)
+            spacing = float(np.median(d[:, 1]))
+            occ_w = occ @ Ti[:3, :3].T + Ti[:3, 3]
+    info["occluders"] = {"points": 0 if occ_w is None else int(len(occ_w)), "spacing_mm": round(spacing, 3)}
     for model, image in views:
         C_pot = (T @ np.append(model.pose.center, 1.0))[:3]
         # only views that look into the pot at all: the ray to the axis 5 mm below the rim
@@ -208,6 +294,8 @@ def stem_below_rim(views, T: np.ndarray, rim_radius: float, axis_xz, column_radi
         v = _View(P, model.pose.center, crop, r0, c0)
         v.C_pot = C_pot
         v.to_world = lambda X, Ti=Ti: X @ Ti[:3, :3].T + Ti[:3, 3]
+        if occ_w is not None:
+            v.draw_occluders(occ_w, spacing)
         vs.append(v)
     info["views_into_pot"] = len(vs)
     if len(vs) < p.min_views:
@@ -229,8 +317,8 @@ def stem_below_rim(views, T: np.ndarray, rim_radius: float, axis_xz, column_radi
     soil_px = []
     for v in vs[:: max(1, len(vs) // 24)]:
         vis = _through_opening(v.C_pot, Xs, (0.0, soil_y), opening, axis_xz)
-        col, ok = v.sample(v.to_world(Xs[vis]))
-        soil_px.append(col[ok])
+        col, seen, _ = v.look(v.to_world(Xs[vis]), p.occlusion_mm)  # not a leaf in front of the soil
+        soil_px.append(col[seen])
     lda = _Lda(_features(bark_colours), _features(np.concatenate(soil_px)))
     info["colour"] = {"separation_sd": round(lda.separation, 2), "soil_as_bark": round(lda.soil_as_bark, 4),
                       "bark_as_soil": round(lda.bark_as_soil, 4)}
@@ -251,12 +339,14 @@ def stem_below_rim(views, T: np.ndarray, rim_radius: float, axis_xz, column_radi
     cells, X = cells[inside], X[inside]
     seen = np.zeros(len(X), np.int32)
     miss = np.zeros(len(X), np.int32)
+    hidden = np.zeros(len(X), np.int32)
     csum = np.zeros((len(X), 3), np.float64)
     Xw = X @ Ti[:3, :3].T + Ti[:3, 3]
     for v in vs:
         vis = _through_opening(v.C_pot, X, (0.0, soil_y), opening, axis_xz)
         idx = np.flatnonzero(vis)
-        col, ok = v.sample(Xw[idx])
+        col, ok, behind = v.look(Xw[idx], p.occlusion_mm)
+        hidden[idx[behind]] += 1
         idx, col = idx[ok], col[ok]
         f = _features(col)
         is_bark = lda.is_bark(f)
@@ -266,7 +356,9 @@ def stem_below_rim(views, T: np.ndarray, rim_radius: float, axis_xz, column_radi
     keep = (seen >= p.min_views) & (miss <= p.max_miss_share * seen)
     info["cells"] = int(len(cells))
     info["cells_bark"] = int(keep.sum())
-    keep &= _connected_to_top(cells, keep, gx[0], gy, gz[0])
+    info["cell_views_occluded"] = round(float(hidden.sum()) / max(1, int(hidden.sum() + seen.sum())), 4)
+    keep &= _connected_to_top(cells, keep, gx[0], gy, gz[0], int(round(p.min_rise_mm / vox)))
+    keep, info["foot"] = _no_wider_than_the_foot(X, keep, soil_y, p)
     info["cells_stem"] = int(keep.sum())
     if not keep.any():
         return (*empty, {**info, "points": 0, "reason": "no cell shows bark in the views that see it"})

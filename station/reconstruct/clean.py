@@ -129,7 +129,8 @@ def clean_with_config(points: np.ndarray, colours: np.ndarray | None, cfg, backg
 
 
 def lid_points(points: np.ndarray, rim_radius_mm: float, cap_slope: float, *, wall_mm: float = 3.0,
-               margin_mm: float = 1.0, stem_band_mm: float = 10.0) -> tuple[np.ndarray, dict]:
+               margin_mm: float = 1.0, stem_band_mm: float = 10.0, normals: np.ndarray | None = None,
+               up_facing: float = 0.9) -> tuple[np.ndarray, dict]:
     """The visual hull's lid over the soil, in the pot frame (rim centre at the origin, y up).
 
     Why: silhouettes cannot see into the pot, so the hull closes it with a cap over the
@@ -139,7 +140,10 @@ def lid_points(points: np.ndarray, rim_radius_mm: float, cap_slope: float, *, wa
     (R - r) * slope above the rim. A point inside the wall (r < R - wall_mm), above the rim
     plane (- 1.5 margin: the pot's wall below tapers inwards) and below that height
     (+ margin) is the cap, except the stem's column: the points within the stem's
-    radius of its axis, found in the `stem_band_mm` just above the cap's top.
+    radius of its axis, found in the `stem_band_mm` just above the cap's top. Inside the
+    column, where `normals` are given, a point of the cap that faces up (normal's y above
+    `up_facing`) is the cap's flat top all the same: a stem's wall faces sideways, and a
+    grass's leaves spreading from just above the cap widen the column to a disc of lid.
     Returns (lid mask, figures)."""
     P = np.asarray(points, np.float64)
     R = float(rim_radius_mm)
@@ -153,6 +157,10 @@ def lid_points(points: np.ndarray, rim_radius_mm: float, cap_slope: float, *, wa
         c = np.median(P[band][:, [0, 2]], axis=0)
         rho = float(np.percentile(np.linalg.norm(P[band][:, [0, 2]] - c, axis=1), 90)) + 0.5
         stem = np.linalg.norm(P[:, [0, 2]] - c, axis=1) <= rho
+        if normals is not None:
+            flat = stem & lid & (np.asarray(normals, np.float64)[:, 1] > up_facing)
+            stem &= ~flat
+            info["column_cap_points"] = int(flat.sum())
         lid &= ~stem
         info.update(stem_axis_xz_mm=[float(c[0]), float(c[1])], stem_column_radius_mm=rho)
     return lid, info

@@ -227,7 +227,7 @@ def reconstruct(folder, out_dir: Path, *, progress: Progress | None = None) -> R
     colours, normals, world = cleaned.colours, _rotate_normals(T, normals), cleaned.points
     if rc.clean.drop_lid:
         with timer("lid"):
-            keep = _lid_keep(P, T, views, frame, record)
+            keep = _lid_keep(P, T, views, frame, record, normals)
         P, world = P[keep], world[keep]
         colours = colours[keep] if colours is not None else None
         normals = normals[keep] if normals is not None else None
@@ -328,7 +328,7 @@ def views_cut_text(frame_top: dict) -> str:
     return f"{cut} views" if cut else "most views of every camera"
 
 
-def _lid_keep(P, T, views, frame, record) -> np.ndarray:
+def _lid_keep(P, T, views, frame, record, normals=None) -> np.ndarray:
     """The points that are not the hull's lid over the soil (station.reconstruct.clean.
     lid_points) in the aligned cloud; the step goes into the cleaning record."""
     from station.reconstruct.align import apply_transform
@@ -338,7 +338,7 @@ def _lid_keep(P, T, views, frame, record) -> np.ndarray:
     horiz = np.hypot(centres[:, 0], centres[:, 2])
     slope = float(np.min(np.maximum(centres[:, 1], 0.0) / np.maximum(horiz, 1e-9)))
     radius = float(frame["alignment"]["rim"]["radius"]) * float(frame.get("scale", 1.0))
-    lid, info = lid_points(P, radius, slope)
+    lid, info = lid_points(P, radius, slope, normals=normals)
     keep = ~lid
     record["clean"]["steps"].append({"step": "lid_over_soil", "removed": int(lid.sum()), "remaining": int(keep.sum()),
                                      **info})
@@ -419,7 +419,7 @@ def _stem_below_rim(dense, T, frame, P, colours, record):
 
     # an image not kept in memory (large images) is read again, only for the views into the pot
     views = ((model, image if image is not None else reader(src)) for model, image, _sil, src in dense.colour_views)
-    pts, col, nrm, info = stem_below_rim(views, T, R, ax, rho, top, colours[band], p)
+    pts, col, nrm, info = stem_below_rim(views, T, R, ax, rho, top, colours[band], p, occluders=P)
     record["stem_below_rim"] = info
     return pts, col, nrm
 

@@ -127,3 +127,72 @@ def test_a_stem_of_the_soils_colour_is_not_made_up():
                                      BelowRimParams())
     assert len(pts) == 0
     assert "alike" in info["reason"]
+
+
+# a grass's leaf fan: a flat ring of the stem's own colour just above the rim, spreading
+# from the stem; from the oblique views it hides the stem's upper part and a cone below it
+FAN_Y, FAN_R = 4.0, 6.0
+
+
+def _render_with_fan(model: CameraModel) -> np.ndarray:
+    img = _render(model, STEM).reshape(-1, 3).astype(float)
+    o, d = pixel_rays(model)
+    t = (FAN_Y - o[1]) / d[:, 1]
+    p = o + t[:, None] * d
+    r = np.hypot(p[:, 0] - STEM_XZ[0], p[:, 2] - STEM_XZ[1])
+    hit = (t > 0) & (r > STEM_R) & (r < FAN_R)  # nearer than anything below the rim
+    img[hit] = STEM
+    i = model.intrinsics
+    return img.reshape(i.height, i.width, 3).astype(np.uint8)
+
+
+def _fan_cloud(spacing: float = 0.4) -> np.ndarray:
+    """What the cloud above the lid holds: the fan's surface and the stem's column above it."""
+    g = np.arange(-FAN_R, FAN_R + 1e-9, spacing)
+    X, Z = np.meshgrid(g, g)
+    r = np.hypot(X, Z)
+    ring = (r > STEM_R) & (r < FAN_R)
+    fan = np.stack([X[ring] + STEM_XZ[0], np.full(ring.sum(), FAN_Y), Z[ring] + STEM_XZ[1]], 1)
+    a = np.arange(0, 2 * np.pi, spacing / STEM_R)
+    ys = np.arange(3.0 + spacing, STEM_TOP, spacing)
+    A, Y = np.meshgrid(a, ys)
+    col = np.stack([STEM_XZ[0] + STEM_R * np.cos(A.ravel()), Y.ravel(), STEM_XZ[1] + STEM_R * np.sin(A.ravel())], 1)
+    return np.concatenate([fan, col])
+
+
+@pytest.fixture(scope="module")
+def fan_views():
+    intr = Intrinsics(160, 160, 400.0, 400.0, 79.5, 79.5)
+    base = Pose.look_at((0.0, 60.0, -80.0), (0.0, -3.0, 0.0))
+    out = []
+    for k in range(24):
+        m = CameraModel(intr, base.compose_turntable(15.0 * k))
+        out.append((m, _render_with_fan(m)))
+    return out
+
+
+def _radial_err(pts):
+    return np.abs(np.hypot(pts[:, 0] - STEM_XZ[0], pts[:, 2] - STEM_XZ[1]) - STEM_R)
+
+
+def test_a_leaf_fan_above_the_rim_hides_what_is_behind_it(fan_views):
+    args = (np.eye(4), RIM_R, STEM_XZ, STEM_R + 0.5, 3.0, _bark_samples(STEM))
+    loose = BelowRimParams(widen_mm=np.inf)
+    # neither rule: the fan's pixels count as the stem's wherever it hides a cell, a cone
+    pts0, _, _, info0 = stem_below_rim(fan_views, *args, loose)
+    assert len(pts0) and (_radial_err(pts0) > 1.5).mean() > 0.25
+    # the cloud above as occluders: only clear views count, and the soil's colour is learnt
+    # where no leaf stands in front of it
+    pts1, _, _, info1 = stem_below_rim(fan_views, *args, loose, occluders=_fan_cloud())
+    assert info1["occluders"]["points"] > 0 and info1["cell_views_occluded"] > 0.1, info1
+    assert info1["colour"]["separation_sd"] > 2 * info0["colour"]["separation_sd"]
+    # a stem no wider than its foot: the fan's underside goes without the occluders too
+    pts2, _, _, info2 = stem_below_rim(fan_views, *args, BelowRimParams())
+    assert info2["foot"]["cells_dropped"] > 0
+    # (alone it leaves the cells within `widen_mm` of the foot's radius under the fan)
+    for pts, p95 in ((pts1, 0.7), (pts2, BelowRimParams().widen_mm + 0.3)):
+        assert len(pts) > 50
+        err = _radial_err(pts)
+        assert np.median(err) < 0.3 and np.percentile(err, 95) < p95
+        assert pts[:, 1].min() >= SOIL_Y - 0.4
+        assert pts[:, 1].max() - SOIL_Y >= BelowRimParams().min_rise_mm  # the foot, seen up to under the fan

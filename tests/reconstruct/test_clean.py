@@ -140,3 +140,39 @@ def test_the_hulls_lid_over_the_soil_goes_and_the_stem_through_it_stays():
     assert is_lid[:n].mean() > 0.97
     assert not is_lid[n:].any()
     assert info["stem_column_radius_mm"] < 3.0
+
+
+def test_a_grass_fan_above_the_cap_does_not_keep_a_disc_of_lid():
+    """A grass's leaves spread from just above the cap, so the stem's column found there is
+    a dozen millimetres wide; inside it the cap's flat, up-facing top is still lid, while
+    the culm's wall (facing sideways) stays."""
+    from station.reconstruct.clean import lid_points
+
+    rng = np.random.default_rng(4)
+    R, slope = 45.0, 0.15
+    top = R * slope + 1.0
+    a = rng.uniform(0, 2 * np.pi, 6000)
+    rr = R * np.sqrt(rng.uniform(0, 0.8, 6000))
+    lid = np.stack([rr * np.cos(a), (R - rr) * slope * rng.uniform(0.2, 1.0, 6000), rr * np.sin(a)], 1)
+    lid = lid[np.hypot(lid[:, 0], lid[:, 2]) > 1.5]
+    b = rng.uniform(0, 2 * np.pi, 2000)
+    culm = np.stack([1.5 * np.cos(b), rng.uniform(0.0, 40.0, 2000), 1.5 * np.sin(b)], 1)
+    # leaves leaving the culm just above the cap: points out to 12 mm in the band above it
+    f = rng.uniform(0, 2 * np.pi, 2000)
+    fr = rng.uniform(1.5, 12.0, 2000)
+    fan = np.stack([fr * np.cos(f), top + 0.5 + 0.8 * (fr - 1.5), fr * np.sin(f)], 1)
+    pts = np.concatenate([lid, culm, fan])
+    up = np.tile([0.0, 1.0, 0.0], (len(lid), 1))
+    side = np.stack([np.cos(b), np.zeros_like(b), np.sin(b)], 1)
+    fan_n = np.tile([0.0, 0.6, 0.8], (len(fan), 1))
+    normals = np.concatenate([up, side, fan_n])
+    in_column = np.hypot(lid[:, 0], lid[:, 2]) < 10.0
+    # without normals the wide column keeps the lid inside it
+    is_lid0, info0 = lid_points(pts, R, slope)
+    assert info0["stem_column_radius_mm"] > 8.0
+    assert not is_lid0[: len(lid)][in_column].any()
+    is_lid, info = lid_points(pts, R, slope, normals=normals)
+    n = len(lid)
+    assert is_lid[:n].mean() > 0.97 and is_lid[:n][in_column].mean() > 0.97
+    assert not is_lid[n:].any()  # culm and leaves stay
+    assert info["column_cap_points"] > 0
