@@ -86,6 +86,7 @@ class SimCamera:
         self._present = True
         self._fail_next = 0
         self._index = 0
+        self._pending: float | None = None  # the instant of a trigger not yet collected
         self.sim_last_result: RenderResult | None = None
 
     @property
@@ -152,6 +153,23 @@ class SimCamera:
 
     def grab(self, timeout_s: float) -> Frame:
         self._require_open()
+        return self._frame(self.clock.now(), timeout_s, triggered=False)
+
+    def trigger_exposure(self) -> None:
+        """Start an exposure at the clock's now; `collect` renders and delivers it."""
+        self._require_open()
+        self._pending = self.clock.now()
+
+    def collect(self, timeout_s: float) -> Frame:
+        """The frame exposed from the last trigger; the clock runs on to one frame period
+        after the trigger (a second camera triggered with this one costs nothing more)."""
+        self._require_open()
+        t0, self._pending = self._pending, None
+        if t0 is None:
+            return self.grab(timeout_s)
+        return self._frame(t0, timeout_s, triggered=True)
+
+    def _frame(self, t0: float, timeout_s: float, triggered: bool) -> Frame:
         exposure_s = self.exposure_us * 1e-6
         if self._fail_next > 0:
             self._fail_next -= 1
@@ -161,7 +179,6 @@ class SimCamera:
             self.clock.sleep(timeout_s)
             raise CameraTimeout(f"camera {self.name}: exposure {exposure_s:.3f} s exceeds the "
                                 f"grab timeout {timeout_s} s")
-        t0 = self.clock.now()
         self.sim_last_result = None  # let the previous frame's maps go before rendering
         noise = None
         if self.noise_sigma > 0:  # frame k's noise stream, drawn while the frame renders
@@ -178,7 +195,11 @@ class SimCamera:
                 "sim_sub_instants": instants}
         self._index += 1
         self.sim_last_result = result
-        self.clock.sleep(max(self.frame_interval_s, exposure_s))
+        period = max(self.frame_interval_s, exposure_s)
+        if triggered:  # the period runs from the trigger (rendering takes no camera time)
+            self.clock.sleep(max(t0 + period - self.clock.now(), 0.0))
+        else:
+            self.clock.sleep(period)
         return Frame(image=image, timestamp=t0, camera=self.name, meta=meta)
 
     # --- simulation -------------------------------------------------------------------

@@ -26,7 +26,7 @@ from typing import Callable
 
 from station.clock import Clock
 from station.config import Profile, StationConfig
-from station.hardware.protocols import Camera, CameraSettings, ConfigureReport
+from station.hardware.protocols import Camera, CameraSettings, ConfigureReport, grab_together
 from station.settle import MotionMeter, SettleResult, SwayEstimate, wait_fixed, wait_predictive, wait_settled
 from station.shaping import Impulses, shaper
 
@@ -157,11 +157,14 @@ class Capturer:
 
     def capture(self, folder, view: int, angle_deg: float, encoder_deg: float, settle: SettleResult,
                 extra_meta: dict | None = None, skip: frozenset[str] = frozenset()) -> list:
-        """Grab every camera once (but those in `skip`: already captured for this view, never
-        overwritten) and write each image + its manifest line; returns the paths."""
+        """Grab every camera once, all triggered together (but those in `skip`: already
+        captured for this view, never overwritten), and write each image + its manifest
+        line; returns the paths."""
         self._set_low(False)
         t0 = self.clock.now()
-        frames = {name: cam.grab(self.grab_timeout_s) for name, cam in self.cameras.items() if name not in skip}
+        names = [name for name in self.cameras if name not in skip]
+        # triggered together: every view of the capture shows one instant, for one exposure
+        frames = dict(zip(names, grab_together([self.cameras[n] for n in names], self.grab_timeout_s)))
         self.timings["capture"] += self.clock.now() - t0
         paths = []
         w0 = time.perf_counter()

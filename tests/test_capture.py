@@ -100,3 +100,41 @@ def test_capture_skips_the_cameras_already_captured(parts):
     assert len(cap.capture(folder, 1, 5.0, 5.0, res, skip=frozenset({"front"}))) == 1
     assert [r["camera"] for r in folder.manifest()] == ["oblique"]
     assert cap.timings["settle"] > 0 and cap.timings["capture"] > 0
+
+
+class TriggerableCamera(RecordingCamera):
+    """A RecordingCamera whose exposure can be triggered apart from its fetch."""
+
+    def __init__(self, name: str, clock: VirtualClock) -> None:
+        super().__init__(name, clock)
+        self.pending = None
+
+    def trigger_exposure(self) -> None:
+        self.pending = self.clock.now()
+
+    def collect(self, timeout_s: float) -> Frame:
+        t, self.pending = self.pending, None
+        if t is None:
+            return self.grab(timeout_s)
+        self.clock.sleep(max(t + 0.05 - self.clock.now(), 0.0))
+        w, h = self.size
+        return Frame(np.full((h, w, 3), 90, np.uint8), t, self.name, {})
+
+
+@pytest.mark.parametrize("kind, cost", [(TriggerableCamera, 0.05), (RecordingCamera, 0.10)])
+def test_the_cameras_of_a_capture_are_triggered_together(tmp_path, small_station_profile, kind, cost):
+    """Cameras that can be triggered apart expose at one instant: the capture costs one
+    frame period and the views carry one frame time; others are grabbed in turn."""
+    station, profile = small_station_profile(128, 92, fixed_delay_s=0.3)
+    clock = VirtualClock()
+    cams = {c.name: kind(c.name, clock) for c in station.cameras}
+    assert len(cams) == 2
+    folder = ScanFolder.create(tmp_path, "P-1", profile, station, {"cameras": {}, "warnings": []},
+                               started_at=time.time(), views=1, cameras=list(cams))
+    cap = Capturer(cams, station, profile, clock, settle_width=64)
+    cap.prepare()
+    res = cap.settle()
+    cap.capture(folder, 0, 0.0, 0.0, res)
+    assert cap.timings["capture"] == pytest.approx(cost)
+    times = {r["camera"]: r["frame_time"] for r in folder.manifest()}
+    assert (len(set(times.values())) == 1) == (kind is TriggerableCamera)

@@ -227,6 +227,7 @@ class GenICamCamera:
         self._settings = CameraSettings()
         self._trigger_active = False
         self._timeouts_in_row = 0
+        self._pending: tuple[float, int] | None = None  # (trigger instant, buffers drained) not yet collected
         self.device_info: dict[str, Any] = {}
 
     # --- life cycle -----------------------------------------------------------------
@@ -244,6 +245,7 @@ class GenICamCamera:
 
     def close(self) -> None:
         with self._lock:
+            self._pending = None
             self._teardown()
             if self._producer is not None:
                 _POOL.release(self._producer)
@@ -427,6 +429,39 @@ class GenICamCamera:
             frame.meta["reopened_after_attempts"] = attempt
             return frame
 
+    def trigger_exposure(self) -> None:
+        """Start an exposure now: stale buffers handed back, then the software trigger (a
+        free-running camera is not triggered; `collect` takes its next frame). A device
+        lost here is left to `collect`, which reopens it and grabs afresh."""
+        with self._lock:
+            self._require_open()
+            self._pending = None
+            try:
+                drained = self._start_exposure(self._live_acquirer())
+            except _DeviceGone:
+                return
+            self._pending = (self.clock.now(), drained)
+
+    def collect(self, timeout_s: float) -> Frame:
+        """The frame of the last `trigger_exposure`, stamped at the trigger; without one
+        pending (never triggered, or the device was lost meanwhile) a `grab`."""
+        with self._lock:
+            pending, self._pending = self._pending, None
+            if self._timeouts_in_row >= self.timeouts_before_reopen:
+                pending = None  # a camera that stays silent: grab reopens it, as it does for grab
+        if pending is None:
+            return self.grab(timeout_s)
+        t_trigger, drained = pending
+        with self._lock:
+            try:
+                frame = self._fetch(self._live_acquirer(), timeout_s, drained)
+            except _DeviceGone as exc:
+                frame, attempt = self._recover(exc.__cause__ or exc, lambda: self._reapply_and_grab(timeout_s))
+                frame.meta["reopened_after_attempts"] = attempt
+                return frame
+        frame.timestamp = t_trigger
+        return frame
+
     def _reapply_and_grab(self, timeout_s: float) -> Frame:
         self._apply(self._settings)
         return self._grab_once(timeout_s)
@@ -471,12 +506,26 @@ class GenICamCamera:
 
     def _grab_once(self, timeout_s: float) -> Frame:
         ia = self._live_acquirer()
+        return self._fetch(ia, timeout_s, self._start_exposure(ia))
+
+    def _start_exposure(self, ia: Any) -> int:
+        """Acquisition running, stale buffers handed back (their count returned), then the
+        software trigger where it is on; _DeviceGone."""
         try:
             if not ia.is_acquiring():
                 ia.start()
             drained = self._drain(ia)
             if self._trigger_active:
                 ia.remote_device.node_map.TriggerSoftware.execute()
+        except _GENICAM_ERRORS as exc:
+            raise _DeviceGone(str(exc)) from exc
+        except IndexError as exc:  # harvesters: acquirer lost its data streams
+            raise _DeviceGone("the acquirer has no data stream") from exc
+        return drained
+
+    def _fetch(self, ia: Any, timeout_s: float, drained: int) -> Frame:
+        """The next buffer as a frame stamped now; CameraTimeout, _DeviceGone."""
+        try:
             try:
                 buffer = ia.fetch(timeout=max(float(timeout_s), 1e-3))
             except gentl.TimeoutException as exc:

@@ -153,6 +153,31 @@ class Camera(Protocol):
     def close(self) -> None: ...
 
 
+@runtime_checkable
+class TriggeredCamera(Camera, Protocol):
+    """A camera whose exposure can be started by one call and its frame fetched by
+    another, so that several cameras expose at the same instant (`grab_together`): each
+    view of a capture then shows the plant at one moment, and the capture costs one
+    exposure, not one per camera. `grab` is the two in a row."""
+
+    def trigger_exposure(self) -> None:
+        """Start an exposure now (a software trigger; a new one replaces one not collected)."""
+
+    def collect(self, timeout_s: float) -> Frame:
+        """The frame of the last `trigger_exposure`, stamped at its trigger (or a fresh
+        grab when none is pending); CameraTimeout, CameraLost."""
+
+
+def grab_together(cameras: "list[Camera]", timeout_s: float) -> list[Frame]:
+    """One frame per camera, in order: every TriggeredCamera is triggered first, then each
+    frame is collected (or grabbed, for a camera that cannot be triggered apart)."""
+    triggered = [isinstance(c, TriggeredCamera) for c in cameras]
+    for c, t in zip(cameras, triggered):
+        if t:
+            c.trigger_exposure()
+    return [c.collect(timeout_s) if t else c.grab(timeout_s) for c, t in zip(cameras, triggered)]
+
+
 # --- front panel ----------------------------------------------------------------------
 
 @dataclass(frozen=True)

@@ -94,3 +94,48 @@ def test_closed_refuses_and_opens_again(camera):
     cam.open()
     cam.configure(CameraSettings(width=W, height=H))
     assert cam.grab(3.0).image.shape == (H, W, 3)
+
+
+def test_a_triggered_exposure_is_collected_stamped_at_its_trigger(camera):
+    from station.hardware.protocols import TriggeredCamera
+
+    cam, clock = camera
+    assert isinstance(cam, TriggeredCamera)
+    cam.open()
+    cam.configure(CameraSettings(width=W, height=H, trigger=True))
+    t = clock.now()
+    cam.trigger_exposure()
+    clock.sleep(0.005)  # another camera's trigger, a register write...
+    frame = cam.collect(3.0)
+    assert frame.timestamp == pytest.approx(t) and frame.image.shape == (H, W, 3)
+    assert clock.now() >= t
+    # nothing pending: collect is a grab
+    later = cam.collect(3.0)
+    assert later.image.shape == (H, W, 3) and later.timestamp > frame.timestamp
+
+
+def test_two_simulated_cameras_triggered_together_cost_one_frame_period():
+    """The capture's cameras expose at one instant: one frame period on the clock, both
+    frames stamped at the trigger (one after the other they cost two)."""
+    from firmware_sim.camera import SimCamera
+    from firmware_sim.motion import MotionPlan
+    from firmware_sim.world.scene import StationWorld, demo_cameras
+    from station.hardware.protocols import grab_together
+
+    clock = VirtualClock()
+    world = StationWorld(motion=MotionPlan(), clock=clock)
+    cams = []
+    for name, native in demo_cameras(320, 240).items():
+        cam = SimCamera(name, world, native.intrinsics, native.pose, clock, exposure_us=20_000.0,
+                        frame_interval_s=0.01)
+        cam.open()
+        cams.append(cam)
+    t = clock.now()
+    frames = grab_together(cams, 3.0)
+    assert [f.camera for f in frames] == [c.name for c in cams]
+    assert all(f.timestamp == pytest.approx(t) for f in frames)
+    assert clock.now() - t == pytest.approx(0.02)  # one exposure
+    t = clock.now()
+    for c in cams:
+        c.grab(3.0)
+    assert clock.now() - t == pytest.approx(0.04)

@@ -103,6 +103,29 @@ def test_two_cameras_at_once_give_distinct_streams(keepalive):
         oblique.close()
 
 
+def test_two_cameras_triggered_together_each_give_their_own_frame(keepalive):
+    """grab_together over two devices: both triggered, then both fetched, each its own
+    stream, stamped at its trigger; a lost device in between is reopened by collect."""
+    from station.hardware.protocols import grab_together
+
+    front, oblique = _camera("0"), _camera("1")
+    try:
+        for cam in (front, oblique):
+            cam.configure(CameraSettings(pixel_format="RGBa8", trigger=True))
+        for _ in range(3):
+            f, o = grab_together([front, oblique], 3.0)
+            assert (f.camera, o.camera) == (front.name, oblique.name)
+            assert f.image.shape == o.image.shape == (400, 400, 3)
+        assert not np.allclose(f.image.reshape(-1, 3).mean(0), o.image.reshape(-1, 3).mean(0), atol=0.5)
+        front.trigger_exposure()
+        front.acquirer.destroy()  # the device goes between the trigger and the fetch
+        frame = front.collect(3.0)
+        assert frame.image.shape == (400, 400, 3) and frame.meta.get("reopened_after_attempts") == 1
+    finally:
+        front.close()
+        oblique.close()
+
+
 def test_frames_are_copies_not_views_of_requeued_buffers(keepalive):
     cam = _camera("0")
     try:
@@ -136,6 +159,14 @@ def test_fetch_timeout_raises_camera_timeout(keepalive):
         assert cam.reopen_count == 1 and frame.meta["reopened_after_attempts"] == 1
         nm = cam.acquirer.remote_device.node_map
         assert nm.AcquisitionFrameRate.value == 1.0  # re-applied on the new acquirer
+        # the same through trigger_exposure / collect (grab_together's path)
+        for _ in range(2):
+            cam.trigger_exposure()
+            with pytest.raises(CameraTimeout):
+                cam.collect(0.05)
+        cam.trigger_exposure()
+        frame = cam.collect(3.0)
+        assert cam.reopen_count == 2 and frame.meta["reopened_after_attempts"] == 1
     finally:
         cam.close()
 
