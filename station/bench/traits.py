@@ -244,12 +244,14 @@ def scatter_png(rows: list[dict], path: Path) -> None:
     fig = Figure(figsize=(4 * cols, 4 * nrows), dpi=90)
     for i, k in enumerate(keys):
         ax = fig.add_subplot(nrows, cols, i + 1)
-        for sp, mk in (("massoniana", "o"), ("millet", "^")):
+        # one colour and marker per species in every panel (a panel with only millet, leaf
+        # area, would otherwise draw it in the first colour, massoniana's)
+        for sp, mk, col in (("massoniana", "o", "tab:blue"), ("millet", "^", "tab:orange")):
             pts = [(r["true"].get(COMPARED[k]), r["pred"].get(k)) for r in rows if r["species"] == sp]
             pts = [(t, p) for t, p in pts if t is not None and p is not None]
             if pts:
                 t, p = np.array(pts).T
-                ax.scatter(t, p, marker=mk, s=18, label=sp)
+                ax.scatter(t, p, marker=mk, c=col, s=18, label=sp)
         vals = [v for r in rows for v in (r["true"].get(COMPARED[k]), r["pred"].get(k)) if v is not None]
         if vals:
             lo, hi = min(vals), max(vals)
