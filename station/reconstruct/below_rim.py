@@ -319,7 +319,12 @@ def stem_below_rim(views, T: np.ndarray, rim_radius: float, axis_xz, column_radi
         vis = _through_opening(v.C_pot, Xs, (0.0, soil_y), opening, axis_xz)
         col, seen, _ = v.look(v.to_world(Xs[vis]), p.occlusion_mm)  # not a leaf in front of the soil
         soil_px.append(col[seen])
-    lda = _Lda(_features(bark_colours), _features(np.concatenate(soil_px)))
+    soil_px = np.concatenate(soil_px)
+    info["soil_colour_samples"] = int(len(soil_px))
+    if len(soil_px) < 20:  # fewer than the bark's minimum: no covariance to speak of
+        return (*empty, {**info, "points": 0,
+                         "reason": "the soil is hidden behind the cloud above the lid in the views into the pot"})
+    lda = _Lda(_features(bark_colours), _features(soil_px))
     info["colour"] = {"separation_sd": round(lda.separation, 2), "soil_as_bark": round(lda.soil_as_bark, 4),
                       "bark_as_soil": round(lda.bark_as_soil, 4)}
     if lda.separation < p.min_separation:

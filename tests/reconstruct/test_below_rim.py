@@ -9,6 +9,8 @@ ring of 24 that cannot see into the pot (the front camera's).
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -196,3 +198,18 @@ def test_a_leaf_fan_above_the_rim_hides_what_is_behind_it(fan_views):
         assert np.median(err) < 0.3 and np.percentile(err, 95) < p95
         assert pts[:, 1].min() >= SOIL_Y - 0.4
         assert pts[:, 1].max() - SOIL_Y >= BelowRimParams().min_rise_mm  # the foot, seen up to under the fan
+
+
+def test_a_soil_hidden_in_every_view_is_said_not_guessed():
+    """A cloud above the lid that covers the whole opening leaves no soil pixel to learn
+    the soil's colour from: the stage says so instead of splitting on an empty class."""
+    views = _views(STEM)
+    g = np.arange(-RIM_R - 5.0, RIM_R + 5.0, 0.3)
+    X, Z = np.meshgrid(g, g)
+    lid = np.stack([X.ravel(), np.full(X.size, FAN_Y), Z.ravel()], 1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no empty-class covariance (numpy's RuntimeWarning)
+        pts, _, _, info = stem_below_rim(views, np.eye(4), RIM_R, STEM_XZ, STEM_R + 0.5, 3.0, _bark_samples(STEM),
+                                         BelowRimParams(), occluders=lid)
+    assert len(pts) == 0
+    assert info["soil_colour_samples"] < 20 and "soil is hidden" in info["reason"], info
