@@ -10,7 +10,8 @@ is free for a wide field) is freed only if
 - the views it was not fitted on are predicted better (held-out reprojection error,
   K folds over views; a held-out view gets its own pose from PnP), and
 - the data determine it: its standard deviation, from the Jacobian's covariance scaled by
-  the measured residual variance, moves the image corner by at most `max_std_px`, and
+  the measured residual variance, moves the image corner by at most `max_std_px` (1 px at
+  1280 px of image width, the same angle on a wider sensor: `std_limit_px`), and
 - the result stays physical (principal point, aspect).
 
 Views are put in a canonical order (by content) first, so the answer does not depend on
@@ -55,9 +56,20 @@ class IntrinsicsLimits:
     max_outlier_fraction: float = 0.25  # more outliers than this = the views disagree
     moved_chi2: float = 50.0  # a view whose own focal length fits this much better (chi-square) disagrees
     model: str = "auto"  # or a forced model, e.g. "focal+k1+centre" (calibration.intrinsics_model)
-    max_std_px: float = 1.0  # a freed parameter's 1-sigma effect at the image corner
+    max_std_px: float = 1.0  # a freed parameter's 1-sigma effect at the image corner, in pixels of a
+    # 1280 px wide image: wider images scale it (std_limit_px), narrower ones keep 1 px
     min_gain_rel: float = 0.0  # held-out RMS must drop by this fraction to free a group (0: not get worse)
     folds: int = 4
+
+
+def std_limit_px(lim: IntrinsicsLimits, width: int) -> float:
+    """The determinability limit in this image's pixels: `max_std_px` at 1280 px of width, the
+    same angle of view on a wider sensor (3 px at 3840), never below `max_std_px` on a
+    narrower one (a detection's noise is a fraction of a pixel whatever the size). Why: at
+    3840 x 2748 the principal point's 1-sigma moved the corner by 1.13 px, a third of the angle
+    that passes at 1280, and the centre left fixed at the image's middle made the views
+    disagree on the focal length by 0.2 % (the camera seemed to have moved)."""
+    return float(lim.max_std_px) * max(1.0, float(width) / 1280.0)
 
 
 def parse_model(text: str) -> tuple[str, ...] | None:
@@ -330,9 +342,10 @@ def select_model(dets: list[Detection], obj: np.ndarray, nominal: Intrinsics, li
         eff = corner_effect_px(fit.std, fit.intrinsics)
         new = {p: eff[p] for p in GROUP_PARAMS[g] if p in eff}
         worst = max(new, key=new.get)
-        if new[worst] > lim.max_std_px:
+        limit = std_limit_px(lim, nominal.width)
+        if new[worst] > limit:
             why = (f"{g} not determined: {worst} +/- {fit.std[worst]:.3g} moves the image corner by "
-                   f"{new[worst]:.2f} px (limit {lim.max_std_px:g})")
+                   f"{new[worst]:.2f} px (limit {limit:.3g})")
             cands.append(_candidate_record(groups, fit, why, False, eff))
             reasons.append(why)
             continue

@@ -93,3 +93,27 @@ def test_noisy_corners_over_the_rms_limit_are_refused():
     with pytest.raises(CalibrationRejected, match="RMS reprojection error"):
         solve_intrinsics(_dets(16, 107, noise=0.6), OBJ, NOMINAL, IntrinsicsLimits(min_images=10, max_rms_px=0.3,
                                                                                   outlier_factor=10.0))
+
+
+def test_a_full_size_sensor_frees_what_its_binned_version_frees():
+    """The determinability limit is an angle of view (1 px at 1280 px of width), so the same
+    lens gets the same model on a 640 px binned sensor and on the full 3840 x 2748 one. On
+    the full one the unmodelled k2 (a narrow field: not offered) is six times more pixels
+    of misfit, and the centre's 1-sigma rose over 1 px: with a fixed 1 px the centre stayed
+    at the image's middle, and the views then disagreed on the focal length."""
+    big_w, big_h = 3840, 2748
+    k = big_w / W
+    true_big, nominal_big = TRUE.scaled(big_w, big_h), NOMINAL.scaled(big_w, big_h)  # the same lens
+    small = solve_intrinsics(_dets(16, 111), OBJ, NOMINAL, IntrinsicsLimits(min_images=10))
+    rng = np.random.default_rng(111)
+    dets = []
+    for i, hp in enumerate(technician_poses(true_big, OBJ, 16, rng, board_outline_mm=(117.0, 90.0))):
+        uv = true_big.project_camera_points(hp.pose.to_camera(OBJ)) + rng.normal(0, 0.05, (len(OBJ), 2))
+        dets.append(Detection(uv, (11, 8), (big_w, big_h), 1.0, f"big{i:02d}"))
+    big = solve_intrinsics(dets, OBJ, nominal_big, IntrinsicsLimits(min_images=10))
+    assert "centre" in small.model["name"], small.model["why"]
+    assert big.model["name"] == small.model["name"], big.model["why"]
+    centre = next(c for c in big.model["candidates"] if c["model"] == "focal+k1+centre")
+    assert centre["taken"] and centre["std_px"]["cx"] > 1.0  # over a fixed 1 px: the scaled limit frees it
+    I = big.intrinsics
+    assert np.hypot(I.cx - true_big.cx, I.cy - true_big.cy) < 3 * big.model["std_px"]["cx"]
