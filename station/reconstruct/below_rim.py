@@ -61,6 +61,9 @@ class BelowRimParams:
     widen_mm: float = 1.0  # how much wider than its foot the stem may be up to the lid
 
 
+_MIN_CLASS_SAMPLES = 20  # colours a class (bark, soil) needs before its covariance means anything
+
+
 class _View:
     """One view's pinhole and the crop of its image (rows from r0, columns from c0)."""
 
@@ -300,7 +303,7 @@ def stem_below_rim(views, T: np.ndarray, rim_radius: float, axis_xz, column_radi
     info["views_into_pot"] = len(vs)
     if len(vs) < p.min_views:
         return (*empty, {**info, "points": 0, "reason": f"only {len(vs)} views look into the pot"})
-    if len(bark_colours) < 20:
+    if len(bark_colours) < _MIN_CLASS_SAMPLES:
         return (*empty, {**info, "points": 0, "reason": "too few stem points above the lid for the bark's colour"})
     r_in = column_radius + p.margin_mm + 2.0
     soil_y, sinfo = soil_level(vs, axis_xz, r_in, max(r_in + 5.0, 0.6 * opening), opening, p)
@@ -321,7 +324,7 @@ def stem_below_rim(views, T: np.ndarray, rim_radius: float, axis_xz, column_radi
         soil_px.append(col[seen])
     soil_px = np.concatenate(soil_px)
     info["soil_colour_samples"] = int(len(soil_px))
-    if len(soil_px) < 20:  # fewer than the bark's minimum: no covariance to speak of
+    if len(soil_px) < _MIN_CLASS_SAMPLES:
         return (*empty, {**info, "points": 0,
                          "reason": "the soil is hidden behind the cloud above the lid in the views into the pot"})
     lda = _Lda(_features(bark_colours), _features(soil_px))
