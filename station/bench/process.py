@@ -3,10 +3,10 @@
 Why: the worker must keep up with the station. A scan is made once per resolution with
 the simulated station (calibrated by the simulated technician first, as the demo is),
 kept under `--work` and reused by later runs, then processed by the worker's stages in a
-fresh subprocess, so that the peak memory reported is the processing's own (the child's
-`ru_maxrss`) and not the renderer's. Figures: wall seconds per stage (from each stage's
-`stages/<name>.json`), the total, peak RSS, and how each grows from the small sensor to
-the seed's 3840 x 2748.
+fresh subprocess, so that the peak memory reported is the processing's own and not the
+renderer's. Figures: wall seconds and peak RSS per stage (from each stage's
+`stages/<name>.json`), the total and the run's peak, and how each grows from the small
+sensor to the seed's 3840 x 2748.
 """
 
 from __future__ import annotations
@@ -177,7 +177,7 @@ def process_scan(scan: Path) -> dict:
     if r.returncode != 0 or line is None:
         raise RuntimeError(f"bench process: processing {scan} crashed (exit {r.returncode}):\n{r.stderr[-2000:]}")
     fig = json.loads(line.split(" ", 1)[1])
-    per_stage = {}
+    per_stage, stage_peak = {}, {}
     for f in sorted(stages.glob("*.json")):
         try:
             rec = json.loads(f.read_text())
@@ -185,7 +185,13 @@ def process_scan(scan: Path) -> dict:
             continue
         if isinstance(rec, dict) and "stage" in rec and "wall_s" in rec:
             per_stage[rec["stage"]] = rec["wall_s"]
-    return {"total_s": fig["total_s"], "stages_s": per_stage, "peak_rss_mb": fig["peak_rss_mb"],
+            if rec.get("peak_rss_mb") is not None:
+                stage_peak[rec["stage"]] = rec["peak_rss_mb"]
+    # each stage restarts the process's high-water mark (its own peak), and Linux's ru_maxrss
+    # reads that same mark: the child's figure is only its last stage's, the run's the largest
+    peak = max([fig["peak_rss_mb"], *stage_peak.values()])
+    return {"total_s": fig["total_s"], "stages_s": per_stage, "peak_rss_mb": peak,
+            "stages_peak_rss_mb": stage_peak,
             "status": fig["status"], "scan": str(scan)}
 
 

@@ -57,18 +57,23 @@ def bark_mask(image: np.ndarray, foreground: np.ndarray, p: BarkParams) -> np.nd
             & (g >= b + np.int16(p.min_green_blue)) & (r >= np.int16(p.min_red)))
 
 
+# bits of `_ViewMasks.flags`
+_BARK, _BARK_WIDE, _FOREGROUND = 1, 2, 4
+
+
 @dataclass
 class _ViewMasks:
-    """One view cropped to its foreground: projection, bark (sharp and dilated), foreground, colour."""
+    """One view cropped to where the voting cells can project: its bark (sharp and dilated)
+    and foreground as bits of one byte per pixel, and the colours of its bark pixels only
+    (at 3840 x 2748 a crop's RGB and three masks were 30 MB a view, 4.3 GB for a scan)."""
 
     P: np.ndarray  # 3x4 pinhole
     shape: tuple[int, int]  # the image's (height, width)
     r0: int
     c0: int
-    bark: np.ndarray  # uint8 crop
-    bark_wide: np.ndarray  # uint8 crop, dilated by half a cell
-    fg: np.ndarray  # uint8 crop
-    rgb: np.ndarray  # uint8 (h, w, 3) crop
+    flags: np.ndarray  # uint8 crop: _BARK | _BARK_WIDE | _FOREGROUND
+    bark_at: np.ndarray  # int64 sorted flat indices into `flags` of the sharp bark pixels
+    bark_rgb: np.ndarray  # uint8 (len(bark_at), 3): their colours
 
 
 def _votes(X: np.ndarray, views: list["_ViewMasks"], sharp: bool) -> tuple[np.ndarray, ...]:
@@ -79,10 +84,10 @@ def _votes(X: np.ndarray, views: list["_ViewMasks"], sharp: bool) -> tuple[np.nd
     seen = np.zeros(len(X), np.int32)
     fg = np.zeros(len(X), np.int32) if sharp else None
     csum = np.zeros((len(X), 3), np.float32) if sharp else None
+    bit = _BARK if sharp else _BARK_WIDE
     for vm in views:
-        crop = vm.bark if sharp else vm.bark_wide
         H, W = vm.shape
-        h, w = crop.shape
+        h, w = vm.flags.shape
         P = vm.P.astype(np.float32)
         hc = X @ P[:, :3].T + P[:, 3]
         front = hc[:, 2] > 1e-6
@@ -94,17 +99,33 @@ def _votes(X: np.ndarray, views: list["_ViewMasks"], sharp: bool) -> tuple[np.nd
         v -= vm.r0
         idx = np.flatnonzero(front & (u >= 0) & (v >= 0) & (u < w) & (v < h))
         rr, cc = v[idx].astype(np.intp), u[idx].astype(np.intp)
-        hit = crop[rr, cc] > 0
+        f = vm.flags[rr, cc]
+        hit = (f & bit) > 0
         hi = idx[hit]
         hits[hi] += 1
         if sharp:
-            fg[idx[vm.fg[rr, cc] > 0]] += 1
-            csum[hi] += vm.rgb[rr[hit], cc[hit]]
+            fg[idx[(f & _FOREGROUND) > 0]] += 1
+            csum[hi] += vm.bark_rgb[np.searchsorted(vm.bark_at, rr[hit] * w + cc[hit])]
     return (hits, seen, fg, csum) if sharp else (hits, seen)
 
 
-def _view_masks(model, image: np.ndarray, fg, voxel_mm: float, p: BarkParams) -> _ViewMasks:
-    """`fg`: the view's (H, W) foreground mask, or its Silhouette (cropped already)."""
+def _cells_box(P: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> tuple[int, int, int, int] | None:
+    """(r0, r1, c0, c1): the pixels that points of the world box [lo, hi] can round to in
+    the view of pinhole `P`; None when a corner is not in front of the camera."""
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    hc = corners @ P[:, :3].T + P[:, 3]
+    if (hc[:, 2] <= 1e-6).any():
+        return None
+    u, v = hc[:, 0] / hc[:, 2], hc[:, 1] / hc[:, 2]
+    # a projected box lies inside its corners' hull; the rounding and float32 add a pixel
+    return (int(math.floor(v.min())) - 1, int(math.ceil(v.max())) + 2,
+            int(math.floor(u.min())) - 1, int(math.ceil(u.max())) + 2)
+
+
+def _view_masks(model, image: np.ndarray, fg, voxel_mm: float, p: BarkParams,
+                box: tuple[np.ndarray, np.ndarray] | None = None) -> _ViewMasks:
+    """`fg`: the view's (H, W) foreground mask, or its Silhouette (cropped already); `box`:
+    the world box (lo, hi) of every point that will vote: the view is kept only where it projects."""
     i = model.intrinsics
     P = i.K @ np.hstack([model.pose.R, model.pose.t[:, None]])
     if hasattr(fg, "roi") and hasattr(fg, "_crop"):
@@ -115,14 +136,26 @@ def _view_masks(model, image: np.ndarray, fg, voxel_mm: float, p: BarkParams) ->
         rows, cols = np.flatnonzero(fg.any(axis=1)), np.flatnonzero(fg.any(axis=0))
         r0, r1, c0, c1 = (0, 0, 0, 0) if len(rows) == 0 else (rows[0], rows[-1] + 1, cols[0], cols[-1] + 1)
         fgc = fg[r0:r1, c0:c1]
-    rgb = np.ascontiguousarray(np.asarray(image)[r0:r1, c0:c1])
+    rgb = np.asarray(image)[r0:r1, c0:c1]
     bark = bark_mask(rgb, fgc, p).astype(np.uint8)
-    # the dilation: half a cell's diagonal at the scene's depth, in pixels
+    # the dilation: half a cell's diagonal at the scene's depth, in pixels (on the whole
+    # foreground crop, so that the cut below does not change it at the cut's edges)
     depth = float(np.linalg.norm(model.pose.t))
     rad = max(1, int(math.ceil(0.87 * voxel_mm * 0.5 * (i.fx + i.fy) / depth)))
     k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * rad + 1, 2 * rad + 1))
     wide = cv2.dilate(bark, k) if bark.size else bark
-    return _ViewMasks(P, (i.height, i.width), int(r0), int(c0), bark, wide, fgc.astype(np.uint8), rgb)
+    flags = (bark * np.uint8(_BARK)) | ((wide > 0).astype(np.uint8) * np.uint8(_BARK_WIDE)) \
+        | (fgc.astype(np.uint8) * np.uint8(_FOREGROUND))
+    cut = _cells_box(P, *box) if box is not None else None
+    if cut is not None:
+        a0, a1 = min(max(cut[0] - r0, 0), flags.shape[0]), min(max(cut[1] - r0, 0), flags.shape[0])
+        b0, b1 = min(max(cut[2] - c0, 0), flags.shape[1]), min(max(cut[3] - c0, 0), flags.shape[1])
+        flags, rgb = flags[a0:a1, b0:b1], rgb[a0:a1, b0:b1]
+        r0, c0 = r0 + a0, c0 + b0
+    flags = np.ascontiguousarray(flags)
+    bark_at = np.flatnonzero(flags & _BARK)
+    bark_rgb = np.ascontiguousarray(rgb.reshape(-1, rgb.shape[-1])[bark_at]) if rgb.size else np.zeros((0, 3), np.uint8)
+    return _ViewMasks(P, (i.height, i.width), int(r0), int(c0), flags, bark_at, bark_rgb)
 
 
 def hidden_stem_points(views, cells: np.ndarray, voxel_mm: float, surface_pts: np.ndarray,
@@ -138,7 +171,8 @@ def hidden_stem_points(views, cells: np.ndarray, voxel_mm: float, surface_pts: n
     if len(cells) == 0:
         return (*empty, {**info, "points": 0})
     t0 = time.perf_counter()
-    masks = [_view_masks(m, im, fg, voxel_mm, p) for m, im, fg in views]
+    box = (cells.min(axis=0) * voxel_mm, (cells.max(axis=0) + 1) * voxel_mm)  # every voting point's
+    masks = [_view_masks(m, im, fg, voxel_mm, p, box) for m, im, fg in views]
     info["masks_s"] = round(time.perf_counter() - t0, 3)
     if not masks:
         return (*empty, {**info, "points": 0})

@@ -73,11 +73,39 @@ def _cpu_s() -> float:
     return r.ru_utime + r.ru_stime
 
 
+def _reset_peak_rss() -> bool:
+    """Start a new peak-memory window for this process (Linux: writing 5 to clear_refs
+    resets VmHWM, the resident high-water mark, which is also what ru_maxrss reads: after
+    this a process's ru_maxrss no longer covers its earlier stages); False where that is
+    not possible."""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+        return True
+    except OSError:
+        return False
+
+
+def _peak_rss_mb(window: bool) -> float | None:
+    """The process's resident high-water mark in MB: since `_reset_peak_rss()` when
+    `window`, else over its whole life (ru_maxrss, which nothing can reset)."""
+    if window:
+        try:
+            with open("/proc/self/status") as f:
+                for line in f:
+                    if line.startswith("VmHWM:"):
+                        return round(int(line.split()[1]) / 1024.0, 1)
+        except (OSError, ValueError, IndexError):
+            pass
+    return None
+
+
 def run_stage(folder: ScanFolder, stage: Stage, attempt: dict | None = None) -> dict:
     """Run one stage and write stages/<name>.json (also when it fails). Returns the record.
 
     `attempt` (which job attempt / farm task delivery runs it) goes into the JSON as is."""
     ctx = StageContext(folder)
+    window = _reset_peak_rss()
     started, t0, c0 = time.time(), time.perf_counter(), _cpu_s()
     status, error = "ok", None
     try:
@@ -90,6 +118,9 @@ def run_stage(folder: ScanFolder, stage: Stage, attempt: dict | None = None) -> 
     record = {"stage": stage.name, "status": status, "started_at": started,
               "wall_s": round(time.perf_counter() - t0, 6), "cpu_s": round(_cpu_s() - c0, 6),
               "pid": os.getpid(), **result}
+    peak = _peak_rss_mb(window)
+    if peak is not None:  # the stage's own peak (its process's memory included, not only its own)
+        record["peak_rss_mb"] = peak
     if error:
         record["error"] = error
     if attempt is not None:

@@ -107,3 +107,25 @@ def test_a_green_stem_gives_no_points():
     views, cr, surface = _scene(NEEDLE)
     pts, _, _, info = hidden_stem_points(iter(views), cr.cells, 1.0, surface)
     assert len(pts) == 0, info
+
+
+def test_a_view_is_kept_only_where_the_voting_cells_project(brown):
+    """At 3840 x 2748 the views' crops did not fit in 4 GiB: each view keeps only the pixels
+    that the voting cells can project to, and the votes are the same as on the whole crop."""
+    from station.reconstruct.bark import _OFFSETS, _view_masks, _votes
+
+    views, cr, _ = brown
+    centre = (cr.cells + 0.5) * 1.0
+    cells = cr.cells[(np.abs(centre[:, 0]) < 3) & (np.abs(centre[:, 2]) < 3) & (centre[:, 1] < 12)]
+    box = (cells.min(axis=0) * 1.0, (cells.max(axis=0) + 1) * 1.0)
+    p = BarkParams()
+    whole = [_view_masks(m, im, fg, 1.0, p) for m, im, fg in views]
+    cut = [_view_masks(m, im, fg, 1.0, p, box) for m, im, fg in views]
+    assert all(c.flags.size < 0.6 * w.flags.size for c, w in zip(cut, whole))
+    X1 = (cells + 0.5) * 1.0
+    X2 = ((cells[:, None, :] * 2 + _OFFSETS[None]).reshape(-1, 3) + 0.5) * 0.5
+    for a, b in zip(_votes(X1, whole, sharp=False), _votes(X1, cut, sharp=False)):
+        assert np.array_equal(a, b)
+    for a, b in zip(_votes(X2, whole, sharp=True), _votes(X2, cut, sharp=True)):
+        assert np.array_equal(a, b)
+    assert _votes(X2, cut, sharp=True)[0].sum() > 0  # the stem is among them: a real comparison

@@ -56,3 +56,19 @@ def test_a_failing_stage_stops_the_run_and_its_record_says_why(folder):
     assert seen == ["a", "a", "bb"] and not (folder.path / "stages" / "ccc.json").exists()
     rec = json.loads((folder.path / "stages" / "bb.json").read_text())
     assert rec["status"] == "failed" and rec["error"] == "bb: the scan is unusable" and rec["counts"] == {"bad": 1}
+
+
+def test_each_record_holds_its_own_stages_peak_memory(folder):
+    """A stage's `peak_rss_mb` is the process's high-water mark while that stage ran: a big
+    stage before a small one does not lend the small one its peak (which is how the 4K
+    benchmark's 6.7 GB was traced to one step)."""
+    import numpy as np
+
+    def big(ctx):
+        a = np.ones(300_000_000 // 8)  # 300 MB, touched
+        return {"counts": {"n": int(a[-1])}}
+
+    stages = {"big": Stage("big", big), "small": Stage("small", lambda ctx: {"counts": {}})}
+    recs = {r["stage"]: r for r in run_stages(folder, stages=stages)}
+    assert recs["big"]["peak_rss_mb"] > recs["small"]["peak_rss_mb"] + 250
+    assert recs["small"]["peak_rss_mb"] > 10  # the process's own memory is still in it
