@@ -62,7 +62,8 @@ class SimCamera:
     def __init__(self, name: str, world: StationWorld, intrinsics: Intrinsics, pose: Pose,
                  clock: Clock, exposure_us: float = 20_000.0, frame_interval_s: float = 0.1,
                  noise_sigma: float = 1.0, seed: int = 0, gain_db: float = 0.0,
-                 ref_exposure_us: float = 20_000.0, sub_instants: int = 3) -> None:
+                 ref_exposure_us: float = 20_000.0, sub_instants: int = 3,
+                 parallel_exposures: bool = False) -> None:
         if sub_instants < 1:
             raise ValueError(f"camera {name}: sub_instants must be >= 1, got {sub_instants}")
         if frame_interval_s <= 0:
@@ -88,6 +89,13 @@ class SimCamera:
         self._index = 0
         self._pending: float | None = None  # the instant of a trigger not yet collected
         self.sim_last_result: RenderResult | None = None
+        # triggered exposures rendered by a process of this camera's own (exposure_worker.py):
+        # the cameras of a capture render side by side; what the worker is rendering, as
+        # (camera, scene per sub-instant) to compare with the exposure collected
+        self.parallel_exposures = bool(parallel_exposures)
+        self._worker = None
+        self._submitted = None
+        self.sim_worker_frames = 0  # frames the worker rendered (a test's view of it)
 
     @property
     def camera_model(self) -> CameraModel:
@@ -100,9 +108,17 @@ class SimCamera:
         if not self._present:
             raise CameraLost(f"camera {self.name}: device not found (unplugged?)")
         self._open = True
+        if self.parallel_exposures and self._worker is None:
+            from firmware_sim.exposure_worker import ExposureWorker
+
+            self._worker = ExposureWorker(self.world.renderer.settings, self.name)  # starts meanwhile
 
     def close(self) -> None:
         self._open = False
+        self._drain()
+        if self._worker is not None:
+            self._worker.close()
+            self._worker = None
 
     def configure(self, settings: CameraSettings) -> ConfigureReport:
         self._require_open()
@@ -156,9 +172,11 @@ class SimCamera:
         return self._frame(self.clock.now(), timeout_s, triggered=False)
 
     def trigger_exposure(self) -> None:
-        """Start an exposure at the clock's now; `collect` renders and delivers it."""
+        """Start an exposure at the clock's now; `collect` renders and delivers it (with
+        `parallel_exposures`, its own process starts rendering it now)."""
         self._require_open()
         self._pending = self.clock.now()
+        self._submit(self._pending)
 
     def collect(self, timeout_s: float) -> Frame:
         """The frame exposed from the last trigger; the clock runs on to one frame period
@@ -204,8 +222,9 @@ class SimCamera:
 
     # --- simulation -------------------------------------------------------------------
 
-    def _integrate(self, t0: float, exposure_s: float) -> tuple[np.ndarray, RenderResult, int]:
-        """Average the world's radiance over the exposure; one render if nothing moves."""
+    def _instants(self, t0: float, exposure_s: float) -> list[tuple]:
+        """The world's scene (posed parts, lights, their state) at each instant rendered for
+        an exposure from t0: one if nothing moves, else `sub_instants` across it."""
         n = self.sub_instants
         times = [t0 + (k + 0.5) / n * exposure_s for k in range(n)]
         states = [self.world.state_at(t) for t in times]
@@ -217,15 +236,86 @@ class SimCamera:
         reach = PLATTER_RADIUS_MM
         still = all(abs(np.deg2rad(a - a0)) * reach < tol_mm and np.allclose(s, s0, rtol=0.0, atol=tol_mm)
                     for a, s in states[1:])
-        if still:
-            res = self.world.render_result(cam, times[n // 2])
+        return [self.world.scene_at(times[n // 2])] if still else [self.world.scene_at(t) for t in times]
+
+    def _worker_ready(self):
+        """The worker, when it renders what this camera would: the world's own renderer kind
+        and settings (a test may swap in the reference renderer)."""
+        from firmware_sim.render import Renderer
+
+        w = self._worker
+        r = self.world.renderer
+        if w is None or w.broken or type(r) is not Renderer or r.settings != w.settings:
+            return None
+        return w
+
+    def _submit(self, t0: float) -> None:
+        from firmware_sim.exposure_worker import ExposureWorkerError
+
+        self._drain()
+        w = self._worker_ready()
+        if w is None:
+            return
+        cam, scenes = self.camera_model, self._instants(t0, self.exposure_us * 1e-6)
+        try:
+            w.submit(cam, [posed for posed, _, _ in scenes], scenes[0][1], scenes[0][2])
+        except ExposureWorkerError:
+            return
+        self._submitted = (cam, scenes)
+
+    def _drain(self) -> None:
+        """Take back (and drop) an exposure the worker renders that nobody will collect."""
+        if self._submitted is not None:
+            self._submitted = None
+            try:
+                self._worker.result()
+            except Exception:  # the frame is not wanted: neither is its error
+                pass
+
+    def _submitted_result(self, cam: CameraModel, scenes: list[tuple]):
+        """The worker's render of this exposure, if it is rendering exactly it, else None."""
+        from firmware_sim.exposure_worker import ExposureWorkerError
+
+        sub = self._submitted
+        if sub is None:
+            return None
+        c = sub[0]
+        same = (c.intrinsics == cam.intrinsics and np.array_equal(c.pose.R, cam.pose.R)
+                and np.array_equal(c.pose.t, cam.pose.t) and len(sub[1]) == len(scenes) and all(
+                    a[1] == b[1] and a[2] == b[2] and len(a[0]) == len(b[0])
+                    and all(p.part is q.part and np.array_equal(p.vertices_world, q.vertices_world)
+                            for p, q in zip(a[0], b[0]))
+                    for a, b in zip(sub[1], scenes)))
+        if not same or self._worker_ready() is None:
+            self._drain()
+            return None
+        self._submitted = None
+        try:
+            got = self._worker.result()
+        except ExposureWorkerError:
+            return None
+        self.sim_worker_frames += 1
+        return got
+
+    def _integrate(self, t0: float, exposure_s: float) -> tuple[np.ndarray, RenderResult, int]:
+        """Average the world's radiance over the exposure; one render if nothing moves."""
+        cam = self.camera_model
+        scenes = self._instants(t0, exposure_s)
+        got = self._submitted_result(cam, scenes)
+        if got is not None:
+            return got
+        render = self.world.renderer.render
+        n = len(scenes)
+        if n == 1:
+            posed, lights, on = scenes[0]
+            res = render(posed, cam, lights, on)
             return res.radiance, res, 1
         # one after the other: rendered side by side on two threads they cost ~30 % more CPU
         # and ~40 % more wall time in a scan on a loaded 2-core machine (2026-12-16)
         acc = None
         mid = None
-        for k, t in enumerate(times):
-            res = self.world.render_result(cam, t)
+        for k, (posed, lights, on) in enumerate(scenes):
+            res = render(posed, cam, lights, on)
             acc = res.radiance.copy() if acc is None else acc + res.radiance
             if k == n // 2:
                 mid = res

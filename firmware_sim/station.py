@@ -111,12 +111,12 @@ class _WiredWorld(StationWorld):
         super().__init__(*args, **kwargs)
         self._coils = coils
 
-    def render_result(self, camera, t=None):
+    def scene_at(self, t=None):
         if self._coils is not None:
             lights = self._coils()
             self.light_on = {lt.channel: bool(lights[lt.channel]) if lt.channel < len(lights) else False
                              for lt in self.lights}
-        return super().render_result(camera, t)
+        return super().scene_at(t)
 
 
 class SimulatedStation:
@@ -133,6 +133,7 @@ class SimulatedStation:
         self.camera_size = camera_size
         self.with_panel = with_panel and station.panel is not None
         self.data_dir = data_dir
+        self._cameras: list = []  # the SimCameras devices() made (closed with the station)
         self.spec = load_spec(seedling_spec) if seedling_spec is not None else draw_spec(seed, species)
         self.seedling = build_seedling(self.spec)
         self.true_cameras = true_cameras(station)
@@ -172,9 +173,13 @@ class SimulatedStation:
                  tt_url, self.panel.url if self.panel else "-", getattr(self.spec, "seed", None))
         return self.station
 
-    def devices(self, clock: Clock | None = None, frame_interval_s: float = 0.05):
+    def devices(self, clock: Clock | None = None, frame_interval_s: float = 0.05,
+                parallel_exposures: bool = False):
         """The daemon's Devices over this simulator: real drivers on its links, and its
-        cameras (`SimCamera`s at the true poses and lenses) for the `sim` entries."""
+        cameras (`SimCamera`s at the true poses and lenses) for the `sim` entries.
+        `parallel_exposures`: each camera renders its triggered exposures in a process of
+        its own, so a capture's cameras render side by side (the same frames; each process
+        costs a few seconds to start, which a long scan repays)."""
         from firmware_sim.camera import SimCamera
         from station.hardware.factory import build_devices
 
@@ -188,9 +193,10 @@ class SimulatedStation:
             true = self.true_cameras[cc.name]
             cam = SimCamera(cc.name, self.world, true.at_size(cc.width, cc.height), true.pose, clock,
                             exposure_us=cc.exposure_us or 20_000.0, frame_interval_s=frame_interval_s,
-                            seed=self.seed + i)
+                            seed=self.seed + i, parallel_exposures=parallel_exposures)
             cam.native = true.intrinsics
             cameras[cc.name] = cam
+            self._cameras.append(cam)
         devices = build_devices(self.station, clock, sim_cameras=cameras)
         devices.scan_files.append(self.scan_files)
         return devices
@@ -227,6 +233,9 @@ class SimulatedStation:
         return gt
 
     def close(self) -> None:
+        for cam in self._cameras:  # their render processes, if any, end with them
+            cam.close()
+        self._cameras = []
         if self.panel is not None:
             self.panel.close()
             self.panel = None

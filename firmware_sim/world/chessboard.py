@@ -130,7 +130,15 @@ class Chessboard:
         vb, tris = box_mesh(lo, hi)
         vw = vb @ R.T + t
 
-        def albedo(points: np.ndarray, tri_ids: np.ndarray) -> np.ndarray:
-            return self.albedo_board((points - t) @ R)
+        return MeshPart(name, LABEL_BOARD, vw, tris, _BoardAlbedo(self, R, t), None, rotates_with_table, True)
 
-        return MeshPart(name, LABEL_BOARD, vw, tris, albedo, None, rotates_with_table, True)
+
+class _BoardAlbedo:
+    """The board's albedo at placed points (a class, not a closure: picklable, so the
+    board can go to a camera's render process, firmware_sim/exposure_worker.py)."""
+
+    def __init__(self, board: "Chessboard", R: np.ndarray, t: np.ndarray) -> None:
+        self.board, self.R, self.t = board, R, t
+
+    def __call__(self, points: np.ndarray, tri_ids: np.ndarray) -> np.ndarray:
+        return self.board.albedo_board((points - self.t) @ self.R)

@@ -74,15 +74,23 @@ class BlockSpec:
         R = rotation_y(self.yaw_deg)
         t = np.array([self.center_xz[0], 0.0, self.center_xz[1]])
 
-        def albedo(points: np.ndarray, tri_ids: np.ndarray) -> np.ndarray:
-            pb = (points - t) @ R  # block frame, y from 0 (platter) to sy
-            face = np.asarray(tri_ids).astype(int) // 2  # box_mesh: 2 triangles per face,
-            axis = face // 2  # 2 faces per axis
-            a = np.take_along_axis(pb, ((axis + 1) % 3)[:, None], 1)[:, 0]
-            b = np.take_along_axis(pb, ((axis + 2) % 3)[:, None], 1)[:, 0]
-            return _block_print(a, b, face)
+        return MeshPart("block", LABEL_BLOCK, vb @ R.T + t, tris, _BlockAlbedo(R, t), None, True, True)
 
-        return MeshPart("block", LABEL_BLOCK, vb @ R.T + t, tris, albedo, None, True, True)
+
+class _BlockAlbedo:
+    """The block's printed faces at rest points (a class, not a closure: a part goes to a
+    camera's render process by pickle, firmware_sim/exposure_worker.py)."""
+
+    def __init__(self, R: np.ndarray, t: np.ndarray) -> None:
+        self.R, self.t = R, t
+
+    def __call__(self, points: np.ndarray, tri_ids: np.ndarray) -> np.ndarray:
+        pb = (points - self.t) @ self.R  # block frame, y from 0 (platter) to sy
+        face = np.asarray(tri_ids).astype(int) // 2  # box_mesh: 2 triangles per face,
+        axis = face // 2  # 2 faces per axis
+        a = np.take_along_axis(pb, ((axis + 1) % 3)[:, None], 1)[:, 0]
+        b = np.take_along_axis(pb, ((axis + 2) % 3)[:, None], 1)[:, 0]
+        return _block_print(a, b, face)
 
 
 def _hash01(i: np.ndarray, j: np.ndarray, k: np.ndarray) -> np.ndarray:
@@ -124,7 +132,18 @@ def platter_part(radius_mm: float = PLATTER_RADIUS_MM, thickness_mm: float = PLA
     tris.append(np.stack([np.full(n, bc), b0 + i, b0 + j], 1))
     tris = np.concatenate(tris).astype(np.int32)
 
-    def albedo(points: np.ndarray, tri_ids: np.ndarray) -> np.ndarray:
+    return MeshPart("platter", LABEL_PLATTER, verts, tris, _PlatterAlbedo(radius_mm), None, True, True)
+
+
+class _PlatterAlbedo:
+    """The platter's dark grey with its tick marks, index and ring line (a class, not a
+    closure: picklable, as _BlockAlbedo)."""
+
+    def __init__(self, radius_mm: float) -> None:
+        self.radius_mm = radius_mm
+
+    def __call__(self, points: np.ndarray, tri_ids: np.ndarray) -> np.ndarray:
+        radius_mm = self.radius_mm
         r = np.hypot(points[:, 0], points[:, 2])
         th = np.degrees(np.arctan2(points[:, 2], points[:, 0])) % 360.0
         out = np.tile(np.array([0.065, 0.065, 0.07]), (len(points), 1))
@@ -135,8 +154,6 @@ def platter_part(radius_mm: float = PLATTER_RADIUS_MM, thickness_mm: float = PLA
         out[tick | ring_line] = (0.15, 0.15, 0.16)
         out[index] = (0.20, 0.19, 0.18)
         return out
-
-    return MeshPart("platter", LABEL_PLATTER, verts, tris, albedo, None, True, True)
 
 
 class StationWorld:
@@ -248,9 +265,14 @@ class StationWorld:
 
     # --- rendering --------------------------------------------------------------------
 
+    def scene_at(self, t: float | None = None) -> tuple[list[Posed], tuple[Light, ...], dict[int, bool]]:
+        """What a render at t draws: the posed parts and the lights with their state now."""
+        return self.posed(t), tuple(self.lights), dict(self.light_on)
+
     def render_result(self, camera: CameraModel, t: float | None = None) -> RenderResult:
         """Linear radiance plus label / depth / part maps (ground truth for tests, masks)."""
-        return self.renderer.render(self.posed(t), camera, self.lights, self.light_on)
+        posed, lights, on = self.scene_at(t)
+        return self.renderer.render(posed, camera, lights, on)
 
     def render(self, camera: CameraModel, t: float | None = None, gain: float = 1.0,
                noise_sigma_dn: float = 0.0, seed: int = 0) -> np.ndarray:

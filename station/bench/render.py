@@ -106,13 +106,19 @@ def measure(frames: int = 3, seed: int = 0, resolutions=RESOLUTIONS, reference: 
         out["reference_images_per_s"] = ref_ips
         out["speedup"] = {k: round(ips[k] / ref_ips[k], 2) for k in ips}
     if scan_views > 0:
+        # as `station scan --sim` makes it (each camera's captures in a process of its own),
+        # and beside it with every render in the scan's process, as before
         out[f"scan_{scan_views}x2_wall_s"] = round(scan_wall_s(scan_views, seed), 1)
+        out[f"scan_{scan_views}x2_one_process_wall_s"] = round(scan_wall_s(scan_views, seed, parallel=False), 1)
+        out["scan_render_processes_speedup"] = round(out[f"scan_{scan_views}x2_one_process_wall_s"]
+                                                     / max(out[f"scan_{scan_views}x2_wall_s"], 1e-9), 3)
     return out
 
 
-def scan_wall_s(views: int = 72, seed: int = 0) -> float:
+def scan_wall_s(views: int = 72, seed: int = 0, parallel: bool = True) -> float:
     """Wall seconds of a simulated scan as `station scan --sim` makes it (the default
-    station's two cameras at 1280 x 916, adaptive settle, 320 px settle frames)."""
+    station's two cameras at 1280 x 916, adaptive settle, 320 px settle frames, each
+    camera's captures rendered in its own process unless `parallel` is False)."""
     from firmware_sim.station import SimulatedStation
     from station.clock import VirtualClock
     from station.config import DEFAULT_PROFILE, DEFAULT_STATION
@@ -125,7 +131,8 @@ def scan_wall_s(views: int = 72, seed: int = 0) -> float:
         t0 = time.perf_counter()
         sim = SimulatedStation(st, clock, seed=seed, data_dir=Path(tmp))
         sst = sim.start()
-        devices = sim.devices(frame_interval_s=prof.settle.camera_frame_interval_s())
+        devices = sim.devices(frame_interval_s=prof.settle.camera_frame_interval_s(),
+                              parallel_exposures=parallel)
         try:
             d = Daemon(sst, prof, devices, clock, data_dir=Path(tmp), views=views, settle_width=320,
                        queue_jobs=False)

@@ -33,6 +33,9 @@ def add_station_args(p: argparse.ArgumentParser, required: bool = False) -> None
     p.add_argument("--views", type=int, help="views per scan (default: the profile's)")
     p.add_argument("--settle-width", type=int, default=320,
                    help="settle frames at most this wide (binned / scaled; default 320 px)")
+    p.add_argument("--no-render-processes", action="store_true",
+                   help="with --sim: every camera renders in this process (default: each camera renders its "
+                        "captures in a process of its own, side by side; the same images)")
 
 
 def register(sub) -> None:
@@ -84,7 +87,8 @@ def open_station(args, data_dir: Path | None, real_pause_s: float = 0.0):
                                data_dir=data_dir)
         sst = sim.start()
         try:
-            devices = sim.devices(frame_interval_s=prof.settle.camera_frame_interval_s())
+            devices = sim.devices(frame_interval_s=prof.settle.camera_frame_interval_s(),
+                                  parallel_exposures=not getattr(args, "no_render_processes", False))
         except BaseException:
             sim.close()
             raise
