@@ -33,6 +33,7 @@ PIXEL_FORMATS = ("RGB8", "RGB8Packed")
 EXPOSURE_RANGE_US = (20.0, 1_000_000.0)
 GAIN_RANGE_DB = (0.0, 24.0)
 MIN_SIZE = 16
+_AHEAD_MISSES_MAX = 4  # frames rendered ahead for nothing (net of those used) before it stops
 
 
 _NOISE_POOL: ThreadPoolExecutor | None = None
@@ -94,7 +95,8 @@ class SimCamera:
         # (camera, scene per sub-instant) to compare with the exposure collected
         self.parallel_exposures = bool(parallel_exposures)
         self._worker = None
-        self._submitted = None
+        self._submitted = None  # (instant, camera, scenes) of the exposure the worker renders
+        self._ahead_misses = 0  # settle frames rendered ahead that no grab wanted (net of hits)
         self.sim_worker_frames = 0  # frames the worker rendered (a test's view of it)
 
     @property
@@ -169,7 +171,23 @@ class SimCamera:
 
     def grab(self, timeout_s: float) -> Frame:
         self._require_open()
-        return self._frame(self.clock.now(), timeout_s, triggered=False)
+        t0 = self.clock.now()
+        if self.parallel_exposures:
+            self._render_ahead(t0)
+        return self._frame(t0, timeout_s, triggered=False)
+
+    def _render_ahead(self, t0: float) -> None:
+        """Let the worker render the frame one period after this one while this one renders
+        here. The settle loop grabs its frames in back-to-back pairs (station/settle.py), so
+        the second of a pair comes exactly then; a frame that was itself rendered ahead
+        starts nothing (the next grab follows a gap). A camera whose frames ahead keep
+        going unused stops rendering ahead (`_ahead_misses`)."""
+        sub = self._submitted
+        if sub is not None and sub[0] == t0:
+            return  # this frame is being rendered ahead: the next one comes after a gap
+        if self._ahead_misses > _AHEAD_MISSES_MAX:
+            return
+        self._submit(t0 + max(self.frame_interval_s, self.exposure_us * 1e-6))
 
     def trigger_exposure(self) -> None:
         """Start an exposure at the clock's now; `collect` renders and delivers it (with
@@ -261,31 +279,36 @@ class SimCamera:
             w.submit(cam, [posed for posed, _, _ in scenes], scenes[0][1], scenes[0][2])
         except ExposureWorkerError:
             return
-        self._submitted = (cam, scenes)
+        self._submitted = (t0, cam, scenes)
 
     def _drain(self) -> None:
         """Take back (and drop) an exposure the worker renders that nobody will collect."""
         if self._submitted is not None:
             self._submitted = None
+            self._ahead_misses += 1
             try:
                 self._worker.result()
             except Exception:  # the frame is not wanted: neither is its error
                 pass
 
-    def _submitted_result(self, cam: CameraModel, scenes: list[tuple]):
-        """The worker's render of this exposure, if it is rendering exactly it, else None."""
+    def _submitted_result(self, t0: float, cam: CameraModel, scenes: list[tuple]):
+        """The worker's render of the exposure at t0, if it is rendering exactly it, else
+        None (one it renders for a later instant is left to that frame's grab)."""
         from firmware_sim.exposure_worker import ExposureWorkerError
 
         sub = self._submitted
-        if sub is None:
+        if sub is None or sub[0] > t0:
             return None
-        c = sub[0]
+        if sub[0] < t0:  # an instant gone by: nobody will collect it
+            self._drain()
+            return None
+        c = sub[1]
         same = (c.intrinsics == cam.intrinsics and np.array_equal(c.pose.R, cam.pose.R)
-                and np.array_equal(c.pose.t, cam.pose.t) and len(sub[1]) == len(scenes) and all(
+                and np.array_equal(c.pose.t, cam.pose.t) and len(sub[2]) == len(scenes) and all(
                     a[1] == b[1] and a[2] == b[2] and len(a[0]) == len(b[0])
                     and all(p.part is q.part and np.array_equal(p.vertices_world, q.vertices_world)
                             for p, q in zip(a[0], b[0]))
-                    for a, b in zip(sub[1], scenes)))
+                    for a, b in zip(sub[2], scenes)))
         if not same or self._worker_ready() is None:
             self._drain()
             return None
@@ -295,13 +318,14 @@ class SimCamera:
         except ExposureWorkerError:
             return None
         self.sim_worker_frames += 1
+        self._ahead_misses = max(self._ahead_misses - 1, -_AHEAD_MISSES_MAX)
         return got
 
     def _integrate(self, t0: float, exposure_s: float) -> tuple[np.ndarray, RenderResult, int]:
         """Average the world's radiance over the exposure; one render if nothing moves."""
         cam = self.camera_model
         scenes = self._instants(t0, exposure_s)
-        got = self._submitted_result(cam, scenes)
+        got = self._submitted_result(t0, cam, scenes)
         if got is not None:
             return got
         render = self.world.renderer.render

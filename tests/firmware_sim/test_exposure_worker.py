@@ -18,7 +18,7 @@ from firmware_sim.world.population import draw_spec
 from firmware_sim.world.scene import StationWorld, demo_cameras
 from firmware_sim.world.seedling import build_seedling
 from station.clock import VirtualClock
-from station.hardware.protocols import grab_together
+from station.hardware.protocols import CameraSettings, grab_together
 
 W, H = 320, 229
 SEED = 3
@@ -100,3 +100,37 @@ def test_a_dead_worker_leaves_the_camera_rendering_on_its_own(serial, caplog):
     assert used == [1, 3]  # the front camera's worker rendered view 0 only
     assert _same(frames, par)
     assert "render process lost" in caplog.text
+
+
+def test_settle_frames_rendered_ahead_are_the_ones_the_settle_sees():
+    """The daemon's settle (two cameras taking turns, two back-to-back frames a sample):
+    with each camera rendering the second frame of its pair in its process, the frames,
+    motions and the decision are those of the cameras alone, and about half the frames
+    came from the processes."""
+    from station.settle import wait_settled
+
+    def settle(parallel):
+        clock, world, cams = _rig(parallel)
+        frames = []
+        try:
+            for c in cams:
+                c.configure(CameraSettings(width=160, height=115))
+                grab = c.grab
+                c.grab = lambda timeout_s, grab=grab: frames.append(grab(timeout_s)) or frames[-1]
+            move = world.motion.plan(clock.now(), 5.0, 45.0, 180.0)
+            clock.sleep(move.t_end - 0.15 - clock.now())  # from the end of the move: blurred frames first
+            res = wait_settled(cams, clock, threshold_px=0.3, consecutive=3, frame_interval_s=0.05,
+                               max_wait_s=3.0, full_width=[640, 640])
+            used = sum(c.sim_worker_frames for c in cams)
+        finally:
+            for c in cams:
+                c.close()
+        return res, [f.image for f in frames], used
+
+    one, one_frames, none = settle(False)
+    par, par_frames, used = settle(True)
+    assert none == 0 and one.frames >= 8 and max(one.motions_px) > 1.0  # it watched a real sway
+    assert (par.settle_time_s, par.frames, par.settled, par.motions_px) == \
+        (one.settle_time_s, one.frames, one.settled, one.motions_px)
+    assert len(par_frames) == len(one_frames) and all(np.array_equal(a, b) for a, b in zip(par_frames, one_frames))
+    assert used >= one.frames // 2 - 1
