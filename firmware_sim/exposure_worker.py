@@ -19,6 +19,7 @@ a worker that died, or any transport error makes the camera render that exposure
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import multiprocessing
 import pickle
@@ -93,7 +94,7 @@ class ExposureWorker:
         self._forget: list[int] = []
         self._busy = False
         self.broken = False
-        self.settings = settings
+        self.settings = dataclasses.replace(settings)  # a copy: settings changed later in place no longer match
 
     def _wait_ready(self) -> None:
         if self._ready:

@@ -93,8 +93,11 @@ def measure(frames: int = 3, seed: int = 0, resolutions=RESOLUTIONS, reference: 
             ref_ips[key] = _grab_rate(cam, world, clock, frames)[0]
             world.renderer = fast
     fast.clear_cache()
+    capture_ips = _capture_rates(world, clock, resolutions, frames, seed)
     out = {
         "images_per_s": ips,
+        # both cameras of a capture, each rendering in its own process (as a scan's captures)
+        "capture_images_per_s": capture_ips,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "first_image_s": first,
         "antialiased_pixel_fraction": edge,
@@ -112,6 +115,38 @@ def measure(frames: int = 3, seed: int = 0, resolutions=RESOLUTIONS, reference: 
         out[f"scan_{scan_views}x2_one_process_wall_s"] = round(scan_wall_s(scan_views, seed, parallel=False), 1)
         out["scan_render_processes_speedup"] = round(out[f"scan_{scan_views}x2_one_process_wall_s"]
                                                      / max(out[f"scan_{scan_views}x2_wall_s"], 1e-9), 3)
+    return out
+
+
+def _capture_rates(world, clock, resolutions, frames: int, seed: int) -> dict:
+    """Images per second of two-camera captures (front and oblique triggered together, each
+    camera rendering in its own process), over `frames` fresh views per resolution."""
+    from firmware_sim.camera import SimCamera
+    from firmware_sim.world.scene import demo_cameras
+    from station.hardware.protocols import CameraSettings, grab_together
+
+    models = demo_cameras(3840, 2748)
+    cams = [SimCamera(n, world, m.intrinsics, m.pose, clock, noise_sigma=1.0, seed=seed + i,
+                      parallel_exposures=True) for i, (n, m) in enumerate(models.items())]
+    out = {}
+    try:
+        for c in cams:
+            c.open()
+        for w, h in resolutions:
+            for c in cams:
+                c.configure(CameraSettings(width=w, height=h))
+            spent = 0.0
+            for k in range(frames + 1):  # the first capture starts the processes and their caches
+                m = world.motion.plan(clock.now(), 5.0, 45.0, 180.0)
+                clock.sleep(m.t_end - clock.now() + 120.0)
+                t0 = time.perf_counter()
+                grab_together(cams, 5.0)
+                if k:
+                    spent += time.perf_counter() - t0
+            out[f"{w}x{h}"] = 2 * frames / spent
+    finally:
+        for c in cams:
+            c.close()
     return out
 
 
