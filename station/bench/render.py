@@ -93,11 +93,14 @@ def measure(frames: int = 3, seed: int = 0, resolutions=RESOLUTIONS, reference: 
             ref_ips[key] = _grab_rate(cam, world, clock, frames)[0]
             world.renderer = fast
     fast.clear_cache()
-    capture_ips = _capture_rates(world, clock, resolutions, frames, seed)
+    capture_ips = _capture_rates(world, clock, resolutions, frames, seed, parallel=True)
+    capture_one = _capture_rates(world, clock, resolutions, frames, seed, parallel=False)
     out = {
         "images_per_s": ips,
         # both cameras of a capture, each rendering in its own process (as a scan's captures)
         "capture_images_per_s": capture_ips,
+        "capture_one_process_images_per_s": capture_one,  # the same captures, rendered one after the other
+        "capture_render_processes_speedup": {k: round(capture_ips[k] / capture_one[k], 3) for k in capture_ips},
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "first_image_s": first,
         "antialiased_pixel_fraction": edge,
@@ -118,16 +121,17 @@ def measure(frames: int = 3, seed: int = 0, resolutions=RESOLUTIONS, reference: 
     return out
 
 
-def _capture_rates(world, clock, resolutions, frames: int, seed: int) -> dict:
+def _capture_rates(world, clock, resolutions, frames: int, seed: int, parallel: bool) -> dict:
     """Images per second of two-camera captures (front and oblique triggered together, each
-    camera rendering in its own process), over `frames` fresh views per resolution."""
+    camera rendering in its own process when `parallel`, else one after the other in this
+    one), over `frames` fresh views per resolution."""
     from firmware_sim.camera import SimCamera
     from firmware_sim.world.scene import demo_cameras
     from station.hardware.protocols import CameraSettings, grab_together
 
     models = demo_cameras(3840, 2748)
     cams = [SimCamera(n, world, m.intrinsics, m.pose, clock, noise_sigma=1.0, seed=seed + i,
-                      parallel_exposures=True) for i, (n, m) in enumerate(models.items())]
+                      parallel_exposures=parallel) for i, (n, m) in enumerate(models.items())]
     out = {}
     try:
         for c in cams:

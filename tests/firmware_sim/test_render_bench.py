@@ -16,6 +16,8 @@ def test_measure_reports_images_per_second_and_memory():
     assert all(v > 0 for v in fig["images_per_s"].values())
     assert set(fig["capture_images_per_s"]) == {"160x115", "320x229"}  # two cameras, own processes
     assert all(v > 0 for v in fig["capture_images_per_s"].values())
+    assert set(fig["capture_one_process_images_per_s"]) == set(fig["capture_render_processes_speedup"]) \
+        == {"160x115", "320x229"}
     assert set(fig["reference_images_per_s"]) == set(fig["speedup"]) == {"160x115", "320x229"}
     assert fig["peak_rss_mb"] > 50
     assert fig["triangles"] > 1000  # the default seedling, platter and block
