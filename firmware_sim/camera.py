@@ -33,6 +33,9 @@ PIXEL_FORMATS = ("RGB8", "RGB8Packed")
 EXPOSURE_RANGE_US = (20.0, 1_000_000.0)
 GAIN_RANGE_DB = (0.0, 24.0)
 MIN_SIZE = 16
+# a triggered exposure larger than this renders here: its maps (~230 MB at 3840 x 2748) cost
+# more to send back than rendering side by side saves (bench render: 0.91 x at 4K)
+_WORKER_MAX_PIXELS = 1_500_000
 _AHEAD_MISSES_MAX = 4  # frames rendered ahead for nothing (net of those used) before it stops
 
 
@@ -191,10 +194,11 @@ class SimCamera:
 
     def trigger_exposure(self) -> None:
         """Start an exposure at the clock's now; `collect` renders and delivers it (with
-        `parallel_exposures`, its own process starts rendering it now)."""
+        `parallel_exposures`, its own process starts rendering it now, up to 1.5 Mpx)."""
         self._require_open()
         self._pending = self.clock.now()
-        self._submit(self._pending)
+        if self.intrinsics.width * self.intrinsics.height <= _WORKER_MAX_PIXELS:
+            self._submit(self._pending)
 
     def collect(self, timeout_s: float) -> Frame:
         """The frame exposed from the last trigger; the clock runs on to one frame period
