@@ -22,7 +22,8 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from firmware_sim.render import RenderResult, draw_noise, sensor_image
+from firmware_sim.exposure_worker import ExposureWorker, ExposureWorkerError
+from firmware_sim.render import Renderer, RenderResult, draw_noise, render_exposure, sensor_image
 from firmware_sim.world.scene import PLATTER_RADIUS_MM, StationWorld
 from station.camera_model import CameraModel, Intrinsics, Pose
 from station.clock import Clock
@@ -60,6 +61,17 @@ def _noise_pool() -> ThreadPoolExecutor:
         return _NOISE_POOL
 
 
+def _same_exposure(cam_a: CameraModel, scenes_a, cam_b: CameraModel, scenes_b) -> bool:
+    """Whether two exposures render the same: the same camera, and at every instant the same
+    parts at the same vertices under the same lights."""
+    return (cam_a.intrinsics == cam_b.intrinsics and np.array_equal(cam_a.pose.R, cam_b.pose.R)
+            and np.array_equal(cam_a.pose.t, cam_b.pose.t) and len(scenes_a) == len(scenes_b)
+            and all(la == lb and oa == ob and len(pa) == len(pb)
+                    and all(p.part is q.part and np.array_equal(p.vertices_world, q.vertices_world)
+                            for p, q in zip(pa, pb))
+                    for (pa, la, oa), (pb, lb, ob) in zip(scenes_a, scenes_b)))
+
+
 class SimCamera:
     """`Camera` protocol over `StationWorld`; `pose` is world -> camera (OpenCV frame)."""
 
@@ -93,9 +105,8 @@ class SimCamera:
         self._index = 0
         self._pending: float | None = None  # the instant of a trigger not yet collected
         self.sim_last_result: RenderResult | None = None
-        # triggered exposures rendered by a process of this camera's own (exposure_worker.py):
-        # the cameras of a capture render side by side; what the worker is rendering, as
-        # (camera, scene per sub-instant) to compare with the exposure collected
+        # triggered exposures and settle frames ahead rendered by a process of this camera's
+        # own (exposure_worker.py): the cameras of a capture render side by side
         self.parallel_exposures = bool(parallel_exposures)
         self._worker = None
         self._submitted = None  # (instant, camera, scenes) of the exposure the worker renders
@@ -114,8 +125,6 @@ class SimCamera:
             raise CameraLost(f"camera {self.name}: device not found (unplugged?)")
         self._open = True
         if self.parallel_exposures and self._worker is None:
-            from firmware_sim.exposure_worker import ExposureWorker
-
             self._worker = ExposureWorker(self.world.renderer.settings, self.name)  # starts meanwhile
 
     def close(self) -> None:
@@ -263,8 +272,6 @@ class SimCamera:
     def _worker_ready(self):
         """The worker, when it renders what this camera would: the world's own renderer kind
         and settings (a test may swap in the reference renderer)."""
-        from firmware_sim.render import Renderer
-
         w = self._worker
         r = self.world.renderer
         if w is None or w.broken or type(r) is not Renderer or r.settings != w.settings:
@@ -272,15 +279,13 @@ class SimCamera:
         return w
 
     def _submit(self, t0: float) -> None:
-        from firmware_sim.exposure_worker import ExposureWorkerError
-
         self._drain()
         w = self._worker_ready()
         if w is None:
             return
         cam, scenes = self.camera_model, self._instants(t0, self.exposure_us * 1e-6)
         try:
-            w.submit(cam, [posed for posed, _, _ in scenes], scenes[0][1], scenes[0][2])
+            w.submit(cam, scenes)
         except ExposureWorkerError:
             return
         self._submitted = (t0, cam, scenes)
@@ -298,23 +303,11 @@ class SimCamera:
     def _submitted_result(self, t0: float, cam: CameraModel, scenes: list[tuple]):
         """The worker's render of the exposure at t0, if it is rendering exactly it, else
         None (one it renders for a later instant is left to that frame's grab)."""
-        from firmware_sim.exposure_worker import ExposureWorkerError
-
         sub = self._submitted
         if sub is None or sub[0] > t0:
             return None
-        if sub[0] < t0:  # an instant gone by: nobody will collect it
-            self._drain()
-            return None
-        c = sub[1]
-        same = (c.intrinsics == cam.intrinsics and np.array_equal(c.pose.R, cam.pose.R)
-                and np.array_equal(c.pose.t, cam.pose.t) and len(sub[2]) == len(scenes) and all(
-                    a[1] == b[1] and a[2] == b[2] and len(a[0]) == len(b[0])
-                    and all(p.part is q.part and np.array_equal(p.vertices_world, q.vertices_world)
-                            for p, q in zip(a[0], b[0]))
-                    for a, b in zip(sub[2], scenes)))
-        if not same or self._worker_ready() is None:
-            self._drain()
+        if sub[0] < t0 or not _same_exposure(sub[1], sub[2], cam, scenes) or self._worker_ready() is None:
+            self._drain()  # an instant gone by, or the world changed since: nobody will collect it
             return None
         self._submitted = None
         try:
@@ -330,24 +323,7 @@ class SimCamera:
         cam = self.camera_model
         scenes = self._instants(t0, exposure_s)
         got = self._submitted_result(t0, cam, scenes)
-        if got is not None:
-            return got
-        render = self.world.renderer.render
-        n = len(scenes)
-        if n == 1:
-            posed, lights, on = scenes[0]
-            res = render(posed, cam, lights, on)
-            return res.radiance, res, 1
-        # one after the other: rendered side by side on two threads they cost ~30 % more CPU
-        # and ~40 % more wall time in a scan on a loaded 2-core machine (2026-12-16)
-        acc = None
-        mid = None
-        for k, (posed, lights, on) in enumerate(scenes):
-            res = render(posed, cam, lights, on)
-            acc = res.radiance.copy() if acc is None else acc + res.radiance
-            if k == n // 2:
-                mid = res
-        return acc / np.float32(n), mid, n
+        return got if got is not None else render_exposure(self.world.renderer, cam, scenes)
 
     def _require_open(self) -> None:
         if not self._present:

@@ -41,9 +41,9 @@ class ExposureWorkerError(RuntimeError):
 
 
 def _serve(conn, settings: RenderSettings) -> None:
-    """The worker's loop: ("render", camera, [(key, vertices), ...] per instant, lights,
-    light_on, {key: part} new, [keys] to forget) -> ("ok", radiance, mid result, n)."""
-    from firmware_sim.render import Renderer
+    """The worker's loop: ("render", camera, [([(key, vertices), ...], lights, light_on)
+    per instant], {key: part} new, [keys] to forget) -> ("ok", radiance, mid result, n)."""
+    from firmware_sim.render import Renderer, render_exposure
 
     renderer = Renderer(settings)
     parts: dict[int, object] = {}
@@ -55,25 +55,14 @@ def _serve(conn, settings: RenderSettings) -> None:
             return
         if msg[0] == "stop":
             return
-        _, camera, instants, lights, light_on, new_parts, forget = msg
+        _, camera, instants, new_parts, forget = msg
         for k in forget:
             parts.pop(k, None)
         parts.update(new_parts)
         try:
-            acc, mid = None, None
-            n = len(instants)
-            for k, posed_keys in enumerate(instants):
-                posed = [Posed(parts[key], v) for key, v in posed_keys]
-                res = renderer.render(posed, camera, lights, light_on)
-                if n == 1:
-                    acc, mid = res.radiance, res
-                    break
-                # the arithmetic of SimCamera._integrate, in its order: the same floats
-                acc = res.radiance.copy() if acc is None else acc + res.radiance
-                if k == n // 2:
-                    mid = res
-            radiance = acc if n == 1 else acc / np.float32(n)
-            conn.send(("ok", radiance, mid, n))  # one pickle: a radiance that is mid's goes once
+            scenes = [([Posed(parts[key], v) for key, v in keyed], lights, on) for keyed, lights, on in instants]
+            # one pickle: a radiance that is mid's own goes once
+            conn.send(("ok", *render_exposure(renderer, camera, scenes)))
         except Exception as e:  # the camera raises it as its own render would have
             conn.send(("error", e))
 
@@ -105,30 +94,30 @@ class ExposureWorker:
             raise ExposureWorkerError(f"camera {self.name}: its render process sent no ready")
         self._ready = True
 
-    def submit(self, camera, instants: Sequence[Sequence[Posed]], lights: Sequence[Light],
-               light_on: dict[int, bool] | None) -> None:
-        """Start rendering an exposure: the posed parts at each sub-instant (averaged)."""
+    def submit(self, camera, scenes: Sequence[tuple[Sequence[Posed], Sequence[Light], dict[int, bool]]]) -> None:
+        """Start rendering an exposure: its scene (posed parts, lights, light_on) at each
+        sub-instant, averaged as `render_exposure` does."""
         if self.broken:
             raise ExposureWorkerError(f"camera {self.name}: its render process failed earlier")
         if self._busy:
             raise ExposureWorkerError(f"camera {self.name}: an exposure is still being rendered")
         new: dict[int, object] = {}
-        keyed = []
-        for posed in instants:
-            row = []
+        instants = []
+        for posed, lights, on in scenes:
+            keyed = []
             for p in posed:
                 key = id(p.part)
                 if key in self._parts and self._parts[key] is p.part:
                     self._parts.move_to_end(key)
                 elif key not in new:
                     new[key] = p.part
-                row.append((key, p.vertices_world))
-            keyed.append(row)
+                keyed.append((key, p.vertices_world))
+            instants.append((keyed, tuple(lights), dict(on or {})))
         try:
             self._wait_ready()
             # Connection.send pickles the whole message before it writes a byte: a part that
             # cannot be pickled leaves the pipe as it was
-            self._conn.send(("render", camera, keyed, tuple(lights), dict(light_on or {}), new, self._forget))
+            self._conn.send(("render", camera, instants, new, self._forget))
         except (pickle.PicklingError, AttributeError, TypeError) as e:
             raise ExposureWorkerError(f"camera {self.name}: a part cannot go to the render process ({e})") from None
         except (OSError, EOFError, ExposureWorkerError) as e:

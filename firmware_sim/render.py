@@ -965,6 +965,24 @@ def _edge_mask(part: np.ndarray, depth: np.ndarray, radiance: np.ndarray,
 _NOISE_STEP = 1 << 22  # noise is drawn in slices of this many values (part of the byte stream)
 
 
+def render_exposure(renderer, camera: CameraModel, scenes) -> tuple[np.ndarray, RenderResult, int]:
+    """An exposure's radiance averaged over its instants, each a scene (posed parts, lights,
+    light_on); (radiance, the middle instant's result, the count). Used by the camera and
+    by its render process (firmware_sim/exposure_worker.py), so both make the same floats."""
+    n = len(scenes)
+    acc = mid = None
+    # one after the other: rendered side by side on two threads they cost ~30 % more CPU
+    # and ~40 % more wall time in a scan on a loaded 2-core machine (2026-12-16)
+    for k, (posed, lights, on) in enumerate(scenes):
+        res = renderer.render(posed, camera, lights, on)
+        if n == 1:
+            return res.radiance, res, 1
+        acc = res.radiance.copy() if acc is None else acc + res.radiance
+        if k == n // 2:
+            mid = res
+    return acc / np.float32(n), mid, n
+
+
 def draw_noise(rng: np.random.Generator, size: int) -> list[np.ndarray]:
     """The read-noise draws `sensor_image` makes for a frame of `size` values (unit normal,
     float32, in its slices): drawn ahead, e.g. on another thread while the frame renders."""

@@ -36,11 +36,16 @@ def register(sub) -> None:
     p.set_defaults(func=_run)
 
 
+def _turn(world, clock) -> None:
+    """Turn the table one 5 degree step and wait until the sway is long gone (one render per grab)."""
+    m = world.motion.plan(clock.now(), 5.0, 45.0, 180.0)
+    clock.sleep(m.t_end - clock.now() + 120.0)
+
+
 def _grab_rate(cam, world, clock, frames: int) -> tuple[float, float]:
     """(images per second over `frames` fresh views, seconds of the first one)."""
     def fresh_view():
-        m = world.motion.plan(clock.now(), 5.0, 45.0, 180.0)
-        clock.sleep(m.t_end - clock.now() + 120.0)  # the sway is long gone: one render per grab
+        _turn(world, clock)
         clear = getattr(world.renderer, "clear_cache", None)
         if clear is not None:
             clear()  # nothing kept from the frame before (a scan's capture has nothing to reuse)
@@ -141,8 +146,7 @@ def _capture_rates(world, clock, resolutions, frames: int, seed: int, parallel: 
                 c.configure(CameraSettings(width=w, height=h))
             spent = 0.0
             for k in range(frames + 1):  # the first capture starts the processes and their caches
-                m = world.motion.plan(clock.now(), 5.0, 45.0, 180.0)
-                clock.sleep(m.t_end - clock.now() + 120.0)
+                _turn(world, clock)
                 t0 = time.perf_counter()
                 grab_together(cams, 5.0)
                 if k:
