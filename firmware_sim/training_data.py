@@ -120,18 +120,26 @@ def transfer_labels(points: np.ndarray, mesh) -> tuple[np.ndarray, np.ndarray]:
     return lab.astype(np.uint8), d.astype(np.float32)
 
 
-def read_cloud(path: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(xyz float32, rgb uint8, normals float32) of a station cloud PLY (stages/cloud.ply)."""
-    import open3d as o3d
+def read_cloud(path: Path) -> dict[str, np.ndarray]:
+    """xyz float32, rgb uint8, normals float32 and hidden_stem uint8 (the reconstruction's
+    bark flags, 0 where the cloud has none) of a station cloud PLY (stages/cloud.ply)."""
+    from station.cloud_io import read_ply
 
     if not path.is_file():
         raise TrainingDataError(f"{path}: missing (the reconstruction wrote no cloud)")
-    pc = o3d.io.read_point_cloud(str(path))
-    xyz = np.asarray(pc.points, np.float32)
-    rgb = (np.clip(np.round(np.asarray(pc.colors) * 255.0), 0, 255).astype(np.uint8)
-           if pc.has_colors() else np.zeros((len(xyz), 3), np.uint8))
-    nrm = np.asarray(pc.normals, np.float32) if pc.has_normals() else np.zeros((len(xyz), 3), np.float32)
-    return xyz, rgb, nrm
+    try:
+        v = read_ply(path)
+    except ValueError as e:
+        raise TrainingDataError(str(e)) from None
+    n = len(v["x"])
+
+    def stack(names, dtype):
+        return (np.stack([v[k] for k in names], axis=1).astype(dtype) if set(names) <= v.keys()
+                else np.zeros((n, len(names)), dtype))
+
+    return {"xyz": stack(("x", "y", "z"), np.float32), "rgb": stack(("red", "green", "blue"), np.uint8),
+            "normals": stack(("nx", "ny", "nz"), np.float32),
+            "hidden_stem": np.asarray(v["hidden_stem"], np.uint8) if "hidden_stem" in v else np.zeros(n, np.uint8)}
 
 
 def stem_length_mm(mesh) -> float:
@@ -156,7 +164,8 @@ def label_scan(scan: Path) -> dict:
         raise TrainingDataError(f"{rec_file}: transform: missing (the reconstruction stopped before the "
                                 f"pot frame: {rec.get('error', 'no reason given')})")
     mesh, offset = load_truth_pot_frame(scan, np.asarray(rec["transform"], np.float64))
-    xyz, rgb, nrm = read_cloud(scan / "stages" / "cloud.ply")
+    cloud = read_cloud(scan / "stages" / "cloud.ply")
+    xyz = cloud["xyz"]
     t0 = time.perf_counter()
     label, dist = transfer_labels(xyz, mesh)
     counts = {c: int((label == i).sum()) for i, c in enumerate(CLASSES)}
@@ -169,6 +178,7 @@ def label_scan(scan: Path) -> dict:
              "p95_dist_mm": float(np.percentile(dist, 95)) if len(dist) else None,
              "stem_points_per_mm": counts["stem"] / stem_len if stem_len > 0 else None,
              "true_stem_length_mm": stem_len, "frame_offset_mm": offset,
+             "hidden_stem_points": int(np.count_nonzero(cloud["hidden_stem"])),
              "transfer_s": round(time.perf_counter() - t0, 3)}
     qc = rec.get("qc", {})
     acc = rec.get("accuracy") or {}
@@ -177,7 +187,7 @@ def label_scan(scan: Path) -> dict:
              "points_raw": (rec.get("points") or {}).get("raw"),
              "accuracy": {k: acc.get(k) for k in ("mean_dist_mm", "stem_mean_dist_mm", "stem_completeness_1mm",
                                                    "height_rel_err", "scale_rel_err") if k in acc}}
-    return {"arrays": {"xyz": xyz, "rgb": rgb, "normals": nrm, "label": label, "dist_mm": dist},
+    return {"arrays": {**cloud, "label": label, "dist_mm": dist},
             "stats": stats, "reconstruction": recon}
 
 
@@ -626,6 +636,92 @@ def generate(data: Path, split: str, species: list[str], seeds: list[int], confi
         summary["stopped"] = True
         print(f"train data: stopped on request after {done} seedling(s); the folder is consistent, run again "
               f"to continue", file=stream, flush=True)
+    return summary
+
+
+def find_scans(roots: list[Path]) -> list[Path]:
+    """Reconstructed simulated scan folders at or under `roots` (a folder with
+    ground_truth.json and stages/reconstruction.json), sorted."""
+    found = set()
+    for root in map(Path, roots):
+        if not root.is_dir():
+            raise TrainingDataError(f"--from-scans: {root}: no such folder")
+        for gt in [root / "ground_truth.json", *root.rglob("ground_truth.json")]:
+            if gt.is_file() and (gt.parent / "stages" / "reconstruction.json").is_file():
+                found.add(gt.parent.resolve())
+    return sorted(found)
+
+
+def _scan_config(scan: Path) -> ScanConfig:
+    """The configuration a scan was made at, from its scan.json and its manifest's first image."""
+    try:
+        views = int(json.loads((scan / "scan.json").read_text())["views"])
+        with open(scan / "manifest.jsonl") as f:
+            first = json.loads(f.readline())
+        w, h = int(first["width"]), int(first["height"])
+    except (OSError, ValueError, KeyError, TypeError) as e:
+        raise TrainingDataError(f"{scan}: scan.json views / manifest.jsonl width, height: unreadable ({e})") from None
+    return ScanConfig(w, h, views, "fixed" if first.get("settle_mode") == "fixed" else "profile")
+
+
+def import_scans(data: Path, split: str, roots: list[Path], *, redo: bool = False, stream=sys.stderr) -> dict:
+    """Label simulated scans that were already scanned and reconstructed elsewhere (for
+    example `station bench traits`' kept scans) into `split`, exactly as `generate` labels
+    its own: the seedling's species and seed come from its ground_truth.json, the
+    configuration from the scan. Splits stay disjoint; done seedlings are skipped."""
+    if split not in SPLITS:
+        raise TrainingDataError(f"--split: {split!r}: expected one of {', '.join(SPLITS)}")
+    data = Path(data)
+    scans = find_scans(roots)
+    if not scans:
+        raise TrainingDataError(f"--from-scans: no reconstructed simulated scan (ground_truth.json and "
+                                f"stages/reconstruction.json) under {', '.join(map(str, roots))}")
+    summary = {"skipped": 0, "ok": 0, "qc_failed": 0, "recon_failed": 0, "error": 0}
+    code = code_version()
+    lo, hi = SEED_RANGES[split]
+    t0 = time.perf_counter()
+    for i, scan in enumerate(scans, 1):
+        gt_file = scan / "ground_truth.json"
+        try:
+            gt = json.loads(gt_file.read_text())
+            species, seed = str(gt["species"]), int(gt["seed"])
+        except (ValueError, KeyError, TypeError) as e:
+            raise TrainingDataError(f"{gt_file}: species / seed: unreadable ({e})") from None
+        key = entry_key(split, species, seed)
+        if not lo <= seed <= hi:
+            print(f"train data: note: {species} seed {seed} is outside the {split} range {lo}-{hi} of the seed "
+                  f"allocation", file=stream)
+        doc = read_dataset(data)
+        for other in SPLITS:
+            e = doc["seedlings"].get(entry_key(other, species, seed))
+            if other != split and e and e.get("status") in DONE:
+                raise TrainingDataError(f"{data / 'dataset.json'}: {species} seed {seed} is already in split "
+                                        f"{other!r}: splits must be disjoint ({scan})")
+        if not redo and is_done(doc, data, split, species, seed):
+            summary["skipped"] += 1
+            continue
+        cfg = _scan_config(scan)
+        entry = {"species": species, "seed": seed, "split": split, "code": code, "created_at": time.time(),
+                 "imported_from": str(scan), "config": asdict(cfg) | {"cameras": len(json.loads(
+                     (scan / "scan.json").read_text()).get("cameras", [])), "key": cfg.key,
+                     "station_config": cfg.is_station}}
+        got = label_scan(scan)
+        passed = got["reconstruction"]["qc_passed"]
+        usable = passed or block_check_only(got["reconstruction"]["qc_reasons"])
+        entry.update(status="ok" if usable else "qc_failed", reason=None, points=got["stats"]["points"],
+                     **{k: v for k, v in got["stats"].items() if k != "points"}, reconstruction=got["reconstruction"],
+                     qc_passed=passed)
+        out = cloud_path(data, split, species, seed, rejected=not usable)
+        entry["file"] = str(out.relative_to(data))
+        meta = {k: entry[k] for k in ("species", "seed", "split", "config", "code", "status", "reason", "qc_passed",
+                                      "imported_from")}
+        meta["frame"] = "pot frame (stages/cloud.ply): rim centre at origin, +y up, mm"
+        write_bytes_atomic(out, npz_bytes(got["arrays"], meta))
+        record_entry(data, key, entry)
+        summary[entry["status"]] += 1
+        print(f"{_bar(i, len(scans), t0)}  {key} {cfg.key}: {entry['status']} {entry['points']} points, "
+              f"{entry['hidden_stem_points']} bark-flagged, dist {entry['mean_dist_mm']:.2f} mm  ({scan})",
+              file=stream, flush=True)
     return summary
 
 

@@ -17,7 +17,10 @@ def register_data(tsub) -> None:
     p.add_argument("--data", type=Path, required=True, help="the training-data folder (made if missing)")
     p.add_argument("--split", required=True, choices=("train", "val", "test"))
     p.add_argument("--species", default="massoniana,millet", help="comma-separated (default massoniana,millet)")
-    p.add_argument("--seeds", required=True, help="seeds, e.g. 1000-1039 or 2000,2001 (train 1000-1999, "
+    p.add_argument("--from-scans", type=Path, nargs="+", metavar="DIR",
+                   help="instead of scanning: label the reconstructed simulated scans found under DIR (e.g. "
+                        "`station bench traits`' kept scans); their species and seed come from each scan")
+    p.add_argument("--seeds", help="seeds, e.g. 1000-1039 or 2000,2001 (train 1000-1999, "
                                                   "val 2000-2099, test 3000-3099)")
     p.add_argument("--size", help="camera resolution WxH (default the station's 1280x916)")
     p.add_argument("--views", type=int, help="views per scan (default 72)")
@@ -37,13 +40,21 @@ def register_data(tsub) -> None:
 
 
 def _data(args) -> int:
-    from firmware_sim.training_data import TrainingDataError, config_from_args, generate, parse_seeds, parse_species
+    from firmware_sim.training_data import (TrainingDataError, config_from_args, generate, import_scans, parse_seeds,
+                                            parse_species)
 
+    if (args.seeds is None) == (args.from_scans is None):
+        print("station train data: give --seeds (scan new seedlings) or --from-scans (label kept scans)",
+              file=sys.stderr)
+        return 2
     try:
-        cfg = config_from_args(args.size, args.views, args.settle)
-        summary = generate(args.data, args.split, parse_species(args.species), parse_seeds(args.seeds), cfg,
-                           jobs=max(1, args.jobs), keep_scans=args.keep_scans, redo=args.redo,
-                           calibration=args.calibration, any_config=args.any_config)
+        if args.from_scans:
+            summary = import_scans(args.data, args.split, args.from_scans, redo=args.redo)
+        else:
+            cfg = config_from_args(args.size, args.views, args.settle)
+            summary = generate(args.data, args.split, parse_species(args.species), parse_seeds(args.seeds), cfg,
+                               jobs=max(1, args.jobs), keep_scans=args.keep_scans, redo=args.redo,
+                               calibration=args.calibration, any_config=args.any_config)
     except TrainingDataError as e:
         print(f"station train data: {e}", file=sys.stderr)
         return 2

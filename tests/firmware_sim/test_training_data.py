@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 import yaml
 
-from firmware_sim.training_data import (ScanConfig, TrainingDataError, generate, label_scan, load_truth_pot_frame,
-                                        parse_seeds, parse_species, transfer_labels)
+from firmware_sim.training_data import (ScanConfig, TrainingDataError, generate, import_scans, label_scan,
+                                        load_truth_pot_frame, parse_seeds, parse_species, transfer_labels)
 
 ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT / "tests" / "reconstruct"))
@@ -131,6 +131,21 @@ def test_generator_end_to_end_and_resume(tmp_path):
     assert [e["label_counts"][c] for c in ("pot", "stem", "leaf")] == counts.tolist()
     assert counts[0] > 0 and counts[2] > 0  # the pot and the needles are there
     assert e["mean_dist_mm"] < 5.0 and e["frame_offset_mm"] < 3.0  # labels from the right surfaces
+
+    # the kept scan, labelled into another folder from its own folder (`--from-scans`): the
+    # same arrays, the reconstruction's bark flags carried; into this folder it would put
+    # one seedling in two splits
+    kept = data / "scratch" / "scans"
+    imported = import_scans(tmp_path / "imported", "test", [kept])
+    e3 = json.loads((tmp_path / "imported" / "dataset.json").read_text())["seedlings"]["test/massoniana_5"]
+    assert imported["ok"] + imported["qc_failed"] == 1 and e3["config"]["key"] == "320x229_v12_fixed"
+    with np.load(data / e["file"]) as z, np.load(tmp_path / "imported" / e3["file"]) as z3:
+        for k in ("xyz", "rgb", "label", "hidden_stem"):
+            np.testing.assert_array_equal(z[k], z3[k])
+        assert z3["hidden_stem"].dtype == np.uint8 and e3["hidden_stem_points"] == np.count_nonzero(z3["hidden_stem"])
+    assert import_scans(tmp_path / "imported", "test", [kept])["skipped"] == 1
+    with pytest.raises(TrainingDataError, match="already in split 'train'"):
+        import_scans(data, "test", [kept])
 
     # a second run makes nothing
     before = (data / "dataset.json").read_bytes(), (data / e["file"]).stat().st_mtime_ns
