@@ -36,18 +36,14 @@ def segment_folder(out, model: str = MODEL) -> dict:
         res = segment_cloud(pts, rgb, model=model)
     except SegmentationInputError as e:
         raise StageFailed(f"{src.name}: {e}", {"qc": {"passed": False, "reasons": [str(e)]}}) from None
-    labels = res.labels.copy()
-    # Bark the reconstruction saw through the needle crown (cloud.ply's `hidden_stem`, from
-    # the views' colours, docs/reconstruction.md) is stem by how it was found; the model,
-    # trained on clouds that had no such points, calls most of them leaf. So is the stem
-    # below the rim that the views saw against the soil (`hidden_stem` 2).
+    labels = res.labels
+    # the reconstruction's bark flags are carried, not applied: the traits stage adds them
+    # to the stem for the skeleton (station/segment/bark.py says why)
     flags = np.asarray(v["hidden_stem"]).astype(np.uint8) if "hidden_stem" in v else None
     hidden = flags > 0 if flags is not None else np.zeros(len(pts), bool)
-    relabelled = int(np.count_nonzero(hidden & (labels != 1)))
-    labels[hidden] = 1
     colours = CLASS_COLOURS[labels]
     fields = {"label": labels}
-    if flags is not None:  # carried on: the traits measure the stem's width on surfaces the cameras saw
+    if flags is not None:
         fields["hidden_stem"] = flags
     write_ply(out / "segments.ply", pts.astype(np.float32), colours, fields=fields,
               comments=["station segmentation: label 0 pot, 1 stem, 2 leaf; pot frame, mm",
@@ -61,8 +57,8 @@ def segment_folder(out, model: str = MODEL) -> dict:
     return {"model": {"name": info["model"], "version": info["model_version"], "file": info["model_file"]},
             "counts": {**counts, "points": info["points"]},
             "fractions": {n: round(counts[n] / max(info["points"], 1), 4) for n in CLASS_NAMES},
-            "hidden_stem": {"points": int(np.count_nonzero(hidden)), "relabelled_stem": relabelled,
-                            "model_counts": info["counts"]},
+            "hidden_stem": {"points": int(np.count_nonzero(hidden)),
+                            "called_stem": int(np.count_nonzero(hidden & (labels == 1)))},
             "inference": {k: info[k] for k in ("passes", "points_per_pass", "points_voted", "normalisation")},
             "time_s": info["time_s"], "outputs": files}
 

@@ -62,6 +62,7 @@ def top_cut(stages_dir) -> str | None:
 def run(ctx) -> dict:
     from station.traits.cloud_read import CloudReadError, read_cloud
     from station.traits.pipeline import analyse, summary
+    from station.segment.bark import with_bark_evidence
     from station.traits.report import append_results_csv, csv_row
 
     out = ctx.out_dir
@@ -77,12 +78,17 @@ def run(ctx) -> dict:
         raise StageFailed(f"stages/{SEGMENTS} has no 'label' property", {"messages": ["segments without labels"]})
     doc = ctx.folder.status()
     profile = ctx.profile()
-    inferred = np.asarray(cloud.fields["hidden_stem"]) > 0 if "hidden_stem" in cloud.fields else None
+    flags = np.asarray(cloud.fields["hidden_stem"]) if "hidden_stem" in cloud.fields else None
+    inferred = flags > 0 if flags is not None else None
+    # the reconstruction's bark flags say where the stem runs: they join the stem for the skeleton
+    labels, bark_added = with_bark_evidence(cloud.fields["label"], flags)
     ground_y = soil_level(out)
-    rec, _ = analyse(cloud.points, cloud.fields["label"], out, profile.traits,
+    rec, _ = analyse(cloud.points, labels, out, profile.traits,
                      title=f"{doc.get('plant_id')}  {doc.get('scan_id')}  ({profile.name})", inferred=inferred,
                      ground_y=ground_y, top_cut=top_cut(out))
     rec["soil_y_mm"] = ground_y
+    rec["bark_flagged_stem_points"] = {"points": int(np.count_nonzero(inferred)) if inferred is not None else 0,
+                                       "added_to_stem": bark_added}
     data_dir = data_dir_of(ctx.folder)
     if data_dir is not None:
         meta = {"scan_id": doc.get("scan_id"), "plant_id": doc.get("plant_id"), "species": profile.species,

@@ -37,24 +37,26 @@ def test_stage_writes_labelled_coloured_cloud_record_and_pictures(tmp_path):
         assert (out / f"segments_{view}.png").read_bytes()[:4] == b"\x89PNG"
 
 
-def test_bark_the_reconstruction_saw_through_the_crown_is_stem(tmp_path):
-    """cloud.ply's `hidden_stem` points (bark voted through the needle crown) come out stem,
-    whatever the model says; the record counts them and keeps the model's own counts."""
+def test_the_reconstructions_bark_flags_are_carried_not_applied(tmp_path):
+    """cloud.ply's `hidden_stem` flags reach segments.ply unchanged beside the network's own
+    labels (the traits stage adds them to the stem; station/segment/bark.py says why), and
+    the record counts them and how many of them the network calls stem."""
     from firmware_sim.world.surface_dataset import surface_cloud
+    from station.segment import segment_cloud
 
     xyz, rgb, lab = surface_cloud("massoniana", 1004, 4000)
     hidden = np.zeros(len(xyz), np.uint8)
-    leaves = np.flatnonzero(lab == 2)
-    hidden[leaves[::4]] = 1  # flag points the model will call leaf
+    hidden[np.flatnonzero(lab == 2)[::4]] = 1  # flag points the network will call leaf
     (tmp_path / "stages").mkdir()
     write_ply(tmp_path / "stages" / "cloud.ply", xyz, rgb, np.zeros_like(xyz), fields={"hidden_stem": hidden})
     rec = run_stage(ScanFolder(tmp_path), STAGES["segmentation"])
     v = read_ply(tmp_path / "stages" / "segments.ply")
-    assert np.all(v["label"][hidden == 1] == 1)
+    net = segment_cloud(xyz, rgb).labels
+    np.testing.assert_array_equal(v["label"], net)
+    np.testing.assert_array_equal(v["hidden_stem"], hidden)
     assert rec["hidden_stem"]["points"] == int(hidden.sum())
-    assert 0 < rec["hidden_stem"]["relabelled_stem"] <= int(hidden.sum())
+    assert rec["hidden_stem"]["called_stem"] == int(np.count_nonzero((hidden == 1) & (net == 1))) < hidden.sum()
     assert rec["counts"]["stem"] == int(np.count_nonzero(v["label"] == 1))
-    assert rec["counts"]["stem"] == rec["hidden_stem"]["model_counts"]["stem"] + rec["hidden_stem"]["relabelled_stem"]
 
 
 def test_a_missing_or_degenerate_cloud_fails_the_stage_with_a_reason(tmp_path):

@@ -137,3 +137,26 @@ def test_a_plant_taller_than_the_frame_gets_no_height_but_the_rest(tmp_path):
     record["frame_top"] = {"views_cut": {"front": [10, 72], "oblique": [72, 72]}, "plant_top_in_view": True}
     (folder.path / "stages/reconstruction.json").write_text(json.dumps(record))
     assert run_stage(folder, traits_stage.STAGE)["plant_height_mm"] == seen["plant_height_mm"]
+
+
+def test_bark_flagged_points_join_the_stem_for_the_skeleton(tmp_path):
+    """segments.ply's `hidden_stem` flags (the reconstruction's bark in the crown) say where
+    the stem runs: the traits stage adds them to the stem, so a stem the network called
+    leaf above 40 mm is still measured to its top when those points carry the flag."""
+    seedling = build_seedling(draw_spec(3, "massoniana"))
+    gt = ground_truth(seedling)
+    s = sample_surface(seedling, 40000, np.random.default_rng(3))
+    pts = s.points - [0, gt["rim_y_mm"], 0]
+    upper_stem = (s.labels == 1) & (pts[:, 1] > 40.0)
+    labels = np.where(upper_stem, 2, s.labels).astype(np.uint8)  # the network's miss
+    flags = upper_stem.astype(np.uint8)
+    length = {}
+    for name, fields in (("unflagged", {"label": labels}), ("flagged", {"label": labels, "hidden_stem": flags})):
+        folder = _scan(tmp_path / name, "massoniana-1y.yaml")
+        write_ply(folder.path / "stages/segments.ply", pts, label_colours(labels), fields=fields)
+        run_stage(folder, traits_stage.STAGE)
+        doc = json.loads((folder.path / "stages/traits.json").read_text())
+        length[name] = doc["stem_length_mm"]
+    assert doc["bark_flagged_stem_points"] == {"points": int(flags.sum()), "added_to_stem": int(flags.sum())}
+    assert length["flagged"] == pytest.approx(gt["stem_length_mm"], rel=0.08)
+    assert length["unflagged"] is None or length["unflagged"] < 0.5 * gt["stem_length_mm"]
