@@ -88,3 +88,51 @@ def test_a_trained_model_labels_every_point_of_a_cloud(tiny_model):
     assert r.labels.shape == (n,) and r.labels.dtype == np.uint8 and r.labels.max() <= 2
     assert r.info["passes"] == 4 and r.info["points_voted"] < n  # the rest interpolated
     assert sum(r.info["counts"].values()) == n
+
+
+def test_bark_flag_channels_start_from_a_model_without_them_and_reach_the_onnx(tiny_model, tmp_path):
+    """--init from a model without the bark channels: the widened layers keep the old
+    weights and start the new channels at zero, so with no flag set the new model gives the
+    old one's logits; exported, the model lists the channels and segment_cloud feeds them
+    (flags change its output once those weights are not zero)."""
+    from station.train.model import SegNet
+    from station.train.segmentation import _tensors, export_onnx, load_init
+
+    state = torch.load(tiny_model / "station.pt", map_location="cpu", weights_only=True)
+    _, meta = load_model(str(tiny_model / "station.onnx"))
+    old_cfg = prep.NetConfig.from_dict(meta["net"])
+    assert old_cfg.features == prep.FEATURES and not old_cfg.bark
+    cfg = prep.NetConfig(old_cfg.n_points, old_cfg.levels, prep.FEATURES + prep.BARK_FEATURES)
+    old, new = SegNet("station", old_cfg, meta["width"]), SegNet("station", cfg, meta["width"])
+    old.load_state_dict(state)
+    grown = load_init(new, state)
+    assert grown and all(k.endswith("weight") for k in grown)
+    rng = np.random.default_rng(1)
+    xyz = rng.uniform(-1, 1, (2, cfg.n_points, 3))
+    rgb = rng.integers(0, 255, (cfg.n_points, 3))
+    f_old = np.stack([prep.features(x, rgb) for x in xyz])
+    f_new = np.stack([prep.features(x, rgb, None, cfg.features) for x in xyz])
+    assert f_new.shape[-1] == 9 and not f_new[..., 7:].any()
+    old.eval(), new.eval()
+    with torch.no_grad():
+        a = old(*_tensors(prep.graph_inputs(xyz, f_old, old_cfg), old_cfg)).numpy()
+        b = new(*_tensors(prep.graph_inputs(xyz, f_new, cfg), cfg)).numpy()
+    np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+    with torch.no_grad():
+        for k in grown:  # make the flags matter, then export and run through onnxruntime
+            dict(new.named_parameters())[k][:, -2:] = 1.0
+    path = tmp_path / "bark.onnx"
+    export_onnx(new, path, {"name": "station", "version": "test", "net": cfg.to_dict(), "width": meta["width"]})
+    assert load_model(str(path))[1]["net"]["features"][-2:] == ["bark_crown", "bark_below_rim"]
+    from firmware_sim.world.surface_dataset import surface_cloud
+
+    pts, col, _ = surface_cloud("massoniana", 1003, 3000)
+    flags = np.zeros(len(pts), np.uint8)
+    flags[::3] = 1
+    plain = segment_cloud(pts, col, model=str(path))
+    flagged = segment_cloud(pts, col, model=str(path), bark=flags)
+    assert flagged.info["bark_flags_used"] and not plain.info["bark_flags_used"]
+    assert not np.allclose(plain.probs, flagged.probs)
+    with pytest.raises(prep.SegmentationInputError, match="hidden_stem: 2 flags"):
+        segment_cloud(pts, col, model=str(path), bark=flags[:2])
