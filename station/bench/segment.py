@@ -52,26 +52,24 @@ def bench(data: Path, models=MODELS, split: str = "test", limit: int | None = No
     clouds = []
     for f in files:
         with np.load(f, allow_pickle=False) as z:
-            clouds.append((f.stem, z["xyz"], z["rgb"], z["label"], z["hidden_stem"] if "hidden_stem" in z.files else None))
+            clouds.append((f.stem, z["xyz"], z["rgb"], z["label"]))
     out = {"models": {}, "test_seedlings": len(clouds), "split": split, "data": str(data),
-           "points_per_seedling": round(float(np.mean([len(c[1]) for c in clouds])), 1), "seed_paper": SEED_FIGURES,
-           "seedlings_with_bark_flags": sum(c[4] is not None for c in clouds)}
+           "points_per_seedling": round(float(np.mean([len(c[1]) for c in clouds])), 1), "seed_paper": SEED_FIGURES}
     species = sorted({name.rpartition("_")[0] for name, *_ in clouds})
     for model in models:
         _, meta = load_model(model)
         cm = np.zeros((3, 3), np.int64)
         per_species = {s: np.zeros((3, 3), np.int64) for s in species}
         times = []
-        for name, xyz, rgb, lab, bark in clouds:
+        for name, xyz, rgb, lab in clouds:
             t0 = time.perf_counter()
-            res = segment_cloud(xyz, rgb, model=model, bark=bark)
+            res = segment_cloud(xyz, rgb, model=model)
             times.append(time.perf_counter() - t0)
             c = _confusion(res.labels, lab)
             cm += c
             per_species[name.rpartition("_")[0]] += c
         out["models"][model] = {**figures_of(cm), "infer_s_per_seedling": round(float(np.mean(times)), 3),
                                 "version": meta.get("version"), "points_per_pass": meta["net"]["n_points"],
-                                "bark_flags_input": "bark_crown" in meta["net"].get("features", []),
                                 "per_species": {s: figures_of(m) for s, m in per_species.items()},
                                 "confusion": cm.tolist()}
     return out

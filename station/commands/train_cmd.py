@@ -41,9 +41,6 @@ def _register_segmentation(tsub) -> None:
     p.add_argument("--init", type=Path, default=None, metavar="PT",
                    help="start from the weights of an earlier run (its <model>.pt; same model and sizes)")
     p.add_argument("--no-full-val", action="store_true", help="skip the exported model's whole-cloud val figures")
-    p.add_argument("--bark-flags", action="store_true",
-                   help="two more input channels: the reconstruction's bark flags (hidden_stem; with --init from "
-                        "a model without them, their weights start at zero)")
     p.set_defaults(func=_run_segmentation)
 
 
@@ -62,8 +59,7 @@ def _run_segmentation(args) -> int:
                       patience=args.patience, time_budget_min=args.time_budget_min, threads=args.threads,
                       limit_train=args.limit_train, limit_val=args.limit_val, max_steps=args.max_steps,
                       full_val=not args.no_full_val, extra_train=tuple(str(d) for d in args.extra_train),
-                      init=str(args.init) if args.init else None, include_rejected=args.include_rejected,
-                      bark_flags=args.bark_flags)
+                      init=str(args.init) if args.init else None, include_rejected=args.include_rejected)
     try:
         card = train(args.data, args.out, cfg, log=lambda m: print(m, flush=True))
     except DataFolderError as e:

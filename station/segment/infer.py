@@ -84,15 +84,13 @@ def pass_order(n: int, n_in: int, min_passes: int, max_passes: int, rng: np.rand
     return np.concatenate(perms)[:need].reshape(passes, n_in)
 
 
-def segment_cloud(points, colours=None, model: str = "station", units_mm: float = 1.0, *, bark=None, min_passes: int = 4,
+def segment_cloud(points, colours=None, model: str = "station", units_mm: float = 1.0, *, min_passes: int = 4,
                   max_passes: int | None = None, coverage: float = 4.0, smooth_k: int = 8, smooth_radius: float = 0.01,
                   batch: int = 16, seed: int = 0, threads: int = 2) -> SegmentResult:
     """Labels (0 pot, 1 stem, 2 leaf) for every point of one plant's cloud.
 
     points: (N, 3) in the aligned frame (y up, along the stem), in units of `units_mm` mm;
-    colours: (N, 3) uint8 (or 0..1 floats) or None; bark: (N,) the reconstruction's
-    hidden_stem flags (stages/cloud.ply) for a model that takes them, else ignored (None:
-    none flagged, as for another scanner's cloud). Raises SegmentationInputError on a
+    colours: (N, 3) uint8 (or 0..1 floats) or None. Raises SegmentationInputError on a
     cloud that cannot be segmented (empty, NaN, a scale no seedling has, too few points)."""
     t0 = time.perf_counter()
     P, C = prep.check_cloud(points, colours, units_mm)
@@ -100,7 +98,7 @@ def segment_cloud(points, colours=None, model: str = "station", units_mm: float 
     cfg = prep.NetConfig.from_dict(meta["net"])
     frame = prep.frame_of(P)
     xyz_n = (P - frame.origin) / frame.scale
-    feats = prep.features(xyz_n, C if meta.get("colour", True) else None, bark, cfg.features)
+    feats = prep.features(xyz_n, C if meta.get("colour", True) else None)
     rng = np.random.default_rng(seed)
     if max_passes is None:  # the network's work is bounded in points, whatever its pass size
         max_passes = max(min_passes, MAX_POINT_PASSES // cfg.n_points)
@@ -135,8 +133,7 @@ def segment_cloud(points, colours=None, model: str = "station", units_mm: float 
             "model_file": model_path(model).name, "points": int(len(P)), "passes": int(len(order)),
             "points_per_pass": cfg.n_points, "points_voted": int(voted.sum()), "units_mm": float(units_mm),
             "coverage": coverage, "smooth": {"k": smooth_k, "radius": smooth_radius},
-            "colour_used": C is not None, "bark_flags_used": bool(cfg.bark and bark is not None),
-            "normalisation": frame.to_dict(),
+            "colour_used": C is not None, "normalisation": frame.to_dict(),
             "counts": {n: int(c) for n, c in zip(CLASS_NAMES, counts)},
             "time_s": {"prep": round(t_prep, 3), "network": round(t_net, 3), "smooth": round(t_smooth, 3),
                        "total": round(time.perf_counter() - t0, 3)}}

@@ -26,10 +26,6 @@ MIN_EXTENT_MM = 20.0
 MAX_EXTENT_MM = 3000.0
 BASE_FRACTION = 0.15  # of the height: the part whose box centre is the plant's axis
 FEATURES = ("x", "y", "z", "r", "g", "b", "radius")  # per-point network input channels
-# optional channels: the reconstruction's bark flags (cloud.ply `hidden_stem` 1 and 2, one-hot;
-# 0 for a cloud without them, e.g. from another scanner): a model trained with them lists them
-# in its `net.features`
-BARK_FEATURES = ("bark_crown", "bark_below_rim")
 
 
 class SegmentationInputError(ValueError):
@@ -52,22 +48,13 @@ class NetConfig:
     n_points: int = 2048
     levels: tuple[Level, ...] = (Level(512, 16, 0.05), Level(128, 16, 0.1), Level(32, 16, 0.2),
                                  Level(8, 8, 0.4))
-    features: tuple[str, ...] = FEATURES  # input channels, in order
-
-    @property
-    def bark(self) -> bool:
-        return BARK_FEATURES[0] in self.features
 
     def to_dict(self) -> dict:
-        return {"n_points": self.n_points, "levels": [[lv.m, lv.k, lv.radius] for lv in self.levels],
-                "features": list(self.features)}
+        return {"n_points": self.n_points, "levels": [[lv.m, lv.k, lv.radius] for lv in self.levels]}
 
     @classmethod
     def from_dict(cls, d: dict) -> "NetConfig":
-        feats = tuple(d.get("features", FEATURES))  # models made before the key: the 7 base channels
-        if feats not in (FEATURES, FEATURES + BARK_FEATURES):
-            raise ValueError(f"net.features: {list(feats)}: not a channel set this station knows")
-        return cls(int(d["n_points"]), tuple(Level(int(m), int(k), float(r)) for m, k, r in d["levels"]), feats)
+        return cls(int(d["n_points"]), tuple(Level(int(m), int(k), float(r)) for m, k, r in d["levels"]))
 
 
 def check_cloud(points, colours=None, units_mm: float = 1.0) -> tuple[np.ndarray, np.ndarray | None]:
@@ -128,21 +115,13 @@ def frame_of(points_mm: np.ndarray) -> Frame:
     return Frame(origin, float(max((hi - lo).max() / 2, 1e-9)))
 
 
-def features(xyz_n: np.ndarray, colours: np.ndarray | None, bark: np.ndarray | None = None,
-             channels: tuple[str, ...] = FEATURES) -> np.ndarray:
-    """(N, C) float32 network input: normalised xyz, colour in [-0.5, 0.5] (0 when absent),
-    distance to the vertical axis (frame_of's centre), and, when `channels` has them, the
-    bark flags one-hot (`bark` the hidden_stem values; None: none flagged)."""
+def features(xyz_n: np.ndarray, colours: np.ndarray | None) -> np.ndarray:
+    """(N, 7) float32 network input: normalised xyz, colour in [-0.5, 0.5] (0 when absent),
+    distance to the vertical axis (frame_of's centre)."""
     n = len(xyz_n)
     rgb = np.zeros((n, 3)) if colours is None else np.asarray(colours, np.float64) / 255.0 - 0.5
     radius = np.hypot(xyz_n[:, 0], xyz_n[:, 2])[:, None]
-    cols = [xyz_n, rgb, radius]
-    if BARK_FEATURES[0] in channels:
-        flags = np.zeros(n, np.uint8) if bark is None else np.asarray(bark).reshape(-1)
-        if len(flags) != n:
-            raise SegmentationInputError(f"hidden_stem: {len(flags)} flags for {n} points")
-        cols += [(flags == 1)[:, None], (flags == 2)[:, None]]
-    return np.concatenate(cols, axis=1).astype(np.float32)
+    return np.concatenate([xyz_n, rgb, radius], axis=1).astype(np.float32)
 
 
 def farthest_point_sample(xyz: np.ndarray, m: int, start=0) -> np.ndarray:

@@ -32,14 +32,14 @@ def segment_folder(out, model: str = MODEL) -> dict:
         raise StageFailed(str(e)) from None
     pts = np.stack([v["x"], v["y"], v["z"]], axis=1)
     rgb = np.stack([v["red"], v["green"], v["blue"]], axis=1) if {"red", "green", "blue"} <= v.keys() else None
-    flags = np.asarray(v["hidden_stem"]).astype(np.uint8) if "hidden_stem" in v else None
     try:
-        res = segment_cloud(pts, rgb, model=model, bark=flags)
+        res = segment_cloud(pts, rgb, model=model)
     except SegmentationInputError as e:
         raise StageFailed(f"{src.name}: {e}", {"qc": {"passed": False, "reasons": [str(e)]}}) from None
     labels = res.labels
-    # the reconstruction's bark flags are an input of the network, not a label: the traits
-    # stage adds the flagged points to the stem for the skeleton (station/segment/bark.py)
+    # the reconstruction's bark flags are carried, not applied: the traits stage adds them
+    # to the stem for the skeleton (station/segment/bark.py says why)
+    flags = np.asarray(v["hidden_stem"]).astype(np.uint8) if "hidden_stem" in v else None
     hidden = flags > 0 if flags is not None else np.zeros(len(pts), bool)
     colours = CLASS_COLOURS[labels]
     fields = {"label": labels}

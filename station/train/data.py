@@ -32,7 +32,6 @@ class Cloud:
     xyz: np.ndarray  # (N,3) float64 mm
     rgb: np.ndarray  # (N,3) uint8
     label: np.ndarray  # (N,) uint8
-    bark: np.ndarray | None = None  # (N,) uint8 the reconstruction's hidden_stem flags (None: the file has none)
 
 
 def read_manifest(data: Path) -> dict:
@@ -56,7 +55,6 @@ def load_split(data: Path, split: str, limit: int | None = None, folder: str = "
         try:
             with np.load(f, allow_pickle=False) as z:
                 xyz, rgb, label = z["xyz"].astype(np.float64), z["rgb"].astype(np.uint8), z["label"].astype(np.uint8)
-                bark = z["hidden_stem"].astype(np.uint8) if "hidden_stem" in z.files else None
         except (KeyError, ValueError, OSError) as e:
             raise DataFolderError(f"{f}: cannot read xyz / rgb / label: {e}") from e
         if xyz.ndim != 2 or xyz.shape[1] != 3 or rgb.shape != xyz.shape or label.shape != (len(xyz),):
@@ -65,9 +63,7 @@ def load_split(data: Path, split: str, limit: int | None = None, folder: str = "
             raise DataFolderError(f"{f}: label values must be 0 pot, 1 stem, 2 leaf; found {int(label.max())}")
         if len(xyz) < prep.MIN_POINTS:
             continue
-        if bark is not None and bark.shape != label.shape:
-            raise DataFolderError(f"{f}: hidden_stem {bark.shape} does not match label {label.shape}")
-        out.append(Cloud(f.stem, xyz, rgb, label, bark))
+        out.append(Cloud(f.stem, xyz, rgb, label))
     return out
 
 
@@ -92,7 +88,6 @@ class Augment:
     colour: float = 0.15  # brightness / contrast / per-channel gain spread
     no_colour_p: float = 0.1  # train sometimes without colour, for clouds that have none
     no_pot_p: float = 0.15  # sometimes only the plant: clouds from elsewhere may have no pot
-    no_bark_p: float = 0.2  # sometimes no bark flags: clouds from elsewhere have none
 
 
 def _rot(axis: np.ndarray, angle: float) -> np.ndarray:
@@ -106,7 +101,6 @@ def sample(cloud: Cloud, cfg: prep.NetConfig, rng: np.random.Generator, aug: Aug
     """(normalised xyz (n, 3), features (n, C), labels (n,), FPS start) of one pass of
     n = cfg.n_points points drawn from the cloud; aug None: no augmentation."""
     xyz, rgb, lab = cloud.xyz, cloud.rgb, cloud.label
-    bark = cloud.bark if cloud.bark is not None else np.zeros(len(xyz), np.uint8)
     use_colour = True
     if aug is not None:
         keep = np.ones(len(xyz), bool)
@@ -116,10 +110,10 @@ def sample(cloud: Cloud, cfg: prep.NetConfig, rng: np.random.Generator, aug: Aug
             c = xyz[rng.integers(len(xyz))]
             keep &= np.linalg.norm(xyz - c, axis=1) > rng.uniform(*aug.hole_mm)
         if keep.sum() >= cfg.n_points // 2:
-            xyz, rgb, lab, bark = xyz[keep], rgb[keep], lab[keep], bark[keep]
+            xyz, rgb, lab = xyz[keep], rgb[keep], lab[keep]
     n = len(xyz)
     sel = rng.choice(n, cfg.n_points, replace=n < cfg.n_points)
-    xyz, rgb, lab, bark = xyz[sel], rgb[sel].astype(np.float64), lab[sel], bark[sel]
+    xyz, rgb, lab = xyz[sel], rgb[sel].astype(np.float64), lab[sel]
     if aug is not None:
         R = _rot(np.array([0.0, 1.0, 0.0]), rng.uniform(0, 2 * math.pi)) if aug.rotate else np.eye(3)
         h = rng.uniform(0, 2 * math.pi)
@@ -130,11 +124,9 @@ def sample(cloud: Cloud, cfg: prep.NetConfig, rng: np.random.Generator, aug: Aug
         rgb = rgb * rng.uniform(1 - aug.colour / 2, 1 + aug.colour / 2, 3) + rng.normal(0, 255 * aug.colour / 3)
         rgb = np.clip(rgb, 0, 255)
         use_colour = rng.uniform() >= aug.no_colour_p
-        if rng.uniform() < aug.no_bark_p:
-            bark = np.zeros_like(bark)
     frame = prep.frame_of(xyz)
     xyz_n = (xyz - frame.origin) / frame.scale
-    feats = prep.features(xyz_n, rgb if use_colour else None, bark, cfg.features)
+    feats = prep.features(xyz_n, rgb if use_colour else None)
     start = int(rng.integers(cfg.n_points)) if aug is not None else 0
     return xyz_n, feats, lab.astype(np.int64), start
 

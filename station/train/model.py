@@ -15,7 +15,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from station.segment.prep import NetConfig
+from station.segment.prep import FEATURES, NetConfig
 
 N_CLASSES = 3
 
@@ -105,7 +105,7 @@ class SegNet(nn.Module):
         s = lambda ws: [max(4, int(round(w * width))) for w in ws]  # noqa: E731
         sa_w = [s(w) for w in self.SA_WIDTHS[:L]]
         fp_w = [s(w) for w in self.FP_WIDTHS[-L:]]
-        c0 = len(cfg.features)
+        c0 = len(FEATURES)
         self.sa = nn.ModuleList()
         c = c0
         for li in range(L):

@@ -50,32 +50,12 @@ class TrainConfig:
     full_val: bool = True  # also measure the exported model on whole val clouds (onnxruntime)
     include_rejected: bool = False  # also train on DIR/rejected/train (reconstructions that failed QC)
     init: str | None = None  # start from this state dict (<model>.pt of an earlier run of the same net)
-    bark_flags: bool = False  # the reconstruction's bark flags as two more input channels
     augment: tdata.Augment = field(default_factory=tdata.Augment)
 
     def net(self) -> prep.NetConfig:
         n = self.n_points
         return prep.NetConfig(n, (prep.Level(n // 4, 16, 0.05), prep.Level(n // 16, 16, 0.1),
-                                  prep.Level(max(n // 64, 8), 16, 0.2), prep.Level(max(n // 256, 4), 8, 0.4)),
-                              prep.FEATURES + (prep.BARK_FEATURES if self.bark_flags else ()))
-
-
-def load_init(model: SegNet, state: dict) -> list[str]:
-    """Load an earlier run's weights; a layer that reads the input channels and has more of
-    them now (the bark flags added) keeps the old weights for the old channels and starts
-    the new ones at zero, so the model begins as the one it came from. Returns those keys."""
-    own = model.state_dict()
-    grown = []
-    for k, v in state.items():
-        if k in own and own[k].shape != v.shape:
-            if own[k].ndim != 2 or own[k].shape[0] != v.shape[0] or own[k].shape[1] < v.shape[1]:
-                raise ValueError(f"--init: {k}: shape {tuple(v.shape)} does not fit {tuple(own[k].shape)}")
-            w = torch.zeros_like(own[k])
-            w[:, :v.shape[1]] = v  # the new channels are the last ones of these layers' inputs
-            state = {**state, k: w}
-            grown.append(k)
-    model.load_state_dict(state)
-    return grown
+                                  prep.Level(max(n // 64, 8), 16, 0.2), prep.Level(max(n // 256, 4), 8, 0.4)))
 
 
 def confusion(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -161,7 +141,7 @@ def export_onnx(model: SegNet, path: Path, meta: dict) -> bytes:
     cfg = model.cfg
     rng = np.random.default_rng(0)
     xyz = rng.uniform(-1, 1, (cfg.n_points, 3))
-    ex = prep.graph_inputs(xyz[None], prep.features(xyz, None, None, cfg.features)[None], cfg)
+    ex = prep.graph_inputs(xyz[None], prep.features(xyz, None)[None], cfg)
     args = tuple(_tensors(ex, cfg))
     names = prep.input_names(cfg)
     model.eval()
@@ -188,7 +168,7 @@ def full_cloud_metrics(onnx_path: Path, clouds: list[tdata.Cloud]) -> dict:
     cm = np.zeros((3, 3), np.int64)
     t = []
     for c in clouds:
-        r = segment_cloud(c.xyz, c.rgb, model=str(onnx_path), bark=c.bark)
+        r = segment_cloud(c.xyz, c.rgb, model=str(onnx_path))
         cm += confusion(r.labels, c.label)
         t.append(r.info["time_s"]["total"])
     return {**metrics(cm), "confusion": cm.tolist(), "clouds": len(clouds),
@@ -231,9 +211,8 @@ def train(data: Path, out: Path, cfg: TrainConfig, log=print) -> dict:
     fixed_val = [tdata.batch_inputs(val_samples[i:i + cfg.batch], net) for i in range(0, len(val_samples), cfg.batch)]
     model = SegNet(cfg.model, net, cfg.width)
     if cfg.init:
-        grown = load_init(model, torch.load(cfg.init, map_location="cpu", weights_only=True))
-        log(f"initialised from {cfg.init}" + (f" ({len(grown)} layers widened for the new channels, their new "
-                                              f"weights zero)" if grown else ""))
+        model.load_state_dict(torch.load(cfg.init, map_location="cpu", weights_only=True))
+        log(f"initialised from {cfg.init}")
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = math.ceil(len(train_clouds) * cfg.samples_per_cloud / cfg.batch)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=cfg.lr, total_steps=max(cfg.epochs * steps_per_epoch, 1),
@@ -294,7 +273,7 @@ def train(data: Path, out: Path, cfg: TrainConfig, log=print) -> dict:
         f"{prior['val_miou']}")
     train_s = time.perf_counter() - t_start
     version = f"{cfg.model}-s{cfg.seed}-e{best['epoch']}-{time.strftime('%Y%m%d', time.gmtime())}"
-    meta = {"name": cfg.model, "version": version, "net": net.to_dict(), "features": list(net.features),
+    meta = {"name": cfg.model, "version": version, "net": net.to_dict(), "features": list(prep.FEATURES),
             "classes": list(CLASS_NAMES), "colour": True, "width": cfg.width}
     onnx_path = out / f"{cfg.model}.onnx"
     buf = io.BytesIO()
