@@ -34,6 +34,10 @@ want=$(sha256sum pyproject.toml | cut -d' ' -f1)
 if [ ! -f "$stamp" ] || [ "$(cat "$stamp")" != "$want" ]; then
     echo "setup: installing the station package and its dependencies into .venv" >&2
     .venv/bin/python -m pip install -q --upgrade pip
+    # torch's CPU build where the machine offers it (the train extra's pin torch==2.13.0
+    # accepts it; the plain 2.13.0 wheel brings about 4 GB of CUDA libraries)
+    .venv/bin/python -m pip install -q 'torch==2.13.0+cpu' 2>/dev/null ||
+        echo "setup: no CPU build of torch 2.13.0 offered here; the train extra installs the default one" >&2
     .venv/bin/python -m pip install -q -e '.[dev,farm,train]'
     echo "$want" > "$stamp"
 fi
