@@ -395,20 +395,40 @@ def make_seedling(job: Job) -> dict:
             shutil.rmtree(work, ignore_errors=True)
         return entry
     entry["reconstruction_cpu_s"] = rec.get("cpu_s")
+    write_labelled(data, scan, entry, failed)
+    if not job.keep_scans:
+        shutil.rmtree(work, ignore_errors=True)
+    return entry
+
+
+def write_labelled(data: Path, scan: Path, entry: dict, failed: str | None = None) -> dict:
+    """Label a reconstructed scan (label_scan) and write its .npz under clouds/ (usable)
+    or rejected/ (failed the quality check on more than the block); completes and returns
+    `entry` (species, seed, split, config, code already in it). `failed`: the stage's
+    failure, if it failed after writing its cloud."""
     got = label_scan(scan)
     passed = failed is None and got["reconstruction"]["qc_passed"]
     usable = passed or block_check_only(got["reconstruction"]["qc_reasons"])
     entry.update(status="ok" if usable else "qc_failed", reason=failed, points=got["stats"]["points"],
                  **{k: v for k, v in got["stats"].items() if k != "points"}, reconstruction=got["reconstruction"])
     entry["qc_passed"] = passed
-    out = cloud_path(data, job.split, job.species, job.seed, rejected=not usable)
+    out = cloud_path(data, entry["split"], entry["species"], entry["seed"], rejected=not usable)
     entry["file"] = str(out.relative_to(data))
-    meta = {k: entry[k] for k in ("species", "seed", "split", "config", "code", "status", "reason", "qc_passed")}
+    meta = {k: entry[k] for k in ("species", "seed", "split", "config", "code", "status", "reason", "qc_passed",
+                                  "imported_from") if k in entry}
     meta["frame"] = "pot frame (stages/cloud.ply): rim centre at origin, +y up, mm"
     write_bytes_atomic(out, npz_bytes(got["arrays"], meta))
-    if not job.keep_scans:
-        shutil.rmtree(work, ignore_errors=True)
     return entry
+
+
+def check_disjoint(doc: dict, data: Path, split: str, species: str, seed: int, where: str = "") -> None:
+    """A seedling made in another split may not join this one (training, validation and
+    test seedlings stay apart)."""
+    for other in SPLITS:
+        e = doc["seedlings"].get(entry_key(other, species, seed))
+        if other != split and e and e.get("status") in DONE:
+            raise TrainingDataError(f"{data / 'dataset.json'}: {species} seed {seed} is already in split "
+                                    f"{other!r}: splits must be disjoint{where}")
 
 
 def _children_cpu_s() -> float:
@@ -563,11 +583,7 @@ def generate(data: Path, split: str, species: list[str], seeds: list[int], confi
     doc = read_dataset(data)
     for sp in species:
         for s in seeds:
-            for other in SPLITS:
-                e = doc["seedlings"].get(entry_key(other, sp, s))
-                if other != split and e and e.get("status") in DONE:
-                    raise TrainingDataError(f"{data / 'dataset.json'}: {sp} seed {s} is already in split "
-                                            f"{other!r}: splits must be disjoint")
+            check_disjoint(doc, data, split, sp, s)
     lo, hi = SEED_RANGES[split]
     outside = [s for s in seeds if not lo <= s <= hi]
     if outside:
@@ -652,16 +668,19 @@ def find_scans(roots: list[Path]) -> list[Path]:
     return sorted(found)
 
 
-def _scan_config(scan: Path) -> ScanConfig:
-    """The configuration a scan was made at, from its scan.json and its manifest's first image."""
+def _scan_config(scan: Path) -> dict:
+    """The configuration a scan was made at (an entry's `config`), from its scan.json and
+    its manifest's first image."""
     try:
-        views = int(json.loads((scan / "scan.json").read_text())["views"])
+        doc = json.loads((scan / "scan.json").read_text())
         with open(scan / "manifest.jsonl") as f:
             first = json.loads(f.readline())
-        w, h = int(first["width"]), int(first["height"])
+        cfg = ScanConfig(int(first["width"]), int(first["height"]), int(doc["views"]),
+                         "fixed" if first.get("settle_mode") == "fixed" else "profile")
+        cameras = len(doc.get("cameras", []))
     except (OSError, ValueError, KeyError, TypeError) as e:
         raise TrainingDataError(f"{scan}: scan.json views / manifest.jsonl width, height: unreadable ({e})") from None
-    return ScanConfig(w, h, views, "fixed" if first.get("settle_mode") == "fixed" else "profile")
+    return asdict(cfg) | {"cameras": cameras, "key": cfg.key, "station_config": cfg.is_station}
 
 
 def import_scans(data: Path, split: str, roots: list[Path], *, redo: bool = False, stream=sys.stderr) -> dict:
@@ -692,34 +711,16 @@ def import_scans(data: Path, split: str, roots: list[Path], *, redo: bool = Fals
             print(f"train data: note: {species} seed {seed} is outside the {split} range {lo}-{hi} of the seed "
                   f"allocation", file=stream)
         doc = read_dataset(data)
-        for other in SPLITS:
-            e = doc["seedlings"].get(entry_key(other, species, seed))
-            if other != split and e and e.get("status") in DONE:
-                raise TrainingDataError(f"{data / 'dataset.json'}: {species} seed {seed} is already in split "
-                                        f"{other!r}: splits must be disjoint ({scan})")
+        check_disjoint(doc, data, split, species, seed, f" ({scan})")
         if not redo and is_done(doc, data, split, species, seed):
             summary["skipped"] += 1
             continue
-        cfg = _scan_config(scan)
-        entry = {"species": species, "seed": seed, "split": split, "code": code, "created_at": time.time(),
-                 "imported_from": str(scan), "config": asdict(cfg) | {"cameras": len(json.loads(
-                     (scan / "scan.json").read_text()).get("cameras", [])), "key": cfg.key,
-                     "station_config": cfg.is_station}}
-        got = label_scan(scan)
-        passed = got["reconstruction"]["qc_passed"]
-        usable = passed or block_check_only(got["reconstruction"]["qc_reasons"])
-        entry.update(status="ok" if usable else "qc_failed", reason=None, points=got["stats"]["points"],
-                     **{k: v for k, v in got["stats"].items() if k != "points"}, reconstruction=got["reconstruction"],
-                     qc_passed=passed)
-        out = cloud_path(data, split, species, seed, rejected=not usable)
-        entry["file"] = str(out.relative_to(data))
-        meta = {k: entry[k] for k in ("species", "seed", "split", "config", "code", "status", "reason", "qc_passed",
-                                      "imported_from")}
-        meta["frame"] = "pot frame (stages/cloud.ply): rim centre at origin, +y up, mm"
-        write_bytes_atomic(out, npz_bytes(got["arrays"], meta))
+        entry = write_labelled(data, scan, {"species": species, "seed": seed, "split": split, "code": code,
+                                            "created_at": time.time(), "imported_from": str(scan),
+                                            "config": _scan_config(scan)})
         record_entry(data, key, entry)
         summary[entry["status"]] += 1
-        print(f"{_bar(i, len(scans), t0)}  {key} {cfg.key}: {entry['status']} {entry['points']} points, "
+        print(f"{_bar(i, len(scans), t0)}  {key} {entry['config']['key']}: {entry['status']} {entry['points']} points, "
               f"{entry['hidden_stem_points']} bark-flagged, dist {entry['mean_dist_mm']:.2f} mm  ({scan})",
               file=stream, flush=True)
     return summary
