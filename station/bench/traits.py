@@ -6,7 +6,8 @@ ratio over 30 seedlings). Seedlings are drawn from population seeds 5000 + 100 S
 (the trait benchmark's range; species alternate unless --species names one), each is
 scanned by the simulated station (both cameras, `--views` views) with the scan maker of
 `station bench process` (scans are kept under --work and reused: a rerun costs only
-processing), processed in a fresh process through the worker's stage runner, and its
+processing, with the --profiles folder's current reconstruct and traits sections:
+ScanFolder.reprofile), processed in a fresh process through the worker's stage runner, and its
 stages/traits.json compared with the scan's ground_truth.json. Prints R², RMSE and mean
 absolute percentage error per trait with the seed's R² beside ours, the time per stage
 in total, and writes predicted-against-true scatter plots (the seed's Figs. 18-19).
@@ -181,9 +182,12 @@ def _collect(out: dict, records: dict) -> dict:
     return out
 
 
-def _process(scan: Path, segmentation: str) -> dict:
+def _process(scan: Path, segmentation: str, profile: Path) -> dict:
+    from station.config import load_profile
+    from station.scan.folder import ScanFolder
     from station.stages import record_file
 
+    ScanFolder.open(scan).reprofile(load_profile(profile))  # a kept scan: today's processing sections
     stages = scan / "stages"
     for name in ("reconstruction", "segmentation", "traits"):  # start from nothing: older outputs go
         f = stages / record_file(name)
@@ -321,7 +325,8 @@ def measure(args) -> dict:
             scans = [first] + list(pool.map(lambda p: scan_one(p, first_data), plants[1:]))
         print(f"bench traits: processing {len(scans)} scans ({args.jobs} at a time)", file=sys.stderr, flush=True)
         with ThreadPoolExecutor(max_workers=max(1, args.jobs)) as pool:
-            results = list(pool.map(lambda s: _process(s[2], args.segmentation), scans))
+            results = list(pool.map(lambda s: _process(s[2], args.segmentation, _profile_for(args.profiles, s[0])),
+                                    scans))
     rows = []
     stage_s = {n: 0.0 for n in STAGES}
     for (species, seed, scan, made_s), res in zip(scans, results):

@@ -1,4 +1,4 @@
-"""`station process DIR [--from STAGE]`: (re)run the processing stages on one scan folder."""
+"""`station process DIR [--from STAGE] [--profile FILE]`: (re)run the processing stages on one scan folder."""
 
 from __future__ import annotations
 
@@ -15,6 +15,10 @@ def register(sub) -> None:
                    help=f"start at this stage (stages: {', '.join(STAGES)})")
     p.add_argument("--only", action="append", choices=list(STAGES), metavar="STAGE",
                    help="run just this stage (repeatable)")
+    p.add_argument("--profile", type=Path, metavar="FILE",
+                   help="process with this profile's reconstruct and traits sections from now on (the "
+                        "capture sections stay as scanned; the scan's first copy is kept as "
+                        "profile.scanned.yaml)")
     p.set_defaults(func=_run)
 
 
@@ -27,6 +31,16 @@ def _run(args) -> int:
     except ScanFolderError as e:
         print(f"process: {e}", file=sys.stderr)
         return 2
+    if args.profile is not None:
+        from station.config import load_profile
+
+        try:
+            changed = folder.reprofile(load_profile(args.profile))
+        except (OSError, ValueError) as e:  # ConfigError and ScanFolderError are ValueErrors
+            print(f"process: {e}", file=sys.stderr)
+            return 2
+        print(f"profile: {'processing with' if changed else 'already processed with'} {args.profile}'s "
+              f"reconstruct and traits sections (profile.yaml; as scanned: profile.scanned.yaml)")
     if args.from_stage and args.from_stage not in stage_order(args.only):
         print(f"process: --from {args.from_stage} is not among {stage_order(args.only)}", file=sys.stderr)
         return 2

@@ -127,8 +127,8 @@ def _check_extra_path(rel: str) -> str:
         raise ValueError(f"scan file {rel!r}: expected a relative path of plain names")
     for p in parts:
         check_name("scan file name part", p)
-    if rel in ("scan.json", "manifest.jsonl", "profile.yaml", "station.yaml", "calibration.json",
-               "events.jsonl") or parts[0] in ("images", "stages"):
+    if rel in ("scan.json", "manifest.jsonl", "profile.yaml", "profile.scanned.yaml", "station.yaml",
+               "calibration.json", "events.jsonl") or parts[0] in ("images", "stages"):
         raise ValueError(f"scan file {rel!r}: that name belongs to the scan folder itself")
     return rel
 
@@ -367,6 +367,35 @@ class ScanFolder:
     def first_missing_view(self, verify_hash: bool = True) -> int | None:
         miss = self.missing(verify_hash)
         return min(v for _, v in miss) if miss else None
+
+    # ---- processing with another profile ----------------------------------------------
+    def reprofile(self, profile) -> bool:
+        """Process this scan from now on with `profile`'s processing sections (`reconstruct`,
+        `traits`; name and description with them); the capture sections (`scan`, `settle`,
+        `capture`, `calibration_max_age_days`) stay as scanned, since they describe how the
+        images were made. The copy made at capture is kept once as profile.scanned.yaml,
+        never overwritten. Why: a profile's processing is improved after scans were made,
+        and the scans should be measurable by it; profile.yaml stays the record of what the
+        stages used. Returns whether profile.yaml changed. Raises ScanFolderError for a
+        profile of another species (its traits would not be this plant's)."""
+        import dataclasses
+
+        from station.config import load_profile
+
+        current = load_profile(self.path / "profile.yaml")
+        if profile.species != current.species:
+            raise ScanFolderError(f"{self.path / 'profile.yaml'}: species: the scan is of {current.species}, "
+                                  f"the profile {profile.name!r} is for {profile.species}")
+        merged = dataclasses.replace(profile, scan=current.scan, settle=current.settle, capture=current.capture,
+                                     calibration_max_age_days=current.calibration_max_age_days)
+        data = _plain_yaml("profile", merged)
+        if data == (self.path / "profile.yaml").read_bytes():
+            return False
+        kept = self.path / "profile.scanned.yaml"
+        if not kept.exists():
+            self._write(kept, lambda f: write_bytes_atomic(f, (self.path / "profile.yaml").read_bytes()))
+        self._write(self.path / "profile.yaml", lambda f: write_bytes_atomic(f, data))
+        return True
 
     # ---- internals --------------------------------------------------------------------
     def _release_reserve(self) -> None:

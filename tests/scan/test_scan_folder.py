@@ -233,3 +233,54 @@ def test_readers_never_crash_on_garbage(junk, make_scan, tmp_path):
     (f.path / "scan.json").write_bytes(junk)
     with pytest.raises(ScanFolderError, match=r"scan\.json"):
         f.status()
+
+
+def test_reprofile_takes_the_processing_sections_and_keeps_the_scanned_copy(make_scan, profile_cfg):
+    import dataclasses
+
+    f = make_scan(views=2)
+    scanned = (f.path / "profile.yaml").read_bytes()
+    assert f.reprofile(profile_cfg) is False  # the same profile: nothing written
+    assert not (f.path / "profile.scanned.yaml").exists()
+    newer = dataclasses.replace(
+        profile_cfg, reconstruct=dataclasses.replace(profile_cfg.reconstruct, hidden_stem=False),
+        traits=dataclasses.replace(profile_cfg.traits, ground_slice_mm=4.0),
+        scan=dataclasses.replace(profile_cfg.scan, views=profile_cfg.scan.views + 1),
+        settle=dataclasses.replace(profile_cfg.settle, max_wait_s=profile_cfg.settle.max_wait_s + 1))
+    assert f.reprofile(newer) is True
+    now = load_profile(f.path / "profile.yaml")
+    assert now.reconstruct.hidden_stem is False and now.traits.ground_slice_mm == 4.0
+    # how the images were made stays as scanned
+    assert now.scan == profile_cfg.scan and now.settle == profile_cfg.settle and now.capture == profile_cfg.capture
+    assert (f.path / "profile.scanned.yaml").read_bytes() == scanned
+    # a second change keeps the first copy: profile.scanned.yaml is what capture used
+    assert f.reprofile(dataclasses.replace(newer, traits=profile_cfg.traits)) is True
+    assert (f.path / "profile.scanned.yaml").read_bytes() == scanned
+    assert load_profile(f.path / "profile.yaml").traits == profile_cfg.traits
+
+
+def test_reprofile_refuses_another_species(make_scan, profile_cfg):
+    import dataclasses
+
+    f = make_scan(views=2)
+    before = (f.path / "profile.yaml").read_bytes()
+    with pytest.raises(ScanFolderError, match=r"profile.yaml: species: the scan is of massoniana"):
+        f.reprofile(dataclasses.replace(profile_cfg, species="millet", name="millet"))
+    assert (f.path / "profile.yaml").read_bytes() == before and not (f.path / "profile.scanned.yaml").exists()
+
+
+def test_station_process_profile_refuses_another_species_and_writes_nothing(make_scan, tmp_path):
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    f = make_scan(views=2)
+    before = (f.path / "profile.yaml").read_bytes()
+    r = subprocess.run([sys.executable, "-m", "station.cli", "process", str(f.path), "--only", "verify",
+                        "--profile", str(root / "profiles" / "millet.yaml")], capture_output=True, text=True,
+                       cwd=root)
+    assert r.returncode == 2, r.stderr
+    assert "species: the scan is of massoniana, the profile 'millet' is for millet" in r.stderr
+    assert (f.path / "profile.yaml").read_bytes() == before and not (f.path / "profile.scanned.yaml").exists()
+    assert not (f.path / "stages").exists()  # no stage ran
