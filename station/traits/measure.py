@@ -30,6 +30,10 @@ class TraitParams:
     taper_span_mm: float = 20.0
     taper_slice_mm: float = 2.5
     taper_max_mm: float = 25.0  # no extrapolation over a longer unseen stretch
+    # nor from slices that disagree: a taper whose uncertainty is over this fraction of the
+    # slice's diameter is not a tube's (a grass culm among its leaf bases) and is not carried
+    # (tuning seeds 5100-5111: pine stems 0.01-0.03, millet culms 0.14-0.91)
+    taper_max_rel_uncertainty: float = 0.10
     ground_gap_max_mm: float = 30.0  # a soil level further below the stem's lowest point is not its foot
     skeleton_step_mm: float = 3.0  # spacing of the refined skeleton's slices
     raw_spacing_mm: float = 6.0  # pooling of the contracted points into raw skeleton points
@@ -256,6 +260,11 @@ def measure(points: np.ndarray, labels: np.ndarray, params: TraitParams = TraitP
             xy = np.stack([(dslice - base) @ e1, (dslice - base) @ e2], 1)
             r, se, _ = circle_fit(xy)
             taper = _taper_to_base(stem, t, near & stem_seen, T[0], n0, t0, params, t_base=-extension)
+            if taper is not None and taper["uncertainty"] > params.taper_max_rel_uncertainty * 2 * r:
+                messages.append(f"the stem's taper above the ground slice is uncertain ({taper['uncertainty']:.2f} mm "
+                                f"on a {2 * r:.2f} mm stem: its slices are not one tube): not carried down to the "
+                                f"base, the slice's own circle fit is the ground diameter")
+                taper = None
             if taper is not None and 0.5 * w_seed <= taper["diameter"] <= 1.5 * w_seed:
                 values["ground_diameter_mm"] = taper["diameter"]
                 methods["ground_diameter_mm"] = {

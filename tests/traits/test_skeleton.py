@@ -96,6 +96,32 @@ def test_an_unseen_base_gets_the_diameter_the_seen_taper_leads_to():
     assert "taper_mm_per_mm" not in m.methods["ground_diameter_mm"]
 
 
+def test_a_taper_through_leaf_bases_is_not_carried_down():
+    """A 3 mm culm seen from 8 mm up, its foot hidden 10 mm below that, wrapped from 10.5 to
+    20.5 mm by a leaf base flaring towards the bottom (labelled stem, as a model does): the
+    slices over the taper's span are not one tube, and carried down their trend they read
+    the culm about 15 % wide. The taper's uncertainty says so: the slice's own fit is used,
+    within 4 %, and a message names why; with the rule off the carried value is the wrong one."""
+    import math
+
+    rng = np.random.default_rng(21)
+    parts = [cylinder(100.0, 1.5, 5000, rng, noise=0.05)]
+    for lo, r, n in ((10.5, 2.9, 40), (13.0, 2.7, 300), (15.5, 2.4, 300), (18.0, 2.1, 200)):
+        sheath = cylinder(2.5, r, n, rng, noise=0.1)
+        sheath[:, 1] += lo
+        parts.append(sheath)
+    stem = np.vstack(parts)
+    inferred = stem[:, 1] < 8.0
+    m = measure(stem, np.ones(len(stem), np.uint8), TraitParams(), inferred=inferred, ground_y=-10.0)
+    assert m.values["ground_diameter_mm"] == pytest.approx(3.0, rel=0.04)
+    assert "taper_mm_per_mm" not in m.methods["ground_diameter_mm"]
+    assert any("taper above the ground slice is uncertain" in s for s in m.messages)
+    carried = measure(stem, np.ones(len(stem), np.uint8), TraitParams(taper_max_rel_uncertainty=math.inf),
+                      inferred=inferred, ground_y=-10.0)
+    assert "taper_mm_per_mm" in carried.methods["ground_diameter_mm"]
+    assert carried.values["ground_diameter_mm"] > 1.1 * 3.0
+
+
 def test_a_stem_whose_foot_is_hidden_is_measured_down_to_the_measured_soil():
     """The same cone, its lowest point 5 mm above the soil the reconstruction measured
     (the foot hidden by the pot's wall): height from the soil, length with a straight
