@@ -24,6 +24,18 @@ profile:
     exposure_us: 20000
     gain_db: 0.0
     lights: [left, right, top]
+  reconstruct:
+    # a grass's culm stands in the open among its leaf bases, not inside a needle crown:
+    # the crown's stem inferred from bark-coloured votes (docs/reconstruction.md, "The stem
+    # hidden in the crown") finds only leaf bases here (within 0.3 mm of a true leaf), and
+    # the skeleton followed them up the leaves (tuning seedlings 5101-5111: stem length
+    # 123 % over the truth with the step, 11 % without)
+    hidden_stem: false
+    qc:
+      # a culm ends 10-60 mm above the rim (20-70 mm tall on a soil 5-11 mm below it): the
+      # stem density is checked where every culm is, not up to 45 mm, above a short culm
+      # the check had counted the leaf bases the step above put there
+      stem_density_to_mm: 15.0
   traits:
     leaf_area: true
     ground_slice_mm: 5.0

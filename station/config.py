@@ -314,6 +314,15 @@ class QcConfig:
     pose_residual_max_px: float = field(default=2.0, metadata=_pos(0.0))
     stem_points_per_mm_min: float = field(default=3.0, metadata=_pos(0.0))  # 1 mm voxels: a 2.5 mm stem gives ~5
     block_tolerance_rel: float = field(default=0.02, metadata=_pos(0.0))
+    # the stem density's window above the rim plane (5 mm slices): a species whose stem can
+    # end lower (a millet culm: 10-60 mm above the rim) checks only where every stem is
+    stem_density_from_mm: float = field(default=5.0, metadata={"min": 0.0, "max": 500.0})
+    stem_density_to_mm: float = field(default=45.0, metadata={"min": 1.0, "max": 1000.0})
+
+    def __post_init__(self) -> None:
+        if self.stem_density_to_mm < self.stem_density_from_mm + 5.0:
+            raise ValueError(f"qc.stem_density_to_mm: {self.stem_density_to_mm:g} must be at least one 5 mm slice "
+                             f"above qc.stem_density_from_mm ({self.stem_density_from_mm:g})")
 
 
 @dataclass(frozen=True)

@@ -23,10 +23,13 @@ class QcThresholds:
     pose_residual_max_px: float = 2.0
     stem_points_per_mm_min: float = 3.0
     block_tolerance_rel: float = 0.02
+    stem_density_from_mm: float = 5.0  # the stem's window above the rim plane
+    stem_density_to_mm: float = 45.0
 
     @classmethod
     def from_config(cls, cfg) -> "QcThresholds":
-        return cls(cfg.mask_iou_min, cfg.pose_residual_max_px, cfg.stem_points_per_mm_min, cfg.block_tolerance_rel)
+        return cls(cfg.mask_iou_min, cfg.pose_residual_max_px, cfg.stem_points_per_mm_min, cfg.block_tolerance_rel,
+                   cfg.stem_density_from_mm, cfg.stem_density_to_mm)
 
 
 def _subsample(points: np.ndarray, max_points: int) -> np.ndarray:
@@ -142,7 +145,8 @@ def run_qc(*, views: Sequence | None = None, points_world: np.ndarray | None = N
         out.update(pose_residual_max_px=None, pose_residual_median_px=None, pose_flagged=[])
         skipped.append("pose_residuals")
     if points_aligned is not None and len(points_aligned):
-        d = stem_density(points_aligned, labels)
+        d = stem_density(points_aligned, labels, y_from_mm=thresholds.stem_density_from_mm,
+                         y_to_mm=thresholds.stem_density_to_mm)
         out.update(stem_points_per_mm_min=d["min"], stem_points_per_mm_median=d["median"], stem_density=d)
         if d["min"] < thresholds.stem_points_per_mm_min:
             reasons.append(f"stem too sparse: {d['min']:.1f} points/mm < {thresholds.stem_points_per_mm_min} "

@@ -82,6 +82,26 @@ def test_sparse_stem_bad_poses_and_block_fail(rig):
     assert good["min"] > 10 and with_labels["from"] == "labels" and with_labels["min"] > 10
 
 
+def test_the_stem_density_window_is_the_profiles(rig):
+    """A stem cut off 20 mm above the rim (a short millet culm): the default window, up to
+    45 mm, finds its top's empty slices and fails; the millet profile's, up to 15 mm, checks
+    only where every culm is and passes. A window under one slice is refused."""
+    import dataclasses
+
+    _, pts, labels, _, s = rig
+    P = _pot_frame(pts, s)
+    short = P[(labels != 1) | (P[:, 1] < 20.0)]
+    default = QcThresholds.from_config(load_profile("profiles/massoniana-1y.yaml").reconstruct.qc)
+    millet_qc = load_profile("profiles/millet.yaml").reconstruct.qc
+    q = run_qc(points_aligned=short, thresholds=default)
+    assert any("stem too sparse" in r and "between 5 and 45 mm" in r for r in q["reasons"])
+    q = run_qc(points_aligned=short, thresholds=QcThresholds.from_config(millet_qc))
+    assert q["stem_density"]["range_mm"] == [5.0, 15.0] and len(q["stem_density"]["per_slice"]) == 2
+    assert not any("stem too sparse" in r for r in q["reasons"])
+    with pytest.raises(ValueError, match="stem_density_to_mm: 8 must be at least one 5 mm slice"):
+        dataclasses.replace(millet_qc, stem_density_to_mm=8.0)
+
+
 def test_pictures_front_and_side(rig):
     _, pts, _, cols, s = rig
     P = _pot_frame(pts, s)
