@@ -32,9 +32,9 @@ profile:
     # 123 % over the truth with the step, 11 % without)
     hidden_stem: false
     qc:
-      # a culm ends 10-60 mm above the rim (20-70 mm tall on a soil 5-11 mm below it): the
-      # stem density is checked where every culm is, not up to 45 mm, above a short culm
-      # the check had counted the leaf bases the step above put there
+      # a culm ends 10-60 mm above the rim (20-70 mm tall on a soil 5-11 mm below it), so
+      # the stem density is checked where every culm is, not up to 45 mm: above a short
+      # culm the check had counted the leaf-base points of the step turned off above
       stem_density_to_mm: 15.0
   traits:
     leaf_area: true

@@ -382,19 +382,21 @@ class ScanFolder:
 
         from station.config import load_profile
 
-        current = load_profile(self.path / "profile.yaml")
+        used = self.path / "profile.yaml"
+        before = used.read_bytes()
+        current = load_profile(used)
         if profile.species != current.species:
-            raise ScanFolderError(f"{self.path / 'profile.yaml'}: species: the scan is of {current.species}, "
+            raise ScanFolderError(f"{used}: species: the scan is of {current.species}, "
                                   f"the profile {profile.name!r} is for {profile.species}")
         merged = dataclasses.replace(profile, scan=current.scan, settle=current.settle, capture=current.capture,
                                      calibration_max_age_days=current.calibration_max_age_days)
         data = _plain_yaml("profile", merged)
-        if data == (self.path / "profile.yaml").read_bytes():
+        if data == before:
             return False
         kept = self.path / "profile.scanned.yaml"
         if not kept.exists():
-            self._write(kept, lambda f: write_bytes_atomic(f, (self.path / "profile.yaml").read_bytes()))
-        self._write(self.path / "profile.yaml", lambda f: write_bytes_atomic(f, data))
+            self._write(kept, lambda f: write_bytes_atomic(f, before))
+        self._write(used, lambda f: write_bytes_atomic(f, data))
         return True
 
     # ---- internals --------------------------------------------------------------------

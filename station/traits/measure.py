@@ -263,7 +263,7 @@ def measure(points: np.ndarray, labels: np.ndarray, params: TraitParams = TraitP
             if taper is not None and taper["uncertainty"] > params.taper_max_rel_uncertainty * 2 * r:
                 messages.append(f"the stem's taper above the ground slice is uncertain ({taper['uncertainty']:.2f} mm "
                                 f"on a {2 * r:.2f} mm stem: its slices are not one tube): not carried down to the "
-                                f"base, the slice's own circle fit is the ground diameter")
+                                f"base, the ground slice alone gives the diameter")
                 taper = None
             if taper is not None and 0.5 * w_seed <= taper["diameter"] <= 1.5 * w_seed:
                 values["ground_diameter_mm"] = taper["diameter"]
