@@ -418,6 +418,10 @@ def write_labelled(data: Path, scan: Path, entry: dict, failed: str | None = Non
                                   "imported_from") if k in entry}
     meta["frame"] = "pot frame (stages/cloud.ply): rim centre at origin, +y up, mm"
     write_bytes_atomic(out, npz_bytes(got["arrays"], meta))
+    # a seedling made again (--redo) may change verdict: its earlier file under the other
+    # folder is stale, and training with --include-rejected would read it twice
+    stale = cloud_path(data, entry["split"], entry["species"], entry["seed"], rejected=usable)
+    stale.unlink(missing_ok=True)
     return entry
 
 

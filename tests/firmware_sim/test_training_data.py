@@ -144,6 +144,14 @@ def test_generator_end_to_end_and_resume(tmp_path):
             np.testing.assert_array_equal(z[k], z3[k])
         assert z3["hidden_stem"].dtype == np.uint8 and e3["hidden_stem_points"] == np.count_nonzero(z3["hidden_stem"])
     assert import_scans(tmp_path / "imported", "test", [kept])["skipped"] == 1
+    # made again with the other verdict on record (an earlier reconstruction that failed or
+    # passed its check): the earlier file goes, so no folder holds the seedling twice
+    other = "clouds" if e3["file"].startswith("rejected") else "rejected"
+    stale = tmp_path / "imported" / other / "test" / "massoniana_5.npz"
+    stale.parent.mkdir(parents=True, exist_ok=True)
+    stale.write_bytes(b"an earlier verdict")
+    assert import_scans(tmp_path / "imported", "test", [kept], redo=True)["skipped"] == 0
+    assert not stale.exists() and (tmp_path / "imported" / e3["file"]).is_file()
     with pytest.raises(TrainingDataError, match="already in split 'train'"):
         import_scans(data, "test", [kept])
 
