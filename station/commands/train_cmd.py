@@ -24,6 +24,9 @@ def _register_segmentation(tsub) -> None:
     p.add_argument("--lr", type=float, default=2e-3)
     p.add_argument("--width", type=float, default=0.5, help="channel width multiplier (default 0.5)")
     p.add_argument("--points", type=int, default=2048, help="points per network pass (default 2048)")
+    p.add_argument("--radii", type=_radii, default=(0.05, 0.1, 0.2, 0.4), metavar="R1,R2,R3,R4",
+                   help="ball radii of the four set-abstraction levels, normalised (1 = half the cloud's "
+                        "largest extent; default 0.05,0.1,0.2,0.4)")
     p.add_argument("--samples-per-cloud", type=int, default=1, help="augmented samples of each cloud per epoch")
     p.add_argument("--patience", type=int, default=10,
                    help="early stop after this many epochs without a better val mIoU")
@@ -44,6 +47,18 @@ def _register_segmentation(tsub) -> None:
     p.set_defaults(func=_run_segmentation)
 
 
+def _radii(text: str) -> tuple[float, float, float, float]:
+    import argparse
+
+    try:
+        r = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: four comma-separated numbers, e.g. 0.05,0.1,0.2,0.4") from None
+    if len(r) != 4 or not all(0 <= a < b for a, b in zip((0.0,) + r[:-1], r)):
+        raise argparse.ArgumentTypeError(f"{text!r}: four radii, each > 0 and larger than the one before")
+    return r
+
+
 def _run_segmentation(args) -> int:
     import sys
 
@@ -55,7 +70,7 @@ def _run_segmentation(args) -> int:
     from station.train.data import DataFolderError
 
     cfg = TrainConfig(model=args.model, seed=args.seed, epochs=args.epochs, batch=args.batch, lr=args.lr,
-                      width=args.width, n_points=args.points, samples_per_cloud=args.samples_per_cloud,
+                      width=args.width, n_points=args.points, radii=args.radii, samples_per_cloud=args.samples_per_cloud,
                       patience=args.patience, time_budget_min=args.time_budget_min, threads=args.threads,
                       limit_train=args.limit_train, limit_val=args.limit_val, max_steps=args.max_steps,
                       full_val=not args.no_full_val, extra_train=tuple(str(d) for d in args.extra_train),

@@ -42,6 +42,9 @@ class TrainConfig:
     time_budget_min: float | None = None  # stop after the epoch that passes it
     width: float = 0.5
     n_points: int = 2048
+    # ball radii of the four set-abstraction levels, in the normalised frame (1 = half the
+    # cloud's largest extent, ~150 mm on a station seedling: 0.05 ~ 7.5 mm)
+    radii: tuple[float, float, float, float] = (0.05, 0.1, 0.2, 0.4)
     threads: int = 1
     limit_train: int | None = None
     extra_train: tuple[str, ...] = ()  # more train folders (surface samples); their clouds fill the epochs
@@ -53,9 +56,9 @@ class TrainConfig:
     augment: tdata.Augment = field(default_factory=tdata.Augment)
 
     def net(self) -> prep.NetConfig:
-        n = self.n_points
-        return prep.NetConfig(n, (prep.Level(n // 4, 16, 0.05), prep.Level(n // 16, 16, 0.1),
-                                  prep.Level(max(n // 64, 8), 16, 0.2), prep.Level(max(n // 256, 4), 8, 0.4)))
+        n, r = self.n_points, self.radii
+        return prep.NetConfig(n, (prep.Level(n // 4, 16, r[0]), prep.Level(n // 16, 16, r[1]),
+                                  prep.Level(max(n // 64, 8), 16, r[2]), prep.Level(max(n // 256, 4), 8, r[3])))
 
 
 def confusion(pred: np.ndarray, truth: np.ndarray) -> np.ndarray:

@@ -88,3 +88,16 @@ def test_a_trained_model_labels_every_point_of_a_cloud(tiny_model):
     assert r.labels.shape == (n,) and r.labels.dtype == np.uint8 and r.labels.max() <= 2
     assert r.info["passes"] == 4 and r.info["points_voted"] < n  # the rest interpolated
     assert sum(r.info["counts"].values()) == n
+
+
+def test_the_ball_radii_are_a_setting_recorded_in_the_card(tiny_data, tiny_args, tmp_path, capsys):
+    from station.cli import main
+
+    assert main(["train", "segmentation", "--data", str(tiny_data), "--out", str(tmp_path), "--epochs", "1",
+                 "--max-steps", "1", "--radii", "0.1,0.2,0.4,0.8", *tiny_args]) == 0
+    card = json.loads((tmp_path / "model_card.json").read_text())
+    assert [lv[2] for lv in card["hyper_parameters"]["net"]["levels"]] == [0.1, 0.2, 0.4, 0.8]
+    assert card["hyper_parameters"]["radii"] == [0.1, 0.2, 0.4, 0.8]
+    with pytest.raises(SystemExit):
+        main(["train", "segmentation", "--data", str(tiny_data), "--out", str(tmp_path), "--radii", "0.2,0.1,0.4,0.8"])
+    assert "larger than the one before" in capsys.readouterr().err
