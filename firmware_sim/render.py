@@ -340,6 +340,36 @@ def _inv_len(xy: np.ndarray) -> np.ndarray:
     return np.float32(1.0) / np.sqrt(x * x + y * y + np.float32(1.0))
 
 
+def _box_window(grid: np.ndarray, W: int, H: int, box, extents=None):
+    """((r0, r1, c0, c1), mask): the rows and columns that can hold a pixel whose centre
+    ray lies inside `box` (from the grid's per-row and per-column extents), and which of
+    that window's pixels do; None when none can. The same pixels as `_select_in_box`, as
+    a 2D mask: whole-frame arrays are then filled by slices, not by fancy indexing."""
+    r0, r1, c0, c1 = 0, H, 0, W
+    if extents is not None and all(np.isfinite(box)):
+        ylo, yhi, xlo, xhi = extents
+        rows = np.flatnonzero((yhi >= box[2]) & (ylo <= box[3]))
+        cols = np.flatnonzero((xhi >= box[0]) & (xlo <= box[1]))
+        if len(rows) == 0 or len(cols) == 0:
+            return None
+        r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    xy = grid[r0 + 1:r1 + 1, c0 + 1:c1 + 1]
+    x, y = xy[..., 0], xy[..., 1]
+    mask = (x >= box[0]) & (x <= box[1]) & (y >= box[2]) & (y <= box[3])
+    return (r0, r1, c0, c1), mask
+
+
+def _filled(shape: tuple[int, int], value: np.ndarray) -> np.ndarray:
+    """An (H, W, C) float32 array of `value` at every (row, column): one row broadcast down
+    the rows (five times faster than broadcasting the C-vector over every pixel at 4K)."""
+    H, W = shape
+    row = np.empty((W, len(value)), np.float32)
+    row[:] = value
+    out = np.empty((H, W, len(value)), np.float32)
+    out[:] = row
+    return out
+
+
 def _select_in_box(grid: np.ndarray, W: int, H: int, box, tile: int, extents=None) -> np.ndarray:
     """Flat indices (row-major) of the pixels whose centre ray lies inside `box`; with the
     grid's per-row y and per-column x extents, only the rows and columns that can hold
@@ -780,11 +810,10 @@ class Renderer:
         t_setup = time.perf_counter()
 
         npx = W * H
-        radiance = np.empty((H, W, 3), np.float32)
-        radiance[:] = shade_bg
+        radiance = _filled((H, W), shade_bg)
         part = np.full((H, W), -1, np.int16)
         depth = np.full((H, W), _MISS, np.float32)
-        rad_f, part_f, depth_f = radiance.reshape(npx, 3), part.reshape(npx), depth.reshape(npx)
+        rad_f, part_f = radiance.reshape(npx, 3), part.reshape(npx)
         t_ray = np.full(npx, _MISS, np.float32)
         win = np.full(npx, -1, np.int8)  # which group's hit a pixel shows
         for gi, g in enumerate(groups):  # the nearer hit wins
@@ -802,14 +831,15 @@ class Renderer:
             if len(rows):
                 rad_f[g.hit_pix[rows]] = g.colours(rows, origin, st.tile_rays, threads)
         rect = None
-        if box is not None:
-            p = _select_in_box(grid, W, H, box, st.tile_rays, extents)
-            if len(p):
-                depth_f[p] = t_ray[p] * inv_grid.reshape(npx)[p]
-                rr, cc = np.divmod(p, W)
-                # the box's pixels and one ring around: outside it nothing differs
-                rect = (max(0, int(rr[0]) - 1), min(H, int(rr[-1]) + 2), max(0, int(cc.min()) - 1),
-                        min(W, int(cc.max()) + 2))
+        window = _box_window(grid, W, H, box, extents) if box is not None else None
+        if window is not None and window[1].any():
+            (r0, r1, c0, c1), inside = window
+            sl = np.s_[r0:r1, c0:c1]
+            depth[sl] = np.where(inside, t_ray.reshape(H, W)[sl] * inv_grid[sl], depth[sl])
+            rr, cc = np.flatnonzero(inside.any(axis=1)), np.flatnonzero(inside.any(axis=0))
+            # the box's pixels and one ring around: outside it nothing differs
+            rect = (max(0, r0 + int(rr[0]) - 1), min(H, r0 + int(rr[-1]) + 2), max(0, c0 + int(cc[0]) - 1),
+                    min(W, c0 + int(cc[-1]) + 2))
         t_primary = time.perf_counter()
 
         n_edge = 0
@@ -849,8 +879,7 @@ class Renderer:
                 bg[near] = gi
                 best_t[cand], best_g[cand] = bt, bg
                 found.append((gi, g, cand, rows))
-            best_c = np.empty((n_edge, S2, 3), np.float32)
-            best_c[:] = shade_bg
+            best_c = _filled((n_edge, S2), shade_bg)
             for gi, g, cand, rows in found:  # shade the winning samples only
                 k, s = np.nonzero(best_g[cand] == gi)
                 if len(k):
@@ -859,11 +888,19 @@ class Renderer:
             _kernel.box_filter(best_c, radiance, vs, us)  # = best_c.mean(axis=1), the same floats
         t_aa = time.perf_counter()
 
+        # misses were _MISS (finite) for the edge test, and read inf from here on; every hit
+        # lies inside rect, so outside it the frame is background by slices
         labels = np.full((H, W), LABEL_BACKGROUND, np.int8)
-        hitmask = part >= 0
-        if groups:
-            labels[hitmask] = np.array([p.part.label for p in posed], np.int8)[part[hitmask]]
-        depth[~hitmask] = np.inf  # misses were _MISS (finite) for the edge test
+        if rect is None:
+            depth[:] = np.inf
+        else:
+            a, b, c, d = rect
+            depth[:a], depth[b:], depth[a:b, :c], depth[a:b, d:] = np.inf, np.inf, np.inf, np.inf
+            sub = part[a:b, c:d]
+            hitmask = sub >= 0
+            if groups:
+                labels[a:b, c:d][hitmask] = np.array([p.part.label for p in posed], np.int8)[sub[hitmask]]
+            depth[a:b, c:d][~hitmask] = np.inf
         return RenderResult(radiance, labels, depth, part, n_edge / float(W * H), {
             "setup_s": t_setup - t_start, "primary_s": t_primary - t_setup,
             "antialias_s": t_aa - t_primary, "total_s": t_aa - t_start}, tuple(k for k in reused if k))

@@ -150,3 +150,23 @@ def test_renders_on_several_threads_share_a_kept_group_and_match_serial_ones():
     for a, b in zip(serial, threaded):
         for f in ("radiance", "labels", "depth", "part"):
             assert np.array_equal(getattr(a, f), getattr(b, f)), f
+
+
+@pytest.mark.parametrize("view", ["empty", "behind", "aside"])
+def test_a_frame_with_nothing_in_view_is_background_as_the_reference_has_it(view):
+    """The frame's arrays are filled by slices outside the scene's box: with no parts, with
+    the parts behind the camera, and with them beside the field of view, it must still
+    read background, infinite depth and no part, exactly as the reference."""
+    world, t_end = _swaying_world()
+    posed = [] if view == "empty" else world.posed(t_end + 1.0)
+    cam = demo_cameras(160, 115)["front"]
+    if view != "empty":
+        turn = {"behind": 180.0, "aside": 60.0}[view]
+        turned = rotation_y(turn)  # about the camera's own centre: it looks elsewhere
+        cam = CameraModel(cam.intrinsics, Pose(turned @ cam.pose.R, turned @ cam.pose.t))
+    fast = world.renderer.render(posed, cam, world.lights, world.light_on)
+    ref = ReferenceRenderer(world.renderer.settings).render(posed, cam, world.lights, world.light_on)
+    assert np.array_equal(fast.radiance, ref.radiance) and np.array_equal(fast.labels, ref.labels)
+    assert np.array_equal(fast.depth, ref.depth) and np.array_equal(fast.part, ref.part)
+    if view == "empty":
+        assert np.isinf(fast.depth).all() and (fast.labels == LABEL_BACKGROUND).all() and (fast.part == -1).all()
