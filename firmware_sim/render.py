@@ -340,23 +340,31 @@ def _inv_len(xy: np.ndarray) -> np.ndarray:
     return np.float32(1.0) / np.sqrt(x * x + y * y + np.float32(1.0))
 
 
+def _box_span(W: int, H: int, box, extents=None) -> tuple[int, int, int, int] | None:
+    """(r0, r1, c0, c1): the rows and columns that can hold a pixel whose centre ray lies
+    inside `box`, from the grid's per-row y and per-column x extents (the whole frame
+    without them or for an unbounded box); None when none can."""
+    if extents is None or not all(np.isfinite(box)):
+        return 0, H, 0, W
+    ylo, yhi, xlo, xhi = extents
+    rows = np.flatnonzero((yhi >= box[2]) & (ylo <= box[3]))
+    cols = np.flatnonzero((xhi >= box[0]) & (xlo <= box[1]))
+    if len(rows) == 0 or len(cols) == 0:
+        return None
+    return int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+
+
 def _box_window(grid: np.ndarray, W: int, H: int, box, extents=None):
-    """((r0, r1, c0, c1), mask): the rows and columns that can hold a pixel whose centre
-    ray lies inside `box` (from the grid's per-row and per-column extents), and which of
-    that window's pixels do; None when none can. The same pixels as `_select_in_box`, as
-    a 2D mask: whole-frame arrays are then filled by slices, not by fancy indexing."""
-    r0, r1, c0, c1 = 0, H, 0, W
-    if extents is not None and all(np.isfinite(box)):
-        ylo, yhi, xlo, xhi = extents
-        rows = np.flatnonzero((yhi >= box[2]) & (ylo <= box[3]))
-        cols = np.flatnonzero((xhi >= box[0]) & (xlo <= box[1]))
-        if len(rows) == 0 or len(cols) == 0:
-            return None
-        r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    """((r0, r1, c0, c1), mask): `_box_span`'s window and which of its pixels' centre rays
+    lie inside `box`; None when none can. The same pixels as `_select_in_box`, as a 2D
+    mask: whole-frame arrays are then filled by slices, not by fancy indexing."""
+    span = _box_span(W, H, box, extents)
+    if span is None:
+        return None
+    r0, r1, c0, c1 = span
     xy = grid[r0 + 1:r1 + 1, c0 + 1:c1 + 1]
     x, y = xy[..., 0], xy[..., 1]
-    mask = (x >= box[0]) & (x <= box[1]) & (y >= box[2]) & (y <= box[3])
-    return (r0, r1, c0, c1), mask
+    return span, (x >= box[0]) & (x <= box[1]) & (y >= box[2]) & (y <= box[3])
 
 
 def _filled(shape: tuple[int, int], value: np.ndarray) -> np.ndarray:
@@ -374,14 +382,10 @@ def _select_in_box(grid: np.ndarray, W: int, H: int, box, tile: int, extents=Non
     """Flat indices (row-major) of the pixels whose centre ray lies inside `box`; with the
     grid's per-row y and per-column x extents, only the rows and columns that can hold
     such a pixel are looked at."""
-    r0, r1, c0, c1 = 0, H, 0, W
-    if extents is not None and all(np.isfinite(box)):
-        ylo, yhi, xlo, xhi = extents
-        rows = np.flatnonzero((yhi >= box[2]) & (ylo <= box[3]))
-        cols = np.flatnonzero((xhi >= box[0]) & (xlo <= box[1]))
-        if len(rows) == 0 or len(cols) == 0:
-            return np.zeros(0, np.int64)
-        r0, r1, c0, c1 = int(rows[0]), int(rows[-1]) + 1, int(cols[0]), int(cols[-1]) + 1
+    span = _box_span(W, H, box, extents)
+    if span is None:
+        return np.zeros(0, np.int64)
+    r0, r1, c0, c1 = span
     cw = c1 - c0
     step = max(1, tile // cw)
     out = []
