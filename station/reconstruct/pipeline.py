@@ -281,7 +281,7 @@ def reconstruct(folder, out_dir: Path, *, progress: Progress | None = None) -> R
         qc_views = ((model, sil.full_mask()) for model, sil in dense.silhouettes) if dense.silhouettes else None
         record["qc"] = qc_mod.run_qc(views=qc_views, points_world=world, points_aligned=P,
                                      pose_residuals_px=None, block_check=block_check, block_error=block_error,
-                                     thresholds=qc_mod.QcThresholds.from_config(rc.qc))
+                                     thresholds=rc.qc)
     if pose_residuals is not None:
         record["qc"]["pose_rotation_deg"] = pose_residuals
         flagged = record.get("sfm", {}).get("encoder_check", {}).get("flagged", [])

@@ -11,25 +11,12 @@ item without input is reported as skipped, never as passed.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import asdict
 from typing import Sequence
 
 import numpy as np
 
-
-@dataclass(frozen=True)
-class QcThresholds:
-    mask_iou_min: float = 0.75
-    pose_residual_max_px: float = 2.0
-    stem_points_per_mm_min: float = 3.0
-    block_tolerance_rel: float = 0.02
-    stem_density_from_mm: float = 5.0  # the stem's window above the rim plane
-    stem_density_to_mm: float = 45.0
-
-    @classmethod
-    def from_config(cls, cfg) -> "QcThresholds":
-        return cls(cfg.mask_iou_min, cfg.pose_residual_max_px, cfg.stem_points_per_mm_min, cfg.block_tolerance_rel,
-                   cfg.stem_density_from_mm, cfg.stem_density_to_mm)
+from station.config import QcConfig
 
 
 def _subsample(points: np.ndarray, max_points: int) -> np.ndarray:
@@ -111,7 +98,7 @@ def stem_density(points_aligned: np.ndarray, labels: np.ndarray | None = None, *
 def run_qc(*, views: Sequence | None = None, points_world: np.ndarray | None = None,
            points_aligned: np.ndarray | None = None, labels: np.ndarray | None = None,
            pose_residuals_px=None, block_check: dict | None = None, block_error: str | None = None,
-           thresholds: QcThresholds = QcThresholds(), iou_scale: float = 0.5) -> dict:
+           thresholds: QcConfig = QcConfig(), iou_scale: float = 0.5) -> dict:
     """{"passed", "reasons", "skipped", "mask_iou_min", "mask_iou_median", "mask_iou", ...}.
 
     `views`: (CameraModel, mask) pairs in the frame of `points_world` (the cameras');

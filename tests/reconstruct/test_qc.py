@@ -16,7 +16,7 @@ from firmware_sim.world.mesh import LABEL_BACKGROUND, LABEL_PLATTER  # noqa: E40
 from firmware_sim.world.scene import BlockSpec, StationWorld  # noqa: E402
 from station.camera_model import CameraModel  # noqa: E402
 from station.config import load_profile, load_station  # noqa: E402
-from station.reconstruct.qc import QcThresholds, run_qc, stem_density  # noqa: E402
+from station.reconstruct.qc import run_qc, stem_density  # noqa: E402
 from station.reconstruct.render_png import render_png, render_view  # noqa: E402
 
 
@@ -48,7 +48,7 @@ def _pot_frame(pts, s):
 
 def test_good_cloud_passes(rig):
     views, pts, labels, _, s = rig
-    thr = QcThresholds.from_config(load_profile("profiles/massoniana-1y.yaml").reconstruct.qc)
+    thr = load_profile("profiles/massoniana-1y.yaml").reconstruct.qc
     block = {"measured_mm": [40.1, 59.9, 30.0], "true_mm": [40.0, 60.0, 30.0], "rel_err": [0.0025, -0.0017, 0.0],
              "max_abs_rel_err": 0.0025, "height_rel_err": -0.0017}
     q = run_qc(views=views, points_world=pts, points_aligned=_pot_frame(pts, s), pose_residuals_px=[0.3, 0.5],
@@ -91,11 +91,11 @@ def test_the_stem_density_window_is_the_profiles(rig):
     _, pts, labels, _, s = rig
     P = _pot_frame(pts, s)
     short = P[(labels != 1) | (P[:, 1] < 20.0)]
-    default = QcThresholds.from_config(load_profile("profiles/massoniana-1y.yaml").reconstruct.qc)
+    default = load_profile("profiles/massoniana-1y.yaml").reconstruct.qc
     millet_qc = load_profile("profiles/millet.yaml").reconstruct.qc
     q = run_qc(points_aligned=short, thresholds=default)
     assert any("stem too sparse" in r and "between 5 and 45 mm" in r for r in q["reasons"])
-    q = run_qc(points_aligned=short, thresholds=QcThresholds.from_config(millet_qc))
+    q = run_qc(points_aligned=short, thresholds=millet_qc)
     assert q["stem_density"]["range_mm"] == [5.0, 15.0] and len(q["stem_density"]["per_slice"]) == 2
     assert not any("stem too sparse" in r for r in q["reasons"])
     with pytest.raises(ValueError, match="stem_density_to_mm: 8 must be at least one 5 mm slice"):
