@@ -109,7 +109,8 @@ KNOWN_MISPLACED = pytest.mark.xfail(
     strict=False,
     reason="SfM places front view 1 of this 55-deg arc 4.1-4.3 deg / 45-49 mm off its true pose, "
            "by PnP already and with the true encoder poses as input too; not understood yet "
-           "(on the full 72-view ring at 1280 x 916 every view came within 0.6 deg)")
+           "(on the full 72-view ring at 1280 x 916 every view came within 0.6 deg). Not every "
+           "run: two of these tests passed once on a busy machine, so COLMAP's result varies")
 
 
 @KNOWN_MISPLACED
