@@ -836,11 +836,12 @@ class Renderer:
                 rad_f[g.hit_pix[rows]] = g.colours(rows, origin, st.tile_rays, threads)
         rect = None
         window = _box_window(grid, W, H, box, extents) if box is not None else None
-        if window is not None and window[1].any():
+        rows_in = np.flatnonzero(window[1].any(axis=1)) if window is not None else ()
+        if len(rows_in):
             (r0, r1, c0, c1), inside = window
             sl = np.s_[r0:r1, c0:c1]
             depth[sl] = np.where(inside, t_ray.reshape(H, W)[sl] * inv_grid[sl], depth[sl])
-            rr, cc = np.flatnonzero(inside.any(axis=1)), np.flatnonzero(inside.any(axis=0))
+            rr, cc = rows_in, np.flatnonzero(inside.any(axis=0))
             # the box's pixels and one ring around: outside it nothing differs
             rect = (max(0, r0 + int(rr[0]) - 1), min(H, r0 + int(rr[-1]) + 2), max(0, c0 + int(cc[0]) - 1),
                     min(W, c0 + int(cc[-1]) + 2))

@@ -70,7 +70,8 @@ def _run_segmentation(args) -> int:
     from station.train.data import DataFolderError
 
     cfg = TrainConfig(model=args.model, seed=args.seed, epochs=args.epochs, batch=args.batch, lr=args.lr,
-                      width=args.width, n_points=args.points, radii=args.radii, samples_per_cloud=args.samples_per_cloud,
+                      width=args.width, n_points=args.points, radii=args.radii,
+                      samples_per_cloud=args.samples_per_cloud,
                       patience=args.patience, time_budget_min=args.time_budget_min, threads=args.threads,
                       limit_train=args.limit_train, limit_val=args.limit_val, max_steps=args.max_steps,
                       full_val=not args.no_full_val, extra_train=tuple(str(d) for d in args.extra_train),
