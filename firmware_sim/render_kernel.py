@@ -110,12 +110,19 @@ def _mix(h, a, k):
 
 @njit(cache=True, nogil=True)
 def value_noise(p, scale, seed):
-    """plant_texture.value_noise for (n, dim) float64 points (dim 1..3), the same values."""
+    """plant_texture.value_noise for (n, dim) float64 points (dim 1..3), the same values.
+
+    The corners' hashes share their leading rounds as in value_noise_numpy (corner bit k
+    is the offset along axis k, so each axis doubles the states: 14 rounds in 3-D, not
+    24); each corner's weight is the same product in the same order, and the corners are
+    summed in the same order, so the floats are those of hashing every corner alone."""
     n, dim = p.shape
     out = np.empty(n, np.float64)
     h0 = np.uint64((seed * 0x9E3779B1 + 0x85EBCA6B) & 0xFFFFFFFF)
     i0 = np.empty(3, np.int64)
     f = np.empty(3, np.float64)
+    hs = np.empty(8, np.uint64)
+    ws = np.empty(8, np.float64)
     for i in range(n):
         for k in range(dim):
             q = p[i, k] / scale
@@ -123,15 +130,19 @@ def value_noise(p, scale, seed):
             fr = q - fl
             f[k] = fr * fr * (3 - 2 * fr)
             i0[k] = np.int64(fl)
+        hs[0] = h0
+        ws[0] = 1.0
+        m = 1
+        for k in range(dim):
+            for j in range(m):  # corner j + m has offset 1 along k, corner j offset 0
+                hs[j + m] = _mix(hs[j], i0[k] + 1, k)
+                ws[j + m] = ws[j] * f[k]
+                hs[j] = _mix(hs[j], i0[k] + 0, k)
+                ws[j] = ws[j] * (1 - f[k])
+            m *= 2
         acc = 0.0
-        for corner in range(1 << dim):
-            h = h0
-            w = 1.0
-            for k in range(dim):
-                o = (corner >> k) & 1
-                h = _mix(h, i0[k] + o, k)
-                w = w * (f[k] if o else 1 - f[k])
-            acc = acc + w * (np.float64(h) / 4294967296.0)
+        for corner in range(m):
+            acc = acc + ws[corner] * (np.float64(hs[corner]) / 4294967296.0)
         out[i] = acc
     return out
 
