@@ -34,6 +34,11 @@ class TraitParams:
     # slice's diameter is not a tube's (a grass culm among its leaf bases) and is not carried
     # (tuning seeds 5100-5111: pine stems 0.01-0.03, millet culms 0.14-0.91)
     taper_max_rel_uncertainty: float = 0.10
+    # the stem's circle in a slice is the one most of its points lie on within this band
+    # (the cloud's stem points lie 0.2-0.3 mm from the true surface); what the segmentation
+    # wrongly calls stem beside it (a grass culm's leaf bases) stays off that circle
+    ring_band_mm: float = 0.3
+    ring_min_arc_deg: float = 180.0  # a circle seen over less of its round is a fragment's
     ground_gap_max_mm: float = 30.0  # a soil level further below the stem's lowest point is not its foot
     skeleton_step_mm: float = 3.0  # spacing of the refined skeleton's slices
     raw_spacing_mm: float = 6.0  # pooling of the contracted points into raw skeleton points
@@ -110,11 +115,58 @@ def circle_fit(xy: np.ndarray) -> tuple[float, float, np.ndarray]:
     return r, se, fit.x[:2]
 
 
+def ring_fit(xy: np.ndarray, max_radius: float, band: float = 0.3, trials: int = 2000,
+             seed: int = 0) -> tuple[float, float, np.ndarray, int, float]:
+    """The circle most points of a stem slice lie on: RANSAC over circles through three of
+    the points (radius up to `max_radius`), the one with the most points within `band`,
+    then `circle_fit` on those points. Returns (radius, its standard error, centre, the
+    points within `band` of the refitted circle, the arc in degrees they cover).
+
+    Why: a least-squares circle, even a robust one, is pulled towards whatever else lies in
+    the slice, and on a grass culm the segmentation calls the leaf bases around it stem
+    (docs/traits.md); the culm's section is still the one circle its points share.
+    Deterministic (`seed`), so a cloud always gives the same diameter."""
+    xy = np.asarray(xy, dtype=np.float64)
+    n = len(xy)
+    if n < 3:
+        raise ValueError(f"ring_fit: {n} points, need 3")
+    rng = np.random.default_rng(seed)
+    i = rng.integers(0, n, (trials, 3))
+    a, b, c = xy[i[:, 0]], xy[i[:, 1]], xy[i[:, 2]]
+    d = 2.0 * (a[:, 0] * (b[:, 1] - c[:, 1]) + b[:, 0] * (c[:, 1] - a[:, 1]) + c[:, 0] * (a[:, 1] - b[:, 1]))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        a2, b2, c2 = (a * a).sum(1), (b * b).sum(1), (c * c).sum(1)
+        ux = (a2 * (b[:, 1] - c[:, 1]) + b2 * (c[:, 1] - a[:, 1]) + c2 * (a[:, 1] - b[:, 1])) / d
+        uy = (a2 * (c[:, 0] - b[:, 0]) + b2 * (a[:, 0] - c[:, 0]) + c2 * (b[:, 0] - a[:, 0])) / d
+        rr = np.hypot(a[:, 0] - ux, a[:, 1] - uy)
+    ok = np.isfinite(rr) & (rr >= band) & (rr <= max_radius)
+    if ok.any():
+        ux, uy, rr = ux[ok], uy[ok], rr[ok]
+        score = np.zeros(len(rr), np.int64)
+        for k0 in range(0, len(rr), 256):  # (256, n) distances at a time
+            dist = np.abs(np.hypot(xy[None, :, 0] - ux[k0:k0 + 256, None], xy[None, :, 1] - uy[k0:k0 + 256, None])
+                          - rr[k0:k0 + 256, None])
+            score[k0:k0 + 256] = (dist < band).sum(axis=1)
+        k = int(np.argmax(score))
+        on = np.abs(np.hypot(xy[:, 0] - ux[k], xy[:, 1] - uy[k]) - rr[k]) < band
+    else:
+        on = np.ones(n, bool)
+    if on.sum() < 3:
+        on = np.ones(n, bool)
+    r, se, centre = circle_fit(xy[on])
+    on = np.abs(np.hypot(xy[:, 0] - centre[0], xy[:, 1] - centre[1]) - r) < band
+    if on.sum() == 0:
+        return r, se, centre, 0, 0.0
+    ang = np.sort(np.arctan2(xy[on, 1] - centre[1], xy[on, 0] - centre[0]))
+    gap = float(np.max(np.diff(np.concatenate([ang, [ang[0] + 2 * math.pi]]))))
+    return r, se, centre, int(on.sum()), math.degrees(2 * math.pi - gap)
+
+
 def _taper_to_base(stem: np.ndarray, t: np.ndarray, use: np.ndarray, base: np.ndarray, n0: np.ndarray,
-                   t0: float, p: TraitParams, t_base: float = 0.0) -> dict | None:
+                   t0: float, p: TraitParams, max_radius: float, t_base: float = 0.0) -> dict | None:
     """The seen stem's diameter carried down its taper to the base (t = 0) when the lowest
     `t0` mm of the stem were not seen: circle fits of `taper_slice_mm` slices over
-    `taper_span_mm` from t0, a Theil-Sen line through them, its value at `t_base` (0, or
+    `taper_span_mm` from t0 (`ring_fit`), a Theil-Sen line through them, its value at `t_base` (0, or
     below 0 where the skeleton was carried down to the soil).
 
     Why: the seed's W is the diameter at the soil; the cameras see the stem only from the
@@ -132,7 +184,7 @@ def _taper_to_base(stem: np.ndarray, t: np.ndarray, use: np.ndarray, base: np.nd
         if len(q) < 8:
             continue
         xy = np.stack([(q - base) @ e1, (q - base) @ e2], 1)
-        r, _, _ = circle_fit(xy)
+        r = ring_fit(xy, max_radius, p.ring_band_mm)[0]
         ts.append(a + p.taper_slice_mm / 2)
         ds.append(2 * r)
     if len(ts) < 4:
@@ -258,36 +310,39 @@ def measure(points: np.ndarray, labels: np.ndarray, params: TraitParams = TraitP
                           f"up the refined skeleton (seed eq. 9)", "uncertainty_mm": None}
             e1, e2 = _basis(n0)
             xy = np.stack([(dslice - base) @ e1, (dslice - base) @ e2], 1)
-            r, se, _ = circle_fit(xy)
-            taper = _taper_to_base(stem, t, near & stem_seen, T[0], n0, t0, params, t_base=-extension)
+            r, se, _, on_ring, arc = ring_fit(xy, sk.radius_limit_mm, params.ring_band_mm)
+            taper = _taper_to_base(stem, t, near & stem_seen, T[0], n0, t0, params, sk.radius_limit_mm,
+                                   t_base=-extension)
             if taper is not None and taper["uncertainty"] > params.taper_max_rel_uncertainty * 2 * r:
                 messages.append(f"the stem's taper above the ground slice is uncertain ({taper['uncertainty']:.2f} mm "
                                 f"on a {2 * r:.2f} mm stem: its slices are not one tube): not carried down to the "
                                 f"base, the ground slice alone gives the diameter")
                 taper = None
+            ring = {"ring_points": on_ring, "ring_arc_deg": round(arc, 1)}
             if taper is not None and 0.5 * w_seed <= taper["diameter"] <= 1.5 * w_seed:
                 values["ground_diameter_mm"] = taper["diameter"]
                 methods["ground_diameter_mm"] = {
-                    "method": f"robust circle fits (soft-L1) of {params.taper_slice_mm:g} mm slices of the seen stem "
-                              f"over {params.taper_span_mm:g} mm from the slice start, carried down their taper "
-                              f"(Theil-Sen line) to the base",
+                    "method": f"the stem's circle (RANSAC, then soft-L1 on its points) in {params.taper_slice_mm:g} mm "
+                              f"slices of the seen stem over {params.taper_span_mm:g} mm from the slice start, carried "
+                              f"down their taper (Theil-Sen line) to the base",
                     "uncertainty_mm": round(taper["uncertainty"], 4),
                     "slice_points": int(len(dslice)), "slice_start_mm": round(t0, 3),
                     "slice_circle_fit_mm": round(2 * r, 4), "taper_mm_per_mm": taper["taper_mm_per_mm"],
-                    "taper_slices": taper["slices"]}
-            elif 0.5 * w_seed <= 2 * r <= 1.5 * w_seed:
+                    "taper_slices": taper["slices"], **ring}
+            elif arc >= params.ring_min_arc_deg:
                 values["ground_diameter_mm"] = 2 * r
                 methods["ground_diameter_mm"] = {
-                    "method": "robust circle fit (soft-L1) of the same slice in the plane perpendicular to the skeleton",
+                    "method": "the stem's circle in the same slice, in the plane perpendicular to the skeleton "
+                              "(RANSAC: the circle most slice points lie on, then soft-L1 on those points)",
                     "uncertainty_mm": None if math.isnan(se) else round(2 * se, 4),
-                    "slice_points": int(len(dslice)), "slice_start_mm": round(t0, 3)}
-            else:  # a slice that is not a ring (a flat base, a fragment): the fit means nothing
+                    "slice_points": int(len(dslice)), "slice_start_mm": round(t0, 3), **ring}
+            else:  # a slice whose points cover too little of any circle (a fragment): the fit means nothing
                 values["ground_diameter_mm"] = w_seed
-                methods["ground_diameter_mm"] = {"method": "seed eq. 9 (the circle fit disagreed with the slice's "
-                                                           f"extent: {2 * r:.2f} mm against {w_seed:.2f} mm)",
-                                                 "uncertainty_mm": None, "slice_points": int(len(dslice))}
-                messages.append(f"ground slice is not a ring (circle fit {2 * r:.2f} mm, extent {w_seed:.2f} mm): "
-                                f"ground diameter from the seed's formula")
+                methods["ground_diameter_mm"] = {"method": f"seed eq. 9 (the stem's circle, {2 * r:.2f} mm, is seen over "
+                                                           f"{arc:.0f} deg of its round only)",
+                                                 "uncertainty_mm": None, "slice_points": int(len(dslice)), **ring}
+                messages.append(f"ground slice is not a ring (its circle, {2 * r:.2f} mm, is seen over {arc:.0f} deg "
+                                f"only; extent {w_seed:.2f} mm): ground diameter from the seed's formula")
         else:
             messages.append(f"ground slice holds {len(dslice)} stem points (need 8): ground diameter not measured")
         if sk.gaps:

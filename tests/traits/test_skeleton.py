@@ -99,9 +99,10 @@ def test_an_unseen_base_gets_the_diameter_the_seen_taper_leads_to():
 def test_a_taper_through_leaf_bases_is_not_carried_down():
     """A 3 mm culm seen from 8 mm up, its foot hidden 10 mm below that, wrapped from 10.5 to
     20.5 mm by a leaf base flaring towards the bottom (labelled stem, as a model does): the
-    slices over the taper's span are not one tube, and carried down their trend they read
-    the culm about 15 % wide. The taper's uncertainty says so: the slice's own fit is used,
-    within 4 %, and a message names why; with the rule off the carried value is the wrong one."""
+    slices over the taper's span are not one tube. The taper's uncertainty says so: the
+    slice's own fit is used, within 4 %, and a message names why. (With the rule off, the
+    slices' RANSAC circles still find the culm inside the sheaths: a least-squares circle
+    per slice read it about 15 % wide there, carried down.)"""
     import math
 
     rng = np.random.default_rng(21)
@@ -119,7 +120,53 @@ def test_a_taper_through_leaf_bases_is_not_carried_down():
     carried = measure(stem, np.ones(len(stem), np.uint8), TraitParams(taper_max_rel_uncertainty=math.inf),
                       inferred=inferred, ground_y=-10.0)
     assert "taper_mm_per_mm" in carried.methods["ground_diameter_mm"]
-    assert carried.values["ground_diameter_mm"] > 1.1 * 3.0
+    assert carried.values["ground_diameter_mm"] == pytest.approx(3.0, rel=0.05)
+
+
+def _ring_with_a_leaf_base(rng, r=1.6, n_ring=60, n_leaf=45):
+    """A culm's slice (noisy circle, 0.1 mm) and, beside it, a leaf base the segmentation
+    called stem: a V-folded strip from the culm's side outwards (two noisy segments)."""
+    a = rng.uniform(0, 2 * np.pi, n_ring)
+    ring = np.stack([r * np.cos(a), r * np.sin(a)], 1) + rng.normal(0, 0.1, (n_ring, 2))
+    s = rng.uniform(0, 4.0, n_leaf)
+    side = np.where(rng.random(n_leaf) < 0.5, 1.0, -1.0)
+    leaf = np.stack([r + 0.3 + s, side * (0.6 + 0.35 * s)], 1) + rng.normal(0, 0.1, (n_leaf, 2))
+    return np.vstack([ring, leaf])
+
+
+def test_ring_fit_finds_the_culm_among_leaf_base_points_a_least_squares_circle_does_not():
+    from station.traits.measure import circle_fit, ring_fit
+
+    errs_ring, errs_lsq = [], []
+    for seed in range(10):
+        xy = _ring_with_a_leaf_base(np.random.default_rng(seed))
+        r, se, c, on, arc = ring_fit(xy, max_radius=6.0)
+        errs_ring.append(abs(r / 1.6 - 1))
+        errs_lsq.append(abs(circle_fit(xy)[0] / 1.6 - 1))
+        assert 55 <= on <= 75 and arc > 300  # the ring's own points, seen all round
+        assert np.hypot(*c) < 0.15
+    assert max(errs_ring) < 0.04
+    assert min(errs_lsq) > 0.10  # pulled out towards the leaf base
+    # deterministic: the same points give the same circle
+    xy = _ring_with_a_leaf_base(np.random.default_rng(0))
+    first, again = ring_fit(xy, 6.0), ring_fit(xy, 6.0)
+    assert first[:2] == again[:2] and np.array_equal(first[2], again[2]) and first[3:] == again[3:]
+
+
+def test_ring_fit_reports_a_fragment_and_measure_falls_back_to_the_seed_formula():
+    from station.traits.measure import ring_fit
+
+    rng = np.random.default_rng(4)
+    a = rng.uniform(0, np.radians(120), 80)  # a third of a stem's round, as a fragment
+    xy = np.stack([2.0 * np.cos(a), 2.0 * np.sin(a)], 1) + rng.normal(0, 0.05, (80, 2))
+    assert ring_fit(xy, 6.0)[4] < 130
+    # the same fragment as a stem: a half-pipe 30 mm long, open on one side
+    t = rng.uniform(0, 30.0, 3000)
+    b = rng.uniform(0, np.radians(120), 3000)
+    pipe = np.stack([2.0 * np.cos(b), t, 2.0 * np.sin(b)], 1)
+    m = measure(pipe, np.ones(len(pipe), np.uint8), TraitParams())
+    assert m.methods["ground_diameter_mm"]["method"].startswith("seed eq. 9")
+    assert any("ground slice is not a ring" in s for s in m.messages)
 
 
 def test_a_stem_whose_foot_is_hidden_is_measured_down_to_the_measured_soil():
