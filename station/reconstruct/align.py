@@ -27,6 +27,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from station.circles import most_supported, triple_circles
+
 
 class PotNotFound(ValueError):
     """No pot rim could be found in the cloud; the message says what was looked for."""
@@ -119,29 +121,15 @@ def _ransac_circles(xy: np.ndarray, rng: np.random.Generator, iters: int, tol: f
     """Best circle through 3 random points by inlier count: (centre, r, inlier mask) or None.
     `prior` (centre, r): one more hypothesis (the slice below's circle), so that a slice
     where the wall is a minority (the soil disc) keeps the wall's circle."""
-    n = len(xy)
-    idx = rng.integers(0, n, size=(iters, 3))
-    p1, p2, p3 = xy[idx[:, 0]], xy[idx[:, 1]], xy[idx[:, 2]]
-    ax, ay = p1[:, 0], p1[:, 1]
-    bx, by = p2[:, 0], p2[:, 1]
-    cx, cy = p3[:, 0], p3[:, 1]
-    d = 2 * (ax * (by - cy) + bx * (cy - ay) + cx * (ay - by))
-    ok = np.abs(d) > 1e-9
-    d = np.where(ok, d, 1.0)
-    a2, b2, c2 = ax * ax + ay * ay, bx * bx + by * by, cx * cx + cy * cy
-    ux = (a2 * (by - cy) + b2 * (cy - ay) + c2 * (ay - by)) / d
-    uy = (a2 * (cx - bx) + b2 * (ax - cx) + c2 * (bx - ax)) / d
-    r = np.hypot(ax - ux, ay - uy)
-    ok &= (r >= r_range[0]) & (r <= r_range[1]) & (np.hypot(ux - centre0[0], uy - centre0[1]) <= max_offset)
-    if not ok.any() and prior is None:
+    ux, uy, r = triple_circles(xy, rng, iters, r_range)
+    near = np.hypot(ux - centre0[0], uy - centre0[1]) <= max_offset
+    if not near.any() and prior is None:
         return None
-    ux, uy, r = ux[ok], uy[ok], r[ok]
+    ux, uy, r = ux[near], uy[near], r[near]
     if prior is not None:
         ux, uy, r = np.r_[ux, prior[0][0]], np.r_[uy, prior[0][1]], np.r_[r, prior[1]]
-    dist = np.abs(np.hypot(xy[None, :, 0] - ux[:, None], xy[None, :, 1] - uy[:, None]) - r[:, None])
-    counts = (dist < tol).sum(axis=1)
-    best = int(np.argmax(counts))
-    return np.array([ux[best], uy[best]]), float(r[best]), dist[best] < tol
+    best, on = most_supported(xy, ux, uy, r, tol)
+    return np.array([ux[best], uy[best]]), float(r[best]), on
 
 
 def _frame(u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

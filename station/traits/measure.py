@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from station.circles import most_supported, triple_circles
 from station.traits.leaf_area import leaf_area, separate_leaves
 from station.traits.skeleton import Skeleton, SkeletonError, skeletonise
 
@@ -130,27 +131,8 @@ def ring_fit(xy: np.ndarray, max_radius: float, band: float = 0.3, trials: int =
     n = len(xy)
     if n < 3:
         raise ValueError(f"ring_fit: {n} points, need 3")
-    rng = np.random.default_rng(seed)
-    i = rng.integers(0, n, (trials, 3))
-    a, b, c = xy[i[:, 0]], xy[i[:, 1]], xy[i[:, 2]]
-    d = 2.0 * (a[:, 0] * (b[:, 1] - c[:, 1]) + b[:, 0] * (c[:, 1] - a[:, 1]) + c[:, 0] * (a[:, 1] - b[:, 1]))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        a2, b2, c2 = (a * a).sum(1), (b * b).sum(1), (c * c).sum(1)
-        ux = (a2 * (b[:, 1] - c[:, 1]) + b2 * (c[:, 1] - a[:, 1]) + c2 * (a[:, 1] - b[:, 1])) / d
-        uy = (a2 * (c[:, 0] - b[:, 0]) + b2 * (a[:, 0] - c[:, 0]) + c2 * (b[:, 0] - a[:, 0])) / d
-        rr = np.hypot(a[:, 0] - ux, a[:, 1] - uy)
-    ok = np.isfinite(rr) & (rr >= band) & (rr <= max_radius)
-    if ok.any():
-        ux, uy, rr = ux[ok], uy[ok], rr[ok]
-        score = np.zeros(len(rr), np.int64)
-        for k0 in range(0, len(rr), 256):  # (256, n) distances at a time
-            dist = np.abs(np.hypot(xy[None, :, 0] - ux[k0:k0 + 256, None], xy[None, :, 1] - uy[k0:k0 + 256, None])
-                          - rr[k0:k0 + 256, None])
-            score[k0:k0 + 256] = (dist < band).sum(axis=1)
-        k = int(np.argmax(score))
-        on = np.abs(np.hypot(xy[:, 0] - ux[k], xy[:, 1] - uy[k]) - rr[k]) < band
-    else:
-        on = np.ones(n, bool)
+    ux, uy, rr = triple_circles(xy, np.random.default_rng(seed), trials, (band, max_radius))
+    on = most_supported(xy, ux, uy, rr, band)[1] if len(rr) else np.ones(n, bool)
     if on.sum() < 3:
         on = np.ones(n, bool)
     r, se, centre = circle_fit(xy[on])
