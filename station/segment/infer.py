@@ -10,6 +10,10 @@ point gets a label. Last, each point's probabilities are averaged with those of 
 share of the plant whatever the density): single stray labels inside an organ go.
 coverage 4 and smoothing (8, 0.01 ~ 1.5 mm on a station cloud) were chosen on the val
 seedlings (docs/segmentation.md: val mIoU 0.795 at coverage 1 -> 0.808 -> 0.817).
+Each pass also sees the cloud turned about the vertical axis by its own random angle
+(`turn`), as the network was trained to: the votes of one point then come from views
+that differ in more than their subset, which gave val mIoU 0.8977 -> 0.8987-0.8996 for
+the same network work (docs/segmentation.md, fifteenth sitting).
 """
 
 from __future__ import annotations
@@ -86,7 +90,7 @@ def pass_order(n: int, n_in: int, min_passes: int, max_passes: int, rng: np.rand
 
 def segment_cloud(points, colours=None, model: str = "station", units_mm: float = 1.0, *, min_passes: int = 4,
                   max_passes: int | None = None, coverage: float = 4.0, smooth_k: int = 8, smooth_radius: float = 0.01,
-                  batch: int = 16, seed: int = 0, threads: int = 2) -> SegmentResult:
+                  batch: int = 16, seed: int = 0, threads: int = 2, turn: bool = True) -> SegmentResult:
     """Labels (0 pot, 1 stem, 2 leaf) for every point of one plant's cloud.
 
     points: (N, 3) in the aligned frame (y up, along the stem), in units of `units_mm` mm;
@@ -109,7 +113,10 @@ def segment_cloud(points, colours=None, model: str = "station", units_mm: float 
     for b0 in range(0, len(order), batch):
         tp = time.perf_counter()
         chunk = order[b0:b0 + batch]
-        inputs = prep.graph_inputs(xyz_n[chunk], feats[chunk], cfg)
+        xyz_b, feats_b = xyz_n[chunk], feats[chunk]
+        if turn:
+            xyz_b, feats_b = turned(xyz_b, feats_b, rng.uniform(0.0, 2 * math.pi, len(chunk)))
+        inputs = prep.graph_inputs(xyz_b, feats_b, cfg)
         tn = time.perf_counter()
         (logits,) = sess.run(["logits"], {k: inputs[k] for k in names})
         t_net += time.perf_counter() - tn
@@ -132,12 +139,26 @@ def segment_cloud(points, colours=None, model: str = "station", units_mm: float 
     info = {"model": meta.get("name", str(model)), "model_version": meta.get("version"),
             "model_file": model_path(model).name, "points": int(len(P)), "passes": int(len(order)),
             "points_per_pass": cfg.n_points, "points_voted": int(voted.sum()), "units_mm": float(units_mm),
-            "coverage": coverage, "smooth": {"k": smooth_k, "radius": smooth_radius},
+            "coverage": coverage, "turned_passes": bool(turn), "smooth": {"k": smooth_k, "radius": smooth_radius},
             "colour_used": C is not None, "normalisation": frame.to_dict(),
             "counts": {n: int(c) for n, c in zip(CLASS_NAMES, counts)},
             "time_s": {"prep": round(t_prep, 3), "network": round(t_net, 3), "smooth": round(t_smooth, 3),
                        "total": round(time.perf_counter() - t0, 3)}}
     return SegmentResult(labels, info, probs.astype(np.float32))
+
+
+def turned(xyz: np.ndarray, feats: np.ndarray, angles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Passes (B, n, 3) and their features (B, n, F) turned about the vertical axis through
+    the frame's origin (the pot's axis), pass b by angles[b]. The features' first three
+    columns are the coordinates; the others (colour, distance to the axis) do not change."""
+    c, s = np.cos(angles)[:, None], np.sin(angles)[:, None]
+    x, z = xyz[:, :, 0], xyz[:, :, 2]
+    out = xyz.copy()
+    out[:, :, 0] = c * x + s * z
+    out[:, :, 2] = c * z - s * x
+    f = feats.copy()
+    f[:, :, :3] = out
+    return out, f
 
 
 def smooth_probs(xyz_n: np.ndarray, probs: np.ndarray, k: int, radius: float, threads: int = 1) -> np.ndarray:

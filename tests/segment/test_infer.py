@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from station.segment.infer import pass_order, smooth_probs
+from station.segment.infer import pass_order, smooth_probs, turned
 
 
 def test_coverage_sets_how_many_passes_each_point_is_in():
@@ -15,6 +15,27 @@ def test_coverage_sets_how_many_passes_each_point_is_in():
     counts = np.bincount(order.ravel(), minlength=10_000)
     assert counts.min() >= 4 and counts.max() <= 5
     assert pass_order(10_000, 2048, 4, 12, rng, coverage=4.0).shape == (12, 2048)  # the cap holds
+
+
+def test_a_turned_pass_is_the_same_cloud_about_the_pot_axis():
+    rng = np.random.default_rng(3)
+    xyz = rng.normal(size=(2, 50, 3))
+    feats = np.concatenate([xyz, rng.uniform(-0.5, 0.5, (2, 50, 3)), np.hypot(xyz[:, :, :1], xyz[:, :, 2:3])], axis=2)
+    angles = np.array([0.7, 2.9])
+    t_xyz, t_feats = turned(xyz, feats, angles)
+    # heights, distances to the axis and between points, colours: all unchanged
+    assert np.array_equal(t_xyz[:, :, 1], xyz[:, :, 1])
+    assert np.allclose(np.hypot(t_xyz[:, :, 0], t_xyz[:, :, 2]), feats[:, :, 6])
+    for b in range(2):
+        d0 = np.linalg.norm(xyz[b, :, None] - xyz[b, None], axis=-1)
+        assert np.allclose(np.linalg.norm(t_xyz[b, :, None] - t_xyz[b, None], axis=-1), d0)
+    assert np.array_equal(t_feats[:, :, 3:], feats[:, :, 3:]) and np.array_equal(t_feats[:, :, :3], t_xyz)
+    # each pass by its own angle, and turned back by minus it
+    assert not np.allclose(t_xyz[0, :, 0], xyz[0, :, 0])
+    back, _ = turned(t_xyz, t_feats, -angles)
+    assert np.allclose(back, xyz)
+    assert np.allclose(turned(xyz[:1], feats[:1], angles[:1])[0], t_xyz[:1])
+    assert np.array_equal(xyz, feats[:, :, :3])  # the inputs are not changed in place
 
 
 def test_smoothing_removes_a_stray_label_but_keeps_a_thin_organ():
