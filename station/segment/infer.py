@@ -13,7 +13,7 @@ seedlings (docs/segmentation.md: val mIoU 0.795 at coverage 1 -> 0.808 -> 0.817)
 Each pass also sees the cloud turned about the vertical axis by its own random angle
 (`turn`), as the network was trained to: the votes of one point then come from views
 that differ in more than their subset, for the same network work: val mIoU 0.8977 ->
-0.8987-0.8996, test unchanged (0.8977 -> 0.8978; docs/segmentation.md, fifteenth sitting).
+0.8987-0.8991, test unchanged (0.8977 -> 0.8978; docs/segmentation.md, fifteenth sitting).
 """
 
 from __future__ import annotations
