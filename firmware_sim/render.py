@@ -45,11 +45,14 @@ import numpy as np
 import open3d as o3d
 
 from firmware_sim import render_kernel as _kernel
+from firmware_sim.heap import keep_freed_memory
 from firmware_sim.world.mesh import LABEL_BACKGROUND, MeshPart
 from station.camera_model import CameraModel, Intrinsics
 
 MAX_WIDTH, MAX_HEIGHT = 3840, 2748
 _MISS = np.float32(1e9)  # ray length of a miss while rendering (finite: cheap edge test)
+
+keep_freed_memory()  # a frame's temporaries stay in the heap for the next frame (firmware_sim/heap.py)
 
 
 class RenderError(ValueError):
