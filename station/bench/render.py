@@ -27,7 +27,8 @@ RESOLUTIONS = ((1280, 916), (3840, 2748))
 
 def register(sub) -> None:
     p = sub.add_parser("render", help="simulated camera: images per second and peak memory")
-    p.add_argument("--frames", type=int, default=3, help="timed frames per resolution (default 3)")
+    # 8: one camera's fresh 1280 frames spread 0.17-0.25 s, so 3 left the rate to chance
+    p.add_argument("--frames", type=int, default=8, help="timed frames per resolution (default 8)")
     p.add_argument("--seed", type=int, default=0, help="population seed of the seedling (default 0)")
     p.add_argument("--json", metavar="PATH", help="also write the figures as JSON here")
     p.add_argument("--no-reference", action="store_true", help="do not time the previous renderer")
