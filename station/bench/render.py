@@ -23,12 +23,14 @@ from pathlib import Path
 from station.bench.report import emit
 
 RESOLUTIONS = ((1280, 916), (3840, 2748))
+# one camera's fresh 1280 frames spread 0.17-0.25 s, so 3 left the rate to chance
+DEFAULT_FRAMES = 8
 
 
 def register(sub) -> None:
     p = sub.add_parser("render", help="simulated camera: images per second and peak memory")
-    # 8: one camera's fresh 1280 frames spread 0.17-0.25 s, so 3 left the rate to chance
-    p.add_argument("--frames", type=int, default=8, help="timed frames per resolution (default 8)")
+    p.add_argument("--frames", type=int, default=DEFAULT_FRAMES,
+                   help=f"timed frames per resolution (default {DEFAULT_FRAMES})")
     p.add_argument("--seed", type=int, default=0, help="population seed of the seedling (default 0)")
     p.add_argument("--json", metavar="PATH", help="also write the figures as JSON here")
     p.add_argument("--no-reference", action="store_true", help="do not time the previous renderer")
@@ -64,7 +66,7 @@ def _grab_rate(cam, world, clock, frames: int) -> tuple[float, float]:
     return frames / spent, first
 
 
-def measure(frames: int = 3, seed: int = 0, resolutions=RESOLUTIONS, reference: bool = True,
+def measure(frames: int = DEFAULT_FRAMES, seed: int = 0, resolutions=RESOLUTIONS, reference: bool = True,
             scan_views: int = 0) -> dict:
     """The figures: {"images_per_s": {"WxH": ...}, "peak_rss_mb": ..., ...}; with
     `reference` also the previous renderer's rate, with `scan_views` > 0 the wall seconds
