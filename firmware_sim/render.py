@@ -979,32 +979,11 @@ class _Shader:
         return albedo, tpart.astype(np.int16)
 
 
-def _edge_mask(part: np.ndarray, depth: np.ndarray, radiance: np.ndarray,
-               st: RenderSettings, band: int = 256) -> np.ndarray:
+def _edge_mask(part: np.ndarray, depth: np.ndarray, radiance: np.ndarray, st: RenderSettings) -> np.ndarray:
     """Pixels that differ from a right/down neighbour in part, depth or brightness (both
-    sides marked). Works in row bands so a 4K frame needs no full-size temporaries;
-    `depth` holds a large finite value where nothing was hit."""
-    H = part.shape[0]
-    edge = np.zeros(part.shape, bool)
-    rel, jump = np.float32(st.depth_jump_rel), np.float32(st.colour_jump)
-
-    def differ(pa, pb, za, zb, la, lb):
-        d = pa != pb
-        d |= np.abs(za - zb) > rel * np.minimum(za, zb)
-        d |= np.abs(la - lb) > jump
-        return d
-
-    for r0 in range(0, H, band):
-        r1 = min(H, r0 + band + 1)  # one row of overlap for the vertical pairs
-        p, z, lum = part[r0:r1], depth[r0:r1], radiance[r0:r1].mean(axis=-1)
-        h = differ(p[:, :-1], p[:, 1:], z[:, :-1], z[:, 1:], lum[:, :-1], lum[:, 1:])
-        e = edge[r0:r1]
-        e[:, :-1] |= h
-        e[:, 1:] |= h
-        v = differ(p[:-1], p[1:], z[:-1], z[1:], lum[:-1], lum[1:])
-        e[:-1] |= v
-        e[1:] |= v
-    return edge
+    sides marked; compiled: `render_reference._edge_mask` is the numpy form). `depth`
+    holds a large finite value where nothing was hit."""
+    return _kernel.edge_mask(part, depth, radiance, np.float32(st.depth_jump_rel), np.float32(st.colour_jump))
 
 
 _NOISE_STEP = 1 << 22  # noise is drawn in slices of this many values (part of the byte stream)

@@ -19,15 +19,22 @@ from numba import njit
 _M32 = np.uint64(0xFFFFFFFF)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def shade_geometry(origin, d, t, prim, uv, tri_vn, face_normals, tri_part, two_sided, tri_rest,
                    light_pts, light_w, ambient):
     """Per hit: the rest-frame point (n,3) float64, the irradiance (n,) float32 and the part
-    (n,) int32 -- `render._Shader.hits` without the albedo, with its floats."""
+    (n,) int32 -- `render._Shader.hits` without the albedo, with its floats.
+
+    Two passes: the hit points and normals first (per hit), then the lights one by one over
+    all hits, so the compiler runs the light loop on several hits per instruction (each
+    hit still adds its lights in the same order: the same sums). `error_model="numpy"`:
+    a division by zero gives inf as numpy's does, and no check stops the vector loop."""
     n = len(t)
     rest = np.empty((n, 3), np.float64)
     irr = np.empty(n, np.float32)
     tpart = np.empty(n, np.int32)
+    pos = np.empty((3, n), np.float32)  # hit points and normals by coordinate (contiguous rows)
+    nrm = np.empty((3, n), np.float32)
     one = np.float32(1.0)
     tiny = np.float32(1e-20)
     crease_cos = np.float32(0.7)
@@ -36,9 +43,9 @@ def shade_geometry(origin, d, t, prim, uv, tri_vn, face_normals, tri_part, two_s
     for i in range(n):
         ti = t[i]
         dx, dy, dz = d[i, 0], d[i, 1], d[i, 2]
-        px = dx * ti + origin[0]
-        py = dy * ti + origin[1]
-        pz = dz * ti + origin[2]
+        pos[0, i] = dx * ti + origin[0]
+        pos[1, i] = dy * ti + origin[1]
+        pos[2, i] = dz * ti + origin[2]
         u, v = uv[i, 0], uv[i, 1]
         w0 = one - u - v
         p = prim[i]
@@ -58,24 +65,32 @@ def shade_geometry(origin, d, t, prim, uv, tri_vn, face_normals, tri_part, two_s
         tpart[i] = tp
         if two_sided[tp] and nx * dx + ny * dy + nz * dz > zero:
             nx, ny, nz = -nx, -ny, -nz
+        nrm[0, i], nrm[1, i], nrm[2, i] = nx, ny, nz
         w0d, ud, vd = np.float64(w0), np.float64(u), np.float64(v)
         for c in range(3):
             rest[i, c] = tri_rest[p, 0, c] * w0d + tri_rest[p, 1, c] * ud + tri_rest[p, 2, c] * vd
-        e = ambient
-        for k in range(nl):
-            lx = light_pts[k, 0] - px
-            ly = light_pts[k, 1] - py
-            lz = light_pts[k, 2] - pz
-            c = lx * nx + ly * ny + lz * nz
-            if c <= zero:  # faces away: numpy adds max(c, 0) / r2^1.5 * w = +0, which leaves e as it is
-                continue
-            r2 = lx * lx + ly * ly + lz * lz
-            r2 = r2 * np.float32(np.sqrt(r2))
-            c = c / r2
-            c = c * light_w[k]
-            e = e + c
-        irr[i] = e
+        irr[i] = ambient
+    _add_lights(pos[0], pos[1], pos[2], nrm[0], nrm[1], nrm[2], light_pts, light_w, irr)
     return rest, irr, tpart
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _add_lights(px, py, pz, nx, ny, nz, light_pts, light_w, irr):
+    """irr += w * max(0, n.L) / |L|^3 for each light point in turn (L = light - hit,
+    unnormalised): the reference renderer's column form, one light over all hits."""
+    zero = np.float32(0.0)
+    for k in range(len(light_w)):
+        lxk, lyk, lzk, wk = light_pts[k, 0], light_pts[k, 1], light_pts[k, 2], light_w[k]
+        for i in range(len(irr)):
+            lx = lxk - px[i]
+            ly = lyk - py[i]
+            lz = lzk - pz[i]
+            c = lx * nx[i] + ly * ny[i] + lz * nz[i]
+            r2 = lx * lx + ly * ly + lz * lz
+            r2 = r2 * np.sqrt(r2)
+            q = c / r2 * wk
+            # numpy adds max(c, 0) / r2 * w: +0 where c <= 0 (e stays as it is); NaN stays NaN
+            irr[i] = irr[i] + (zero if c <= zero else q)
 
 
 @njit(cache=True, nogil=True)
@@ -214,6 +229,38 @@ def normals(vertices, triangles):
             for c in range(3):
                 corner[j, k, c] = vert[triangles[j, k], c]
     return face, vert, corner
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _differ(pa, pb, za, zb, la, lb, rel, jump):
+    return pa != pb or abs(za - zb) > rel * min(za, zb) or abs(la - lb) > jump
+
+
+@njit(cache=True, nogil=True)
+def edge_mask(part, depth, radiance, rel, jump):
+    """Pixels that differ from a right or lower neighbour in part, depth (relative jump
+    `rel`) or brightness (the mean of R, G, B: jump `jump`), both sides marked; the band
+    form in render_reference.py is its definition. One pass, no temporaries: numpy's
+    mean over the colour axis alone was three quarters of that form's time. Brightness
+    is numpy's float32 mean: (r + g) + b, divided by 3."""
+    H, W = part.shape
+    lum = np.empty((H, W), np.float32)
+    three = np.float32(3.0)
+    for r in range(H):
+        for c in range(W):
+            lum[r, c] = (radiance[r, c, 0] + radiance[r, c, 1] + radiance[r, c, 2]) / three
+    edge = np.zeros((H, W), np.bool_)
+    for r in range(H):
+        for c in range(W):
+            if c + 1 < W and _differ(part[r, c], part[r, c + 1], depth[r, c], depth[r, c + 1],
+                                     lum[r, c], lum[r, c + 1], rel, jump):
+                edge[r, c] = True
+                edge[r, c + 1] = True
+            if r + 1 < H and _differ(part[r, c], part[r + 1, c], depth[r, c], depth[r + 1, c],
+                                     lum[r, c], lum[r + 1, c], rel, jump):
+                edge[r, c] = True
+                edge[r + 1, c] = True
+    return edge
 
 
 @njit(cache=True, nogil=True)

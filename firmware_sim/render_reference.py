@@ -4,7 +4,7 @@ posed parts rebuilt per frame, every ray in the scene's box cast and shaded.
 Why keep it: it is the reference that `tests/firmware_sim/test_render_fast.py` holds the
 fast `Renderer` against (same bytes on settle-sized views), and `station bench render`
 times it next to the fast one. It shares with `render.py` only the pieces that both use
-unchanged (settings, the ray cache, the jitter hash, the edge test, the sensor model).
+unchanged (settings, the ray cache, the jitter hash, the sensor model).
 Do not optimise it.
 """
 
@@ -17,9 +17,37 @@ import numpy as np
 import open3d as o3d
 
 from firmware_sim.render import (_MISS, _RAYS, MAX_HEIGHT, MAX_WIDTH, Light, Posed, RenderError, RenderResult,
-                                 RenderSettings, _edge_mask, _pixel_jitter, _unit, _world_dirs)
+                                 RenderSettings, _pixel_jitter, _unit, _world_dirs)
 from firmware_sim.world.mesh import LABEL_BACKGROUND
 from station.camera_model import CameraModel
+
+
+def _edge_mask(part: np.ndarray, depth: np.ndarray, radiance: np.ndarray,
+               st: RenderSettings, band: int = 256) -> np.ndarray:
+    """Pixels that differ from a right/down neighbour in part, depth or brightness (both
+    sides marked). Works in row bands so a 4K frame needs no full-size temporaries;
+    `depth` holds a large finite value where nothing was hit."""
+    H = part.shape[0]
+    edge = np.zeros(part.shape, bool)
+    rel, jump = np.float32(st.depth_jump_rel), np.float32(st.colour_jump)
+
+    def differ(pa, pb, za, zb, la, lb):
+        d = pa != pb
+        d |= np.abs(za - zb) > rel * np.minimum(za, zb)
+        d |= np.abs(la - lb) > jump
+        return d
+
+    for r0 in range(0, H, band):
+        r1 = min(H, r0 + band + 1)  # one row of overlap for the vertical pairs
+        p, z, lum = part[r0:r1], depth[r0:r1], radiance[r0:r1].mean(axis=-1)
+        h = differ(p[:, :-1], p[:, 1:], z[:, :-1], z[:, 1:], lum[:, :-1], lum[:, 1:])
+        e = edge[r0:r1]
+        e[:, :-1] |= h
+        e[:, 1:] |= h
+        v = differ(p[:-1], p[1:], z[:-1], z[1:], lum[:-1], lum[1:])
+        e[:-1] |= v
+        e[1:] |= v
+    return edge
 
 
 def _sample_xy(grid: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:

@@ -85,3 +85,30 @@ def test_sensor_image_is_the_numpy_arithmetic(dtype, gain, sigma):
     rad.reshape(-1)[:512] = (np.arange(512) + 0.5) / np.float32(255.0 * gain)  # halves: round to even
     got = sensor_image(rad, gain, sigma, np.random.default_rng(9))
     assert np.array_equal(got, _numpy_sensor(rad, gain, sigma, np.random.default_rng(9)))
+
+
+def test_edge_mask_is_the_reference_band_form():
+    """The compiled edge test against render_reference's numpy one, on a strided window
+    (the renderer passes the box's slice) with part, depth and brightness edges and ties
+    at the thresholds' sides."""
+    from firmware_sim.render import RenderSettings, _edge_mask
+    from firmware_sim.render_reference import _edge_mask as numpy_edge_mask
+
+    rng = np.random.default_rng(5)
+    H, W = 700, 530  # over two of the numpy form's 256-row bands
+    st = RenderSettings()
+    part = np.full((H, W), -1, np.int16)
+    part[100:600, 50:300] = 0
+    part[250:450, 150:420] = 1
+    part[rng.random((H, W)) < 0.002] = 2  # specks
+    # depth and brightness steps scattered about their thresholds
+    depth = (500.0 * (1.0 + st.depth_jump_rel * rng.choice([0.0, 0.9, 1.1], (H, W), p=[0.9, 0.05, 0.05]))
+             ).astype(np.float32)
+    depth[part < 0] = 1e9  # the finite miss value
+    lum = 0.4 + st.colour_jump * rng.choice([0.0, 0.9, 1.1], (H, W), p=[0.9, 0.05, 0.05])
+    radiance = (lum[:, :, None] * np.array([0.9, 1.0, 1.1])).astype(np.float32)
+    for win in (np.s_[:, :], np.s_[37:651, 11:517]):
+        got = _edge_mask(part[win], depth[win], radiance[win], st)
+        want = numpy_edge_mask(part[win], depth[win], radiance[win], st)
+        assert 0.01 < want.mean() < 0.99
+        assert np.array_equal(got, want)
