@@ -104,18 +104,23 @@ class PotAlbedo:
         out = np.tile(self.colour, (len(p), 1)) * (0.85 + 0.3 * value_noise(p, 3.0, seed=11))[:, None]
         y = p[:, 1]
         r = np.hypot(p[:, 0], p[:, 2])
-        on_outer = r > self.outer_radius(y) - 0.5 * self.wall
-        az = np.degrees(np.arctan2(p[:, 2], p[:, 0]))
+        outer = np.flatnonzero(r > self.outer_radius(y) - 0.5 * self.wall)
+        y = y[outer]
+        # a label's band of heights first, then its azimuths there alone (the same values
+        # point by point as over all points; most hits are on no label)
         for lab in self.labels:
-            d = (az - lab.azimuth_deg + 180.0) % 360.0 - 180.0
-            u = np.radians(d) * self.outer_radius(y) + lab.width_mm / 2  # 0..width along the wall
             v = lab.centre_height_mm + lab.height_mm / 2 - y  # 0..height, top down
-            inside = on_outer & (u >= 0) & (u <= lab.width_mm) & (v >= 0) & (v <= lab.height_mm)
+            band = np.flatnonzero((v >= 0) & (v <= lab.height_mm))
+            yb, vb = y[band], v[band]
+            az = np.degrees(np.arctan2(p[outer[band], 2], p[outer[band], 0]))
+            d = (az - lab.azimuth_deg + 180.0) % 360.0 - 180.0
+            u = np.radians(d) * self.outer_radius(yb) + lab.width_mm / 2  # 0..width along the wall
+            inside = (u >= 0) & (u <= lab.width_mm)
             if not inside.any():
                 continue
-            ink = self._print(u[inside], v[inside], lab)
+            ink = self._print(u[inside], vb[inside], lab)
             paper, inkc = _rgb(lab.paper_colour), _rgb(lab.ink_colour)
-            out[inside] = paper[None, :] * (1 - ink[:, None]) + inkc[None, :] * ink[:, None]
+            out[outer[band[inside]]] = paper[None, :] * (1 - ink[:, None]) + inkc[None, :] * ink[:, None]
         return np.clip(out, 0, 1)
 
     @staticmethod

@@ -144,15 +144,19 @@ class _PlatterAlbedo:
 
     def __call__(self, points: np.ndarray, tri_ids: np.ndarray) -> np.ndarray:
         radius_mm = self.radius_mm
-        r = np.hypot(points[:, 0], points[:, 2])
-        th = np.degrees(np.arctan2(points[:, 2], points[:, 0])) % 360.0
         out = np.tile(np.array([0.065, 0.065, 0.07]), (len(points), 1))
-        top = points[:, 1] > -1e-3
-        tick = top & (r > radius_mm - 14) & (r < radius_mm - 4) & (np.abs((th + 7.5) % 15.0 - 7.5) < 0.8)
-        index = top & (r > radius_mm - 30) & (np.abs(((th + 180) % 360) - 180) < 1.5)
-        ring_line = top & (np.abs(r - (radius_mm - 20)) < 0.8)
-        out[tick | ring_line] = (0.15, 0.15, 0.16)
-        out[index] = (0.20, 0.19, 0.18)
+        # every mark lies on the top face in its outer 30 mm: the angles are worked out
+        # there alone (the same values point by point; a frame's platter hits are mostly not there)
+        top = np.flatnonzero(points[:, 1] > -1e-3)
+        r = np.hypot(points[top, 0], points[top, 2])
+        rim = r > radius_mm - 30
+        k, r = top[rim], r[rim]
+        th = np.degrees(np.arctan2(points[k, 2], points[k, 0])) % 360.0
+        tick = (r > radius_mm - 14) & (r < radius_mm - 4) & (np.abs((th + 7.5) % 15.0 - 7.5) < 0.8)
+        index = np.abs(((th + 180) % 360) - 180) < 1.5
+        ring_line = np.abs(r - (radius_mm - 20)) < 0.8
+        out[k[tick | ring_line]] = (0.15, 0.15, 0.16)
+        out[k[index]] = (0.20, 0.19, 0.18)
         return out
 
 
