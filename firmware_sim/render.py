@@ -140,14 +140,11 @@ class _FrameGeometry:
         n = len(dirs)
         if self.empty or n == 0:
             return {"idx": np.zeros(0, np.int64)}
-        rays = np.empty((n, 6), np.float32)
-        rays[:, :3] = origin
-        rays[:, 3:] = dirs
-        r = self.scene.cast_rays(o3d.core.Tensor(rays))
-        t = r["t_hit"].numpy()
-        idx = np.flatnonzero(np.isfinite(t))
-        return {"idx": idx, "t": t[idx], "prim": r["primitive_ids"].numpy()[idx].astype(np.int64),
-                "uv": r["primitive_uvs"].numpy()[idx]}
+        rays = _kernel.ray_rows(np.asarray(origin, np.float32), np.asarray(dirs, np.float32))
+        r = self.scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
+        idx, t, prim, uv = _kernel.compact_hits(r["t_hit"].numpy(), r["primitive_ids"].numpy(),
+                                                r["primitive_uvs"].numpy())
+        return {"idx": idx, "t": t, "prim": prim, "uv": uv}
 
 
 def _checked_vertices(posed: Sequence[Posed]) -> list[np.ndarray]:

@@ -94,6 +94,44 @@ def _add_lights(px, py, pz, nx, ny, nz, light_pts, light_w, irr):
 
 
 @njit(cache=True, nogil=True)
+def ray_rows(origin, dirs):
+    """(n, 6) float32 rows (origin, direction) as Embree takes them (numpy's two strided
+    column copies cost ~8 ns a ray)."""
+    n = dirs.shape[0]
+    rays = np.empty((n, 6), np.float32)
+    for i in range(n):
+        for c in range(3):
+            rays[i, c] = origin[c]
+            rays[i, 3 + c] = dirs[i, c]
+    return rays
+
+
+@njit(cache=True, nogil=True)
+def compact_hits(t, prim, uv):
+    """The rays that hit (t finite): their indices, t, triangle ids (int64) and
+    barycentrics, in ray order, as `np.flatnonzero(np.isfinite(t))` and its gathers."""
+    n = t.shape[0]
+    m = 0
+    for i in range(n):
+        if np.isfinite(t[i]):
+            m += 1
+    idx = np.empty(m, np.int64)
+    th = np.empty(m, np.float32)
+    ph = np.empty(m, np.int64)
+    uvh = np.empty((m, 2), np.float32)
+    j = 0
+    for i in range(n):
+        if np.isfinite(t[i]):
+            idx[j] = i
+            th[j] = t[i]
+            ph[j] = prim[i]
+            uvh[j, 0] = uv[i, 0]
+            uvh[j, 1] = uv[i, 1]
+            j += 1
+    return idx, th, ph, uvh
+
+
+@njit(cache=True, nogil=True)
 def apply_irradiance(albedo, irr):
     """albedo = clip(albedo, 0, 1) * irr per row, in place (float32)."""
     zero, one = np.float32(0.0), np.float32(1.0)

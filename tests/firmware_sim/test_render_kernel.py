@@ -112,3 +112,22 @@ def test_edge_mask_is_the_reference_band_form():
         want = numpy_edge_mask(part[win], depth[win], radiance[win], st)
         assert 0.01 < want.mean() < 0.99
         assert np.array_equal(got, want)
+
+
+def test_ray_rows_and_hit_compaction_are_the_numpy_steps():
+    rng = np.random.default_rng(8)
+    origin = np.array([1.5, -2.0, 900.0], np.float32)
+    dirs = rng.normal(size=(5000, 3)).astype(np.float32)
+    rays = K.ray_rows(origin, dirs)
+    want = np.empty((5000, 6), np.float32)
+    want[:, :3], want[:, 3:] = origin, dirs
+    assert np.array_equal(rays, want)
+
+    t = rng.random(5000).astype(np.float32) * 500
+    t[rng.random(5000) < 0.6] = np.inf  # misses, as Embree reports them
+    prim = rng.integers(0, 2**32 - 1, 5000, dtype=np.uint32)  # beyond int32: widened, not wrapped
+    uv = rng.random((5000, 2)).astype(np.float32)
+    idx, th, ph, uvh = K.compact_hits(t, prim, uv)
+    keep = np.flatnonzero(np.isfinite(t))
+    assert np.array_equal(idx, keep) and np.array_equal(th, t[keep]) and np.array_equal(uvh, uv[keep])
+    assert ph.dtype == np.int64 and np.array_equal(ph, prim[keep].astype(np.int64))
