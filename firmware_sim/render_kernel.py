@@ -1,4 +1,5 @@
-"""Compiled per-hit loops of the renderer (numba): shading geometry and lattice noise.
+"""Compiled loops of the renderer (numba): shading geometry, lattice noise, the edge test,
+and the ray rows and hit compaction around each Embree cast.
 
 Why: a fresh 1280 x 916 view shades ~340 k hits (primary rays and anti-aliasing
 samples); in numpy each hit cost ~1.3 us, nearly all of it in (n, 3) temporaries and
