@@ -146,7 +146,8 @@ class _PlatterAlbedo:
         radius_mm = self.radius_mm
         out = np.tile(np.array([0.065, 0.065, 0.07]), (len(points), 1))
         # every mark lies on the top face in its outer 30 mm: the angles are worked out
-        # there alone (the same values point by point; a frame's platter hits are mostly not there)
+        # there alone (the same values point by point; ~40 % of a fresh frame's platter
+        # hits are elsewhere: the side, and the top nearer the pot)
         top = np.flatnonzero(points[:, 1] > -1e-3)
         r = np.hypot(points[top, 0], points[top, 2])
         rim = r > radius_mm - 30
