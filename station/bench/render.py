@@ -16,6 +16,7 @@ gives the wall time that a newcomer waits.
 from __future__ import annotations
 
 import resource
+import statistics
 import tempfile
 import time
 from pathlib import Path
@@ -45,8 +46,9 @@ def _turn(world, clock) -> None:
     clock.sleep(m.t_end - clock.now() + 120.0)
 
 
-def _grab_rate(cam, world, clock, frames: int) -> tuple[float, float]:
-    """(images per second over `frames` fresh views, seconds of the first one)."""
+def _grab_rate(cam, world, clock, frames: int) -> tuple[float, float, dict]:
+    """(images per second over `frames` fresh views, seconds of the first one, the timed
+    frames' seconds: min, median, max)."""
     def fresh_view():
         _turn(world, clock)
         clear = getattr(world.renderer, "clear_cache", None)
@@ -57,13 +59,14 @@ def _grab_rate(cam, world, clock, frames: int) -> tuple[float, float]:
     t0 = time.perf_counter()
     cam.grab(5.0)
     first = time.perf_counter() - t0
-    spent = 0.0
+    times = []
     for _ in range(frames):
         fresh_view()
         t0 = time.perf_counter()
         cam.grab(5.0)
-        spent += time.perf_counter() - t0
-    return frames / spent, first
+        times.append(time.perf_counter() - t0)
+    spread = {"min": round(min(times), 4), "median": round(statistics.median(times), 4), "max": round(max(times), 4)}
+    return frames / sum(times), first, spread
 
 
 def measure(frames: int = DEFAULT_FRAMES, seed: int = 0, resolutions=RESOLUTIONS, reference: bool = True,
@@ -89,12 +92,12 @@ def measure(frames: int = DEFAULT_FRAMES, seed: int = 0, resolutions=RESOLUTIONS
     native = demo_cameras(3840, 2748)["front"]
     cam = SimCamera("front", world, native.intrinsics, native.pose, clock, noise_sigma=1.0, seed=seed)
     cam.open()
-    ips, first, edge, ref_ips = {}, {}, {}, {}
+    ips, first, spread, edge, ref_ips = {}, {}, {}, {}, {}
     for w, h in resolutions:
         key = f"{w}x{h}"
         cam.configure(CameraSettings(width=w, height=h))
         world.renderer = fast
-        ips[key], first[key] = _grab_rate(cam, world, clock, frames)
+        ips[key], first[key], spread[key] = _grab_rate(cam, world, clock, frames)
         edge[key] = cam.sim_last_result.edge_fraction
         if reference:
             world.renderer = ReferenceRenderer(fast.settings)
@@ -111,6 +114,8 @@ def measure(frames: int = DEFAULT_FRAMES, seed: int = 0, resolutions=RESOLUTIONS
         "capture_render_processes_speedup": {k: round(capture_ips[k] / capture_one[k], 3) for k in capture_ips},
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
         "first_image_s": first,
+        # one camera's timed frames, each a fresh view: how far the rate's frames spread
+        "frame_s": spread,
         "antialiased_pixel_fraction": edge,
         "triangles": int(sum(len(p.triangles) for p in world.parts())),
         "supersample": fast.settings.supersample,

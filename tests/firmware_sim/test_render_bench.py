@@ -22,3 +22,5 @@ def test_measure_reports_images_per_second_and_memory():
     assert fig["peak_rss_mb"] > 50
     assert fig["triangles"] > 1000  # the default seedling, platter and block
     assert 0 < fig["antialiased_pixel_fraction"]["320x229"] < 0.5
+    spread = fig["frame_s"]["320x229"]
+    assert 0 < spread["min"] <= spread["median"] <= spread["max"]
