@@ -90,7 +90,7 @@ def _add_lights(px, py, pz, nx, ny, nz, light_pts, light_w, irr):
             r2 = lx * lx + ly * ly + lz * lz
             r2 = r2 * np.sqrt(r2)
             q = c / r2 * wk
-            # numpy adds max(c, 0) / r2 * w: +0 where c <= 0 (e stays as it is); NaN stays NaN
+            # numpy adds max(c, 0) / r2 * w: +0 where c <= 0 (irr stays as it is); NaN stays NaN
             irr[i] = irr[i] + (zero if c <= zero else q)
 
 
