@@ -6,9 +6,10 @@ kernel when freed (large blocks are mmap'd; the heap top is trimmed), and the ne
 faults the pages in again, zero-filled: 5,500-9,400 page faults and up to ~27 ms of
 system time per frame in some processes, ~290 in others, as glibc's dynamic threshold
 happens to settle (4 % of a frame's wall time on average, up to 13 %:
-docs/simulated-camera.md, sixteenth sitting). Two glibc settings stop that: blocks up to 32 MB come from the heap, and the heap is trimmed
-only when over 1 GiB is free at its top. The images do not change; the process keeps its
-high-water mark of memory resident (the simulator's peak is what it needs anyway).
+docs/simulated-camera.md, sixteenth sitting). Two glibc settings stop that: blocks up to
+32 MB come from the heap, and the heap is trimmed only when over 1 GiB is free at its top.
+The images do not change; the process keeps its high-water mark of memory resident (the
+simulator's peak is what it needs anyway).
 
 Process-wide, so only the simulator's modules call it; on a C library without `mallopt`
 (musl, macOS) it does nothing.
